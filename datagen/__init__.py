@@ -1,0 +1,5 @@
+"""Stage 1: N×N grids of LTI subsystems, the fast batched simulator, HDF5 datasets (DESIGN §1-§3)."""
+
+from .schema import CHANNELS, SCHEMA_VERSION, InputError
+
+__all__ = ["CHANNELS", "SCHEMA_VERSION", "InputError"]

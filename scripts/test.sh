@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Install what the tests need, then run them. Extra arguments go to pytest (e.g. -m slow).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash scripts/setup.sh dev
+if ! command -v chromium >/dev/null 2>&1; then
+    # headless Chromium renders the HTML report in tests/test_report.py
+    (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) || echo "chromium not installed; report render test will skip"
+fi
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
+exec .venv/bin/python -m pytest -q "$@"

@@ -1,0 +1,11 @@
+import pytest
+
+from datagen.schema import CHANNELS, InputError, parse_channels
+
+
+def test_parse_channels_orders_and_rejects():
+    assert parse_channels("s_next,s,a_prev,s_prev") == ("s_prev", "a_prev", "s", "s_next")
+    assert parse_channels("none") == ()
+    assert parse_channels(list(CHANNELS)) == CHANNELS
+    with pytest.raises(InputError, match="unknown channel 'x'"):
+        parse_channels("s,x")
