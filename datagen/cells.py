@@ -1,0 +1,181 @@
+"""Cell families: random stable subsystems as python-control objects, discretised with ZOH (DESIGN §2).
+
+Every subsystem is built as a continuous-time ``control.StateSpace`` from parameters drawn with an explicit
+``numpy.random.Generator`` (python-control's ``rss``/``drss`` cannot be seeded), then discretised with
+``control.c2d(..., method="zoh")``. Subsystems are strictly proper (D = 0), so the coupled grid has no
+algebraic loop.
+
+Families (continuous-time transfer functions, DC gain ``g``):
+
+- ``first-order``: ``g p / (s + p)``, random pole ``p ~ U(0.5, 5)`` rad/s and gain ``g ~ U(0.5, 2)``.
+- ``gain``: ``g / (s + 1)``, pole fixed at 1 rad/s, ``g`` a spatially smooth random field in [0.5, 2]
+  over the subsystem grid (one free parameter per cell, DESIGN §8).
+- ``second-order``: ``g w^2 / (s^2 + 2 z w s + w^2)``, damping ``z ~ U(0.3, 1.2)``, natural frequency
+  ``w ~ U(1, 5)`` rad/s, ``g ~ U(0.5, 2)``.
+
+Gains are positive by design, so a cell's sign is the same everywhere; the DESIGN §8 remark that a start
+does not identify a gain still holds for its magnitude.
+
+Example::
+
+    rng = np.random.default_rng(0)
+    systems = cell_systems("first-order", 16, dt=0.1, rng=rng)   # 16 discrete control.StateSpace
+    A, B, C, D = stack_cells(systems)                             # (16,1,1) each
+"""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from .schema import InputError
+
+__all__ = [
+    "FAMILIES",
+    "GAIN_RANGE",
+    "smooth_field",
+    "cell_parameters",
+    "continuous_cell",
+    "cell_systems",
+    "mimo_system",
+    "stack_cells",
+]
+
+FAMILIES: tuple[str, ...] = ("first-order", "gain", "second-order")
+"""Cell families every SISO topology accepts."""
+
+GAIN_RANGE: tuple[float, float] = (0.5, 2.0)
+"""Range of the DC gain ``g`` of a cell."""
+
+
+def smooth_field(rng: np.random.Generator, side: int, sigma: float | None = None) -> np.ndarray:
+    """A spatially smooth random field on a ``side × side`` periodic grid, scaled to [0, 1].
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        Source of the white noise that is smoothed.
+    side : int
+        Grid side; the field has ``side**2`` values.
+    sigma : float, optional
+        Gaussian smoothing width in cells, default ``side / 4``.
+
+    Returns
+    -------
+    field : (side, side) float64 in [0, 1]
+        Min-max scaled; a constant 0.5 when ``side == 1``.
+    """
+    white = rng.standard_normal((side, side))
+    if side == 1:
+        return np.full((1, 1), 0.5)
+    sigma = side / 4.0 if sigma is None else sigma
+    field = gaussian_filter(white, sigma=sigma, mode="wrap")
+    span = field.max() - field.min()
+    return (field - field.min()) / span if span > 0 else np.full_like(field, 0.5)
+
+
+def cell_parameters(family: str, K: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Draw the continuous-time parameters of ``K`` cells of one family.
+
+    Parameters
+    ----------
+    family : {"first-order", "gain", "second-order"}
+    K : int
+        Number of cells, a perfect square (the subsystem grid is ``sqrt(K) × sqrt(K)``, row-major).
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    params : dict of (K,) float64 arrays
+        ``g`` (DC gain) always; ``p`` (pole, rad/s) for the first-order families; ``z`` (damping) and
+        ``w`` (natural frequency, rad/s) for ``second-order``.
+    """
+    lo, hi = GAIN_RANGE
+    if family == "first-order":
+        return {"p": rng.uniform(0.5, 5.0, K), "g": rng.uniform(lo, hi, K)}
+    if family == "gain":
+        side = int(round(np.sqrt(K)))
+        assert side * side == K, "gain family needs a square subsystem grid"
+        g = lo + (hi - lo) * smooth_field(rng, side).ravel()
+        return {"p": np.ones(K), "g": g}
+    if family == "second-order":
+        return {"z": rng.uniform(0.3, 1.2, K), "w": rng.uniform(1.0, 5.0, K), "g": rng.uniform(lo, hi, K)}
+    raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+
+
+def continuous_cell(family: str, params: dict[str, np.ndarray], k: int) -> control.StateSpace:
+    """Cell ``k`` of a family as a continuous-time python-control state-space system (D = 0).
+
+    First-order cells are ``x' = -p x + p g u, y = x``; second-order cells use the controllable
+    canonical form of ``g w^2 / (s^2 + 2 z w s + w^2)``.
+    """
+    g = float(params["g"][k])
+    if family in ("first-order", "gain"):
+        p = float(params["p"][k])
+        return control.ss([[-p]], [[p * g]], [[1.0]], [[0.0]])
+    z, w = float(params["z"][k]), float(params["w"][k])
+    return control.ss([[0.0, 1.0], [-w * w, -2.0 * z * w]], [[0.0], [1.0]], [[g * w * w, 0.0]], [[0.0]])
+
+
+def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> list[control.StateSpace]:
+    """``K`` random stable SISO cells of ``family``, discretised with ZOH at sampling time ``dt``.
+
+    Returns
+    -------
+    systems : list of K discrete ``control.StateSpace`` (1 input, 1 output, D = 0), cell k at row
+        ``k // sqrt(K)``, column ``k % sqrt(K)`` of the subsystem grid.
+    """
+    if family not in FAMILIES:
+        raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    params = cell_parameters(family, K, rng)
+    return [control.c2d(continuous_cell(family, params, k), dt, method="zoh") for k in range(K)]
+
+
+def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random.Generator) -> control.StateSpace:
+    """One random stable MIMO system with ``n_io`` inputs and outputs and ``n_states`` states (D = 0).
+
+    The continuous state matrix is ``A = V Λ V^T`` with ``V`` a random orthogonal matrix (a well
+    conditioned realisation) and ``Λ`` set by the family: ``first-order`` real poles ``-U(0.5, 5)``;
+    ``gain`` every pole at -1 (``A = -I``); ``second-order`` 2×2 blocks of complex pole pairs with damping
+    ``U(0.3, 1.2)`` and natural frequency ``U(1, 5)`` (n_states rounded down to even). ``B, C ~ N(0, 1)``;
+    ``C`` is then scaled so the median row-abs-sum of the DC gain matrix is 1.25, the median SISO gain,
+    which keeps outputs of all topologies on a comparable scale. Discretised with ZOH.
+
+    Returns
+    -------
+    system : discrete ``control.StateSpace`` with ``n_io`` inputs, ``n_io`` outputs, ``n_states`` states.
+    """
+    if family not in FAMILIES:
+        raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if family == "second-order":
+        n_states = max(2, n_states // 2 * 2)
+        z, w = rng.uniform(0.3, 1.2, n_states // 2), rng.uniform(1.0, 5.0, n_states // 2)
+        Lam = np.zeros((n_states, n_states))
+        for i, (zi, wi) in enumerate(zip(z, w)):  # companion block of s^2 + 2 z w s + w^2
+            Lam[2 * i: 2 * i + 2, 2 * i: 2 * i + 2] = [[0.0, wi], [-wi, -2.0 * zi * wi]]
+    elif family == "gain":
+        Lam = -np.eye(n_states)
+    else:
+        Lam = np.diag(-rng.uniform(0.5, 5.0, n_states))
+    V, _ = np.linalg.qr(rng.standard_normal((n_states, n_states)))
+    A = V @ Lam @ V.T
+    B = rng.standard_normal((n_states, n_io))
+    C = rng.standard_normal((n_io, n_states))
+    dc = C @ np.linalg.solve(-A, B)
+    C *= np.mean(GAIN_RANGE) / np.median(np.abs(dc).sum(axis=1))
+    return control.c2d(control.ss(A, B, C, np.zeros((n_io, n_io))), dt, method="zoh")
+
+
+def stack_cells(systems: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Stack the matrices of equally sized systems.
+
+    Returns
+    -------
+    A (K, n, n), B (K, n, m), C (K, q, n), D (K, q, m) : float64
+    """
+    A = np.stack([np.asarray(s.A, dtype=float) for s in systems])
+    B = np.stack([np.asarray(s.B, dtype=float) for s in systems])
+    C = np.stack([np.asarray(s.C, dtype=float) for s in systems])
+    D = np.stack([np.asarray(s.D, dtype=float) for s in systems])
+    return A, B, C, D

@@ -1,0 +1,272 @@
+"""The plant: an N×N grid of coupled discrete LTI subsystems and its fast batched simulator (DESIGN §2-§4).
+
+Subsystem k (of K) drives a ``b × b`` patch of the grid (b the subsystem block). Its input is the mean
+action over its patch plus the coupling, ``u = M a + W y``; its output fills its patch, ``s = F y``.
+With the stacked cell matrices ``A_blk, B_blk, C_blk`` (block diagonal) the closed grid is
+
+    x_{t+1} = Abar x_t + Bbar a_t,      s_t = Cbar x_t,
+    Abar = A_blk + B_blk W C_blk,       Bbar = B_blk M,       Cbar = F C_blk,
+
+assembled with ``scipy.sparse`` (CSR). ``Plant.step`` advances a whole batch of runs with a few sparse
+products; ``Plant.to_control`` builds the same grid with python-control's ``interconnect`` (the
+reference; slow for large N). States are ordered cell by cell (cell k's n states together), as in
+``interconnect``.
+
+Example::
+
+    plant = make_plant("diffusion", 8, "first-order", rng=0)
+    x = plant.reset(16, rng=1)                 # (16, 64)
+    x, s = plant.step(x, np.zeros((16, 8, 8)))  # s (16, 8, 8)
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import control
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .cells import FAMILIES, cell_systems, mimo_system, stack_cells
+from .schema import InputError
+from .topology import BOUNDARIES, DEFAULT_COUPLING, TOPOLOGIES, coupling_matrix, spectral_radius, stabilise
+
+__all__ = ["Plant", "make_plant", "check_block", "patch_matrices", "assemble"]
+
+
+def check_block(block: int, N: int, what: str = "block") -> int:
+    """Return ``block`` if it is a power of two dividing N, else raise ``InputError`` naming it."""
+    b = int(block)
+    if b != block or b < 1 or (b & (b - 1)) != 0 or N % b != 0:
+        raise InputError(f"{what} size {block} must be a power of two dividing the grid size {N}")
+    return b
+
+
+def patch_matrices(N: int, b: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """Patch mean ``M`` ((N/b)², N²) and patch fill ``F`` (N², (N/b)²) of a grid with b × b patches.
+
+    Grid cell k (row ``k // N``, column ``k % N``) belongs to patch ``(row // b) * (N // b) + col // b``.
+    """
+    side = N // b
+    k = np.arange(N * N)
+    patch = (k // N // b) * side + (k % N) // b
+    F = sp.csr_matrix((np.ones(N * N), (k, patch)), shape=(N * N, side * side))
+    M = sp.csr_matrix((np.full(N * N, 1.0 / (b * b)), (patch, k)), shape=(side * side, N * N))
+    return M, F
+
+
+def _block_diag(blocks: np.ndarray) -> sp.csr_matrix:
+    """Block-diagonal CSR matrix of a (K, r, c) stack, built from indices (no Python loop over K)."""
+    K, r, c = blocks.shape
+    kk, ii, jj = np.meshgrid(np.arange(K), np.arange(r), np.arange(c), indexing="ij")
+    return sp.csr_matrix((blocks.ravel(), ((kk * r + ii).ravel(), (kk * c + jj).ravel())), shape=(K * r, K * c))
+
+
+def assemble(
+    cell_A: np.ndarray, cell_B: np.ndarray, cell_C: np.ndarray, W: sp.spmatrix, N: int, b: int
+) -> tuple[sp.csr_matrix, sp.csr_matrix, sp.csr_matrix]:
+    """Closed-grid matrices from stacked cells and coupling.
+
+    Parameters
+    ----------
+    cell_A (K, n, n), cell_B (K, n, m), cell_C (K, q, n) : discrete cell matrices (D = 0).
+    W : (K·m, K·q) sparse coupling, ``u = M a + W y``.
+    N, b : grid size and subsystem block; ``K·m = K·q = (N/b)²``.
+
+    Returns
+    -------
+    Abar (n_x, n_x), Bbar (n_x, N²), Cbar (N², n_x) : CSR, ``n_x = K·n``.
+    """
+    A_blk, B_blk, C_blk = _block_diag(cell_A), _block_diag(cell_B), _block_diag(cell_C)
+    M, F = patch_matrices(N, b)
+    Abar = (A_blk + B_blk @ sp.csr_matrix(W) @ C_blk).tocsr()
+    return Abar, (B_blk @ M).tocsr(), (F @ C_blk).tocsr()
+
+
+class Plant:
+    """An N×N grid of coupled discrete LTI subsystems (build it with ``make_plant``).
+
+    Attributes
+    ----------
+    N, topology, family, dt, block : grid size, topology, cell family, sampling time, subsystem block.
+    cell_A (K, n, n), cell_B (K, n, m), cell_C (K, q, n), cell_D (K, q, m) : discrete cell matrices.
+    W : (K·m, K·q) CSR, ``u = M a + W y`` on stacked cell inputs/outputs.
+    Abar (n_x, n_x), Bbar (n_x, N²), Cbar (N², n_x) : CSR closed-grid matrices.
+    n_x : int, total state size ``K·n``.
+    coupling, boundary : coupling gain used and diffusion boundary.
+    radius : spectral radius of ``Abar``; ``stability`` says whether the coupling was rescaled.
+    systems : list of the K discrete python-control cell systems.
+    """
+
+    def __init__(self, *, N, topology, family, dt, block, systems, W, coupling=0.0, boundary="periodic",
+                 radius=None, stability=""):
+        self.N, self.topology, self.family, self.dt, self.block = int(N), topology, family, float(dt), int(block)
+        self.systems = list(systems)
+        self.cell_A, self.cell_B, self.cell_C, self.cell_D = stack_cells(self.systems)
+        assert np.all(self.cell_D == 0), "subsystems must be strictly proper"
+        self.W = sp.csr_matrix(W)
+        self.coupling, self.boundary = float(coupling), boundary
+        self.Abar, self.Bbar, self.Cbar = assemble(self.cell_A, self.cell_B, self.cell_C, self.W, self.N, self.block)
+        self.n_x = self.Abar.shape[0]
+        self.radius = spectral_radius(self.Abar) if radius is None else float(radius)
+        self.stability = stability or f"spectral radius {self.radius:.4f}"
+
+    def __repr__(self) -> str:
+        return (f"Plant(topology={self.topology!r}, family={self.family!r}, N={self.N}, block={self.block}, "
+                f"K={self.K}, n_x={self.n_x}, dt={self.dt}, coupling={self.coupling:g}, radius={self.radius:.4f})")
+
+    @property
+    def K(self) -> int:
+        """Number of subsystems."""
+        return self.cell_A.shape[0]
+
+    @cached_property
+    def _steady_lu(self):
+        return spla.splu((sp.identity(self.n_x, format="csc") - self.Abar).tocsc())
+
+    def steady_state(self, a: np.ndarray) -> np.ndarray:
+        """States at rest under constant actions: ``x = (I - Abar)^-1 Bbar a``; a (B, N, N) -> (B, n_x)."""
+        a = np.asarray(a, dtype=float).reshape(-1, self.N * self.N)
+        return np.ascontiguousarray(self._steady_lu.solve(np.asarray(self.Bbar @ a.T)).T)
+
+    def reset(self, batch: int, rng=None, state_block: int = 1) -> np.ndarray:
+        """Initial states of ``batch`` runs, (batch, n_x) float64.
+
+        Each run starts at rest at the steady state of a constant random action field, uniform in
+        [-1, 1] and drawn on the coarse ``(N/state_block)²`` grid then repeated over blocks (the state
+        division of DESIGN §2). So ``s_0`` lies within the reachable range and is consistent with the
+        coupling.
+        """
+        sb = check_block(state_block, self.N, "state block")
+        rng = np.random.default_rng(rng)
+        side = self.N // sb
+        coarse = rng.uniform(-1.0, 1.0, (batch, side, side))
+        a0 = np.repeat(np.repeat(coarse, sb, axis=1), sb, axis=2)
+        return self.steady_state(a0)
+
+    def output(self, x: np.ndarray) -> np.ndarray:
+        """Grid outputs ``s = Cbar x``; x (B, n_x) -> (B, N, N)."""
+        x = np.asarray(x, dtype=float)
+        return np.asarray(self.Cbar @ x.T).T.reshape(x.shape[0], self.N, self.N)
+
+    def step(self, x: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step of every run: ``x' = Abar x + Bbar a``, ``s' = Cbar x'``.
+
+        Parameters
+        ----------
+        x : (B, n_x) float64 states at t.
+        a : (B, N, N) actions at t (the caller keeps them in [-1, 1]).
+
+        Returns
+        -------
+        x_next : (B, n_x) float64, s_next : (B, N, N) float64.
+        """
+        x = np.asarray(x, dtype=float)
+        a = np.asarray(a, dtype=float).reshape(x.shape[0], self.N * self.N)
+        x_next = np.ascontiguousarray((self.Abar @ x.T + self.Bbar @ a.T).T)
+        return x_next, self.output(x_next)
+
+    def to_control(self) -> control.InterconnectedSystem:
+        """The same grid as a python-control system built with ``control.interconnect``.
+
+        Cells are the discrete ``systems`` (inputs ``u[i]``, outputs ``y[i]`` on the stacked indices); a
+        static block (no states) maps ``[a; y]`` to ``[u; s]`` with ``u = M a + W y`` and ``s = F y``. The
+        result has inputs ``a[0..N²-1]``, outputs ``s[0..N²-1]`` and the same state order as ``Abar``.
+        Slow for large N (python-control's ``interconnect`` scales badly with the number of signals).
+        """
+        NN, m, q = self.N * self.N, self.cell_B.shape[2], self.cell_C.shape[1]
+        named = [
+            control.ss(sys.A, sys.B, sys.C, sys.D, self.dt, name=f"cell{k}",
+                       inputs=[f"u[{k * m + i}]" for i in range(m)], outputs=[f"y[{k * q + i}]" for i in range(q)])
+            for k, sys in enumerate(self.systems)
+        ]
+        M, F = patch_matrices(self.N, self.block)
+        nu, ny = M.shape[0], F.shape[1]
+        D = np.block([[M.toarray(), self.W.toarray()], [np.zeros((NN, NN)), F.toarray()]])
+        grid = control.ss(np.zeros((0, 0)), np.zeros((0, NN + ny)), np.zeros((nu + NN, 0)), D, self.dt, name="grid",
+                          inputs=[f"a[{i}]" for i in range(NN)] + [f"y[{i}]" for i in range(ny)],
+                          outputs=[f"u[{i}]" for i in range(nu)] + [f"s[{i}]" for i in range(NN)])
+        return control.interconnect(named + [grid], inplist=[f"a[{i}]" for i in range(NN)],
+                                    outlist=[f"s[{i}]" for i in range(NN)], name=f"{self.topology}-grid")
+
+
+def make_plant(
+    topology: str,
+    N: int,
+    family: str = "first-order",
+    *,
+    block: int = 1,
+    dt: float = 0.1,
+    coupling: float | None = None,
+    boundary: str = "periodic",
+    rescale_coupling: bool = False,
+    mimo_states: int | None = None,
+    rng=None,
+) -> Plant:
+    """Build a random stable N×N grid plant.
+
+    Parameters
+    ----------
+    topology : {"mimo", "independent", "diffusion", "random"}
+    N : int >= 2
+        Grid side; the grid has N² actions and N² outputs.
+    family : {"first-order", "gain", "second-order"}
+        Cell family (for ``mimo``: real poles, all poles at 1 rad/s, or lightly damped pairs).
+    block : int
+        Subsystem block b, a power of two dividing N: each subsystem drives a b × b patch.
+    dt : float
+        Sampling time of the ZOH discretisation, seconds.
+    coupling : float, optional
+        Coupling gain (``DEFAULT_COUPLING[topology]`` when None).
+    boundary : {"periodic", "zero-flux"}
+        Boundary of the ``diffusion`` Laplacian.
+    rescale_coupling : bool
+        If the coupled grid is unstable, scale the coupling down (with a warning) instead of raising.
+    mimo_states : int, optional
+        State size of the ``mimo`` system (default ``min(4 N, (N/b)²)``, even).
+    rng : int, numpy.random.Generator or None
+        Seed or generator for every random draw.
+
+    Returns
+    -------
+    Plant
+
+    Raises
+    ------
+    InputError
+        Unknown topology, family or boundary; N < 2; bad block; unstable coupling without rescaling.
+    """
+    if topology not in TOPOLOGIES:
+        raise InputError(f"unknown topology {topology!r}; choose one of {', '.join(TOPOLOGIES)}")
+    if family not in FAMILIES:
+        raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if boundary not in BOUNDARIES:
+        raise InputError(f"unknown boundary {boundary!r}; choose one of {', '.join(BOUNDARIES)}")
+    if int(N) != N or N < 2:
+        raise InputError(f"grid size must be an integer >= 2, got {N}")
+    if not dt > 0:
+        raise InputError(f"sampling time dt must be > 0, got {dt}")
+    N = int(N)
+    b = check_block(block, N, "subsystem block")
+    rng = np.random.default_rng(rng)
+    side = N // b
+    coupling = DEFAULT_COUPLING[topology] if coupling is None else float(coupling)
+    if topology == "mimo":
+        n_states = mimo_states or max(2, min(4 * N, side * side) // 2 * 2)
+        systems = [mimo_system(family, side * side, int(n_states), dt, rng)]
+        W = coupling_matrix("mimo", 1, 0.0, rng, n_io=side * side)
+        return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=W)
+    systems = cell_systems(family, side * side, dt, rng)
+    W_unit = coupling_matrix(topology, side, 1.0, rng, boundary=boundary)
+    cell_A, cell_B, cell_C, _ = stack_cells(systems)
+    if topology == "independent":
+        radius = float(np.abs(np.linalg.eigvals(cell_A)).max())  # block diagonal: exact per cell
+        used, note = 0.0, f"stable (spectral radius {radius:.4f})"
+    else:
+        def radius_at(c: float) -> float:
+            return spectral_radius(assemble(cell_A, cell_B, cell_C, c * W_unit, N, b)[0])
+
+        used, radius, note = stabilise(radius_at, coupling, rescale=rescale_coupling)
+    return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=used * W_unit,
+                 coupling=used, boundary=boundary, radius=radius, stability=note)

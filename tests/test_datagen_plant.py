@@ -1,0 +1,131 @@
+"""The fast sparse simulator against python-control, coupling patterns, stability handling."""
+
+import control
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from datagen import InputError, make_plant
+from datagen.topology import laplacian
+
+TOPOLOGIES = ["mimo", "independent", "diffusion", "random"]
+FAMILIES = ["first-order", "gain", "second-order"]
+
+
+def _fast_rollout(plant, x0, a):
+    """Outputs s_0..s_{T-1} and states x_0..x_{T-1} of the batched simulator for one run, (T, N²), (T, n_x)."""
+    xs, ss, x = [x0], [plant.output(x0)], x0
+    for t in range(a.shape[0] - 1):
+        x, s = plant.step(x, a[t][None])
+        xs.append(x)
+        ss.append(s)
+    return np.concatenate(ss).reshape(a.shape[0], -1), np.concatenate(xs)
+
+
+@pytest.mark.parametrize("N", [4, 8])
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("topology", TOPOLOGIES)
+def test_fast_simulator_equals_forced_response(topology, family, N):
+    plant = make_plant(topology, N, family, rng=10 * N + FAMILIES.index(family))
+    rng = np.random.default_rng(1)
+    T = 25
+    x0 = plant.reset(1, rng)
+    a = rng.uniform(-1, 1, (T, N, N))
+    S, X = _fast_rollout(plant, x0, a)
+    ref = control.forced_response(plant.to_control(), np.arange(T) * plant.dt, a.reshape(T, -1).T, x0[0],
+                                  return_states=True)
+    assert np.abs(S).max() > 0.05  # the runs actually move
+    np.testing.assert_allclose(S, ref.outputs.T, rtol=1e-9, atol=1e-9 * np.abs(S).max())
+    np.testing.assert_allclose(X, ref.states.T, rtol=1e-9, atol=1e-9 * np.abs(X).max())
+
+
+@pytest.mark.parametrize("topology,block,boundary", [("diffusion", 2, "zero-flux"), ("random", 2, "periodic"),
+                                                     ("independent", 4, "periodic"), ("mimo", 2, "periodic")])
+def test_subsystem_blocks_match_forced_response(topology, block, boundary):
+    N, T = 8, 20
+    plant = make_plant(topology, N, "second-order", block=block, boundary=boundary, rng=3)
+    assert plant.K == (1 if topology == "mimo" else (N // block) ** 2)
+    rng = np.random.default_rng(2)
+    x0 = plant.reset(1, rng, state_block=2)
+    a = rng.uniform(-1, 1, (T, N, N))
+    S, _ = _fast_rollout(plant, x0, a)
+    ref = control.forced_response(plant.to_control(), np.arange(T) * plant.dt, a.reshape(T, -1).T, x0[0])
+    np.testing.assert_allclose(S, ref.outputs.T, rtol=1e-9, atol=1e-9 * np.abs(S).max())
+    # a subsystem's output fills its b x b patch
+    s = S.reshape(T, N, N)
+    if topology != "mimo":
+        patch = s[:, :block, :block]
+        assert np.allclose(patch, patch[:, :1, :1])
+
+
+def test_batch_step_is_runwise():
+    plant = make_plant("diffusion", 8, "first-order", rng=0)
+    rng = np.random.default_rng(0)
+    x, a = plant.reset(5, rng), rng.uniform(-1, 1, (5, 8, 8))
+    xb, sb = plant.step(x, a)
+    for i in range(5):
+        xi, si = plant.step(x[i:i + 1], a[i:i + 1])
+        np.testing.assert_allclose(xb[i:i + 1], xi, rtol=1e-12)
+        np.testing.assert_allclose(sb[i:i + 1], si, rtol=1e-12)
+    assert xb.shape == (5, plant.n_x) and sb.shape == (5, 8, 8)
+
+
+@pytest.mark.parametrize("boundary", ["periodic", "zero-flux"])
+def test_w_patterns(boundary):
+    N = 8
+    assert make_plant("independent", N, rng=0).W.nnz == 0
+    assert make_plant("mimo", N, rng=0).W.nnz == 0
+    W = make_plant("diffusion", N, boundary=boundary, coupling=0.2, rng=0).W.toarray()
+    r, c = np.divmod(np.arange(N * N), N)
+    dist = np.abs(r[:, None] - r[None, :]) + np.abs(c[:, None] - c[None, :])
+    if boundary == "periodic":
+        dr = np.minimum(np.abs(r[:, None] - r[None, :]), N - np.abs(r[:, None] - r[None, :]))
+        dc = np.minimum(np.abs(c[:, None] - c[None, :]), N - np.abs(c[:, None] - c[None, :]))
+        dist = dr + dc
+    off = ~np.eye(N * N, dtype=bool)
+    assert np.array_equal(W[off] != 0, (dist == 1)[off])  # off-diagonal: exactly the 4 neighbours
+    np.testing.assert_allclose(W[dist == 1], 0.2)
+    np.testing.assert_allclose(W.sum(axis=1), 0, atol=1e-12)  # Laplacian rows sum to zero
+    degree = -np.diag(W) / 0.2
+    assert degree.max() == 4 and degree.min() == (4 if boundary == "periodic" else 2)
+    Wr = make_plant("random", N, coupling=0.3, rng=1).W.toarray()
+    assert np.all(np.diag(Wr) == 0)  # no self-links
+    assert np.all((Wr != 0).sum(axis=1) == 1) and np.all((Wr != 0).sum(axis=0) == 1)  # a permutation
+    np.testing.assert_allclose(np.abs(Wr[Wr != 0]), 0.3)
+
+
+def test_laplacian_small_periodic():
+    L = laplacian(2, "periodic").toarray()  # on a 2x2 torus each neighbour counts twice
+    np.testing.assert_allclose(L, [[-4, 2, 2, 0], [2, -4, 0, 2], [2, 0, -4, 2], [0, 2, 2, -4]])
+
+
+def test_unstable_coupling_refused_or_rescaled():
+    with pytest.raises(InputError, match=r"spectral radius \d+\.\d+ >= 1"):
+        make_plant("random", 8, "first-order", coupling=5.0, rng=0)
+    with pytest.warns(UserWarning, match="rescaled coupling 5 ->"):
+        plant = make_plant("random", 8, "first-order", coupling=5.0, rescale_coupling=True, rng=0)
+    assert plant.radius <= 0.99 and 0 < plant.coupling < 5.0
+    assert "rescaled" in plant.stability
+    dense = np.abs(np.linalg.eigvals(plant.Abar.toarray())).max()
+    assert dense == pytest.approx(plant.radius, rel=1e-8)
+
+
+@pytest.mark.parametrize("kwargs,msg", [
+    (dict(topology="ring", N=4), "unknown topology 'ring'"),
+    (dict(topology="independent", N=4, family="third-order"), "unknown cell family"),
+    (dict(topology="independent", N=1), "grid size must be an integer >= 2"),
+    (dict(topology="independent", N=8, block=3), "subsystem block size 3 must be a power of two"),
+    (dict(topology="independent", N=12, block=8), "subsystem block size 8 must be a power of two dividing"),
+])
+def test_bad_plant_input(kwargs, msg):
+    with pytest.raises(InputError, match=msg):
+        make_plant(**kwargs)
+
+
+def test_same_seed_same_plant_and_sparse_csr():
+    p1, p2 = make_plant("random", 8, "gain", rng=5), make_plant("random", 8, "gain", rng=5)
+    assert (p1.Abar != p2.Abar).nnz == 0 and np.array_equal(p1.cell_B, p2.cell_B)
+    assert all(isinstance(m, sp.csr_matrix) for m in (p1.Abar, p1.Bbar, p1.Cbar))
+    # the gain family's field is smooth in space: neighbours differ far less than random pairs
+    g = (p1.cell_C[:, 0, 0] * p1.cell_B[:, 0, 0] / (1 - p1.cell_A[:, 0, 0])).reshape(8, 8)
+    assert np.abs(np.diff(g, axis=1)).mean() < 0.5 * np.abs(g.ravel()[:, None] - g.ravel()[None, :]).mean()
