@@ -1,0 +1,341 @@
+"""Baseline controllers of issue 5, all with the controller interface of DESIGN §4.
+
+Every controller has ``act(s_prev, a_prev, s, setpoint) -> a`` on ``(B, N, N)`` float32 arrays (``setpoint`` is
+``sp_{t+1}``, the output wanted after this step), returning ``(B, N, N)`` float32 in [-1, 1], and
+``reset(batch)`` called at the start of each batch of episodes. Those that need to know the plant have
+``for_plant(plant) -> controller``, which the closed-loop runner calls once per plant; those that need the
+true plant state have ``needs_state = True`` and ``observe(x)`` (x: ``(B, n_x)``), which the runner calls
+before each ``act``.
+
+- ``ZeroController``: a = 0.
+- ``RandomController``: a ~ U[-1, 1], seeded.
+- ``BangBangController``: a = sign(sp - s) · sign(g_k), g_k the cell's steady-state gain (the draft's
+  baseline; it knows the gain's sign, nothing else).
+- ``PIDController``: discrete PID per cell on the setpoint error normalised by the cell's setpoint half-range
+  ``reach_k`` and signed by sign(g_k); derivative on the measurement; anti-windup by conditional integration.
+  The three gains are shared by all cells and tuned per plant family by ``eval.tuning.tune_pid``.
+- ``OracleController``: the one-step model-inverse oracle of DESIGN §6 (``datagen.policies.oracle_action``).
+- ``LQRController``: LQR tracking (python-control ``dlqr``) with steady-state feed-forward of the setpoint;
+  per cell when the grid is uncoupled, on the whole grid otherwise (small grids only).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+__all__ = [
+    "ZeroController",
+    "RandomController",
+    "BangBangController",
+    "PIDController",
+    "OracleController",
+    "LQRController",
+    "steady_state_gain",
+    "BASELINES",
+]
+
+
+def _out(a, shape) -> np.ndarray:
+    return np.clip(np.asarray(a, dtype=np.float32).reshape(shape), -1.0, 1.0)
+
+
+def steady_state_gain(plant) -> np.ndarray:
+    """Steady-state map of the closed grid from actions to outputs, ``Cbar (I - Abar)^-1 Bbar``.
+
+    Parameters
+    ----------
+    plant : datagen.Plant
+
+    Returns
+    -------
+    (N², N²) float64; row i, column j: output pixel i per unit constant action on pixel j (cell k = row
+    ``k // N``, column ``k % N``). ``reachable_range`` is the row-abs-sum of this matrix.
+    """
+    n_x = plant.Abar.shape[0]
+    lu = spla.splu(sp.csc_matrix(sp.identity(n_x, format="csc") - plant.Abar))
+    return np.asarray(plant.Cbar @ lu.solve(np.asarray(plant.Bbar.toarray(), dtype=np.float64)))
+
+
+def _gain_sign(plant) -> np.ndarray:
+    """(N, N) sign of each pixel's own steady-state gain; cells with zero gain get +1."""
+    g = np.diag(steady_state_gain(plant)).reshape(plant.N, plant.N)
+    return np.where(g < 0, -1.0, 1.0)
+
+
+def _reach(plant) -> np.ndarray:
+    from datagen.setpoints import reachable_range
+
+    return np.asarray(reachable_range(plant), dtype=np.float64)
+
+
+class ZeroController:
+    """a_t = 0 everywhere: what the plant does on its own."""
+
+    name = "zero"
+
+    def reset(self, batch: int) -> None:
+        pass
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        return np.zeros(np.shape(s), dtype=np.float32)
+
+
+class RandomController:
+    """a_t ~ U[-1, 1] per cell and step; ``seed`` makes it repeatable (re-seeded by ``for_plant``)."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+
+    def for_plant(self, plant) -> "RandomController":
+        return RandomController(self.seed)
+
+    def reset(self, batch: int) -> None:
+        pass
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        return self._rng.uniform(-1.0, 1.0, size=np.shape(s)).astype(np.float32)
+
+
+class BangBangController:
+    """a_t = sign(sp_{t+1} - s_t) · sign(g_k): full action toward the setpoint (the draft's baseline).
+
+    It knows only the sign of each cell's steady-state gain (from ``for_plant``); an exact zero error gives
+    a = 0.
+    """
+
+    name = "bang-bang"
+
+    def __init__(self, gain_sign=None):
+        self.gain_sign = None if gain_sign is None else np.asarray(gain_sign, dtype=np.float64)
+
+    def for_plant(self, plant) -> "BangBangController":
+        return BangBangController(_gain_sign(plant))
+
+    def reset(self, batch: int) -> None:
+        pass
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        if self.gain_sign is None:
+            raise ValueError("BangBangController needs for_plant(plant) before act (it uses the gains' signs)")
+        e = np.asarray(setpoint, dtype=np.float64) - np.asarray(s, dtype=np.float64)
+        return _out(np.sign(e) * self.gain_sign, np.shape(s))
+
+
+class PIDController:
+    """Discrete PID per cell on the normalised, gain-signed setpoint error, with anti-windup.
+
+    With ``e_t = sign(g_k) (sp_{t+1} - s_t) / reach_k`` (a dimensionless error, 1 = the whole half-range)::
+
+        u_t = kp e_t + ki I_t - kd sign(g_k) (s_t - s_{t-1}) / reach_k,     a_t = clip(u_t, -1, 1)
+        I_t = I_{t-1} + e_t, except where u_t saturates and e_t pushes further into saturation
+              (conditional integration, the usual clamping anti-windup)
+
+    The derivative acts on the measurement (no kick when the setpoint jumps). ``reach_k`` and sign(g_k)
+    come from the plant (``for_plant``); the gains are shared by all cells of a plant family.
+
+    Parameters
+    ----------
+    kp, ki, kd : float
+        Proportional, integral (per step) and derivative (per step) gains, ≥ 0.
+    """
+
+    name = "pid"
+
+    def __init__(self, kp: float = 1.0, ki: float = 0.1, kd: float = 0.0, *, gain_sign=None, reach=None):
+        if min(kp, ki, kd) < 0:
+            raise ValueError(f"PID gains must be >= 0, got kp={kp}, ki={ki}, kd={kd}")
+        self.kp, self.ki, self.kd = float(kp), float(ki), float(kd)
+        self.gain_sign = None if gain_sign is None else np.asarray(gain_sign, dtype=np.float64)
+        self.reach = None if reach is None else np.asarray(reach, dtype=np.float64)
+        self._integral = None
+
+    def params(self) -> dict:
+        return {"kp": self.kp, "ki": self.ki, "kd": self.kd}
+
+    def for_plant(self, plant) -> "PIDController":
+        return PIDController(self.kp, self.ki, self.kd, gain_sign=_gain_sign(plant), reach=_reach(plant))
+
+    def reset(self, batch: int) -> None:
+        self._integral = None
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        if self.gain_sign is None or self.reach is None:
+            raise ValueError("PIDController needs for_plant(plant) before act (it uses gain signs and reach)")
+        s64 = np.asarray(s, dtype=np.float64)
+        scale = self.gain_sign / self.reach
+        e = scale * (np.asarray(setpoint, dtype=np.float64) - s64)
+        if self._integral is None or self._integral.shape != e.shape:
+            self._integral = np.zeros_like(e)
+        ds = scale * (s64 - np.asarray(s_prev, dtype=np.float64))
+        trial = self._integral + e
+        u = self.kp * e + self.ki * trial - self.kd * ds
+        # clamping anti-windup: freeze the integral where the output saturates in the error's direction
+        frozen = (np.abs(u) > 1.0) & (np.sign(u) == np.sign(e))
+        self._integral = np.where(frozen, self._integral, trial)
+        u = np.where(frozen, self.kp * e + self.ki * self._integral - self.kd * ds, u)
+        return _out(u, np.shape(s))
+
+
+class OracleController:
+    """The one-step model-inverse oracle (DESIGN §6): least-squares a_t putting s_{t+1} on sp_{t+1}, clipped.
+
+    Knows the true plant and its state (``needs_state``); wraps ``datagen.policies.oracle_action``.
+    """
+
+    name = "oracle"
+    needs_state = True
+
+    def __init__(self, plant=None):
+        self.plant = plant
+        self._x = None
+
+    def for_plant(self, plant) -> "OracleController":
+        return OracleController(plant)
+
+    def reset(self, batch: int) -> None:
+        self._x = None
+
+    def observe(self, x) -> None:
+        self._x = np.asarray(x)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        from datagen.policies import oracle_action
+
+        if self.plant is None or self._x is None:
+            raise ValueError("OracleController needs for_plant(plant) and observe(x) before act")
+        return _out(oracle_action(self.plant, self._x, np.asarray(setpoint, dtype=np.float64)), np.shape(s))
+
+
+def _tracking_feedforward(A, B, C):
+    """Steady state for a constant output r: x_ss = Nx r, u_ss = Nu r from [[A - I, B], [C, 0]] (min-norm)."""
+    n, m = B.shape
+    q = C.shape[0]
+    M = np.block([[A - np.eye(n), B], [C, np.zeros((q, m))]])
+    rhs = np.vstack([np.zeros((n, q)), np.eye(q)])
+    sol = np.linalg.lstsq(M, rhs, rcond=None)[0]
+    return sol[:n], sol[n:]
+
+
+class LQRController:
+    """LQR tracking with steady-state feed-forward (python-control ``dlqr``): needs the plant and its state.
+
+    For a setpoint r (= sp_{t+1}) the controller applies ``u = u_ss(r) - K (x - x_ss(r))``, with K from
+    ``dlqr(A, B, Q, R)``, ``Q = C^T diag(1 / reach²) C + 1e-6 I`` (output error in units of the setpoint
+    half-range) and ``R = rho I``, then clips to [-1, 1]. ``x_ss, u_ss`` solve the steady-state equations
+    ``x = A x + B u, C x = r`` (least squares, minimum norm).
+
+    Uncoupled grids (W = 0: ``independent``) are solved per subsystem: cell k has its own (A_k, B_k, C_k), its
+    input is the mean of the actions on its b×b patch (so the patch gets u_k), its target the mean setpoint
+    of its patch. Coupled grids use the whole (Abar, Bbar, Cbar) and are limited to ``max_states`` states.
+
+    Parameters
+    ----------
+    rho : float
+        Action weight relative to the normalised output error (> 0); small = aggressive.
+    max_states : int
+        Largest n_x for a whole-grid design (dense Riccati equation, O(n_x³)).
+    """
+
+    name = "lqr"
+    needs_state = True
+
+    def __init__(self, rho: float = 0.1, *, max_states: int = 600):
+        if not rho > 0:
+            raise ValueError(f"rho must be > 0, got {rho}")
+        self.rho = float(rho)
+        self.max_states = int(max_states)
+        self._x = None
+        self._design = None
+
+    def params(self) -> dict:
+        return {"rho": self.rho}
+
+    def for_plant(self, plant) -> "LQRController":
+        ctl = LQRController(self.rho, max_states=self.max_states)
+        ctl._design = ctl._design_for(plant)
+        return ctl
+
+    # -- design ---------------------------------------------------------------------------------
+    def _design_for(self, plant):
+        import control
+
+        N = plant.N
+        reach = _reach(plant).ravel()
+        W = getattr(plant, "W", None)
+        uncoupled = W is None or sp.csr_matrix(W).count_nonzero() == 0
+        if uncoupled and plant.topology != "mimo":
+            Bbar = sp.csc_matrix(plant.Bbar)
+            Cbar = sp.csr_matrix(plant.Cbar)
+            K_cells, n = plant.cell_A.shape[0], plant.cell_A.shape[1]
+            # which cell each action/output pixel belongs to, read off the assembled grid
+            pix_cell = np.asarray(abs(Bbar).argmax(axis=0)).ravel() // n
+            gain_x = np.zeros((K_cells, n))  # feedback on the cell's own states
+            gain_r = np.zeros(K_cells)  # feed-forward of the cell's target
+            for k in range(K_cells):
+                A = np.asarray(plant.cell_A[k], dtype=np.float64)
+                B = np.asarray(plant.cell_B[k], dtype=np.float64)
+                C = np.asarray(plant.cell_C[k], dtype=np.float64)
+                rk = reach[pix_cell == k].mean()
+                Q = C.T @ C / rk**2 + 1e-6 * np.eye(n)
+                K, _, _ = control.dlqr(A, B, Q, self.rho * np.eye(B.shape[1]))
+                Nx, Nu = _tracking_feedforward(A, B, C)
+                gain_x[k] = np.asarray(K).ravel()
+                gain_r[k] = float((Nu + K @ Nx).ravel()[0])
+            counts = np.bincount(pix_cell, minlength=K_cells)
+            return {"kind": "cell", "n": n, "pix_cell": pix_cell, "counts": counts, "Kx": gain_x, "Kr": gain_r}
+        n_x = plant.Abar.shape[0]
+        if n_x > self.max_states:
+            raise ValueError(
+                f"whole-grid LQR of a {plant.topology} grid with {n_x} states exceeds max_states={self.max_states}; "
+                "use a smaller grid or raise max_states"
+            )
+        A = np.asarray(plant.Abar.toarray(), dtype=np.float64)
+        B = np.asarray(plant.Bbar.toarray(), dtype=np.float64)
+        C = np.asarray(plant.Cbar.toarray(), dtype=np.float64)
+        Q = C.T @ np.diag(1.0 / reach**2) @ C + 1e-6 * np.eye(n_x)
+        K, _, _ = control.dlqr(A, B, Q, self.rho * np.eye(B.shape[1]))
+        K = np.asarray(K)
+        Nx, Nu = _tracking_feedforward(A, B, C)
+        return {"kind": "grid", "K": K, "Kr": Nu + K @ Nx, "N": N}
+
+    # -- interface ------------------------------------------------------------------------------
+    def reset(self, batch: int) -> None:
+        self._x = None
+
+    def observe(self, x) -> None:
+        self._x = np.asarray(x, dtype=np.float64)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        if self._design is None or self._x is None:
+            raise ValueError("LQRController needs for_plant(plant) and observe(x) before act")
+        d = self._design
+        shape = np.shape(s)
+        B = shape[0]
+        r = np.asarray(setpoint, dtype=np.float64).reshape(B, -1)
+        if d["kind"] == "grid":
+            u = r @ d["Kr"].T - self._x @ d["K"].T
+            return _out(u, shape)
+        K_cells = d["Kx"].shape[0]
+        # each cell's target: the mean setpoint over its pixels
+        r_cell = np.zeros((B, K_cells))
+        np.add.at(r_cell.T, d["pix_cell"], r.T)
+        r_cell /= d["counts"]
+        x_cell = self._x.reshape(B, K_cells, d["n"])
+        u_cell = d["Kr"] * r_cell - np.einsum("kn,bkn->bk", d["Kx"], x_cell)
+        return _out(u_cell[:, d["pix_cell"]], shape)
+
+
+BASELINES = {
+    "zero": ZeroController,
+    "random": RandomController,
+    "bang-bang": BangBangController,
+    "pid": PIDController,
+    "lqr": LQRController,
+    "oracle": OracleController,
+}
+"""Name -> class of every baseline (each constructible with defaults)."""
