@@ -33,7 +33,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-__all__ = ["SETPOINT_MODES", "band_reward", "SetpointSchedule", "random_schedule", "SetpointWrapper"]
+__all__ = ["SETPOINT_MODES", "band_reward", "SetpointSchedule", "random_schedule", "SetpointWrapper",
+           "make_setpoint_cartpole"]
 
 SETPOINT_MODES: tuple[str, ...] = ("zero", "constant", "varying")
 """The draft's three setpoints: null, random constant per episode X, random time-varying function f(X)."""
@@ -249,3 +250,12 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._t += 1
         info = {**info, "setpoint": sp_next, "in_band": r8 == IN_BAND}
         return self._obs(inner_obs), reward, terminated, truncated, info
+
+
+def make_setpoint_cartpole(mode: str = "zero", observation: str = "setpoint", reward: str = "setpoint",
+                           **kwargs) -> gym.Env:
+    """``CartPole-v1`` tracking a pole-angle setpoint (draft §5.1): ``SetpointWrapper(..., state_index=2)``.
+
+    ``setpoint/CartPole-v1``'s entry point; keyword arguments go to ``SetpointWrapper``.
+    """
+    return SetpointWrapper(gym.make("CartPole-v1"), 2, mode, observation=observation, reward=reward, **kwargs)
