@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 __all__ = [
     "ZeroController",
@@ -32,7 +31,6 @@ __all__ = [
     "PIDController",
     "OracleController",
     "LQRController",
-    "steady_state_gain",
     "BASELINES",
 ]
 
@@ -41,26 +39,11 @@ def _out(a, shape) -> np.ndarray:
     return np.clip(np.asarray(a, dtype=np.float32).reshape(shape), -1.0, 1.0)
 
 
-def steady_state_gain(plant) -> np.ndarray:
-    """Steady-state map of the closed grid from actions to outputs, ``Cbar (I - Abar)^-1 Bbar``.
-
-    Parameters
-    ----------
-    plant : datagen.Plant
-
-    Returns
-    -------
-    (N², N²) float64; row i, column j: output pixel i per unit constant action on pixel j (cell k = row
-    ``k // N``, column ``k % N``). ``reachable_range`` is the row-abs-sum of this matrix.
-    """
-    n_x = plant.Abar.shape[0]
-    lu = spla.splu(sp.csc_matrix(sp.identity(n_x, format="csc") - plant.Abar))
-    return np.asarray(plant.Cbar @ lu.solve(np.asarray(plant.Bbar.toarray(), dtype=np.float64)))
-
-
 def _gain_sign(plant) -> np.ndarray:
     """(N, N) sign of each pixel's own steady-state gain; cells with zero gain get +1."""
-    g = np.diag(steady_state_gain(plant)).reshape(plant.N, plant.N)
+    from datagen.setpoints import dc_gain
+
+    g = np.diag(dc_gain(plant)).reshape(plant.N, plant.N)
     return np.where(g < 0, -1.0, 1.0)
 
 
@@ -237,6 +220,9 @@ class LQRController:
     ----------
     rho : float
         Action weight relative to the normalised output error (> 0); small = aggressive.
+    per_cell : bool or None
+        Design per subsystem (True), on the whole grid (False), or per subsystem exactly when the grid is
+        uncoupled (None, the default). Per-cell design of a coupled grid ignores the coupling.
     max_states : int
         Largest n_x for a whole-grid design (dense Riccati equation, O(n_x³)).
     """
@@ -244,10 +230,11 @@ class LQRController:
     name = "lqr"
     needs_state = True
 
-    def __init__(self, rho: float = 0.1, *, max_states: int = 600):
+    def __init__(self, rho: float = 0.1, *, per_cell: bool | None = None, max_states: int = 600):
         if not rho > 0:
             raise ValueError(f"rho must be > 0, got {rho}")
         self.rho = float(rho)
+        self.per_cell = per_cell
         self.max_states = int(max_states)
         self._x = None
         self._design = None
@@ -256,7 +243,7 @@ class LQRController:
         return {"rho": self.rho}
 
     def for_plant(self, plant) -> "LQRController":
-        ctl = LQRController(self.rho, max_states=self.max_states)
+        ctl = LQRController(self.rho, per_cell=self.per_cell, max_states=self.max_states)
         ctl._design = ctl._design_for(plant)
         return ctl
 
@@ -268,7 +255,8 @@ class LQRController:
         reach = _reach(plant).ravel()
         W = getattr(plant, "W", None)
         uncoupled = W is None or sp.csr_matrix(W).count_nonzero() == 0
-        if uncoupled and plant.topology != "mimo":
+        per_cell = (uncoupled and plant.K > 1) if self.per_cell is None else (self.per_cell and plant.K > 1)
+        if per_cell:
             Bbar = sp.csc_matrix(plant.Bbar)
             Cbar = sp.csr_matrix(plant.Cbar)
             K_cells, n = plant.cell_A.shape[0], plant.cell_A.shape[1]
