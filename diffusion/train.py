@@ -1,0 +1,476 @@
+"""DDPM training of a UNet on dataset windows in the three modes of DESIGN §5.
+
+    python -m diffusion train --data data/x.h5 --mode fixed-target --preset tiny --steps 2000 --out runs/x
+    python -m diffusion train --out runs/x --steps 4000 --resume          # continue exactly where it stopped
+    accelerate launch -m diffusion train --data data/x.h5 ... --out runs/x  # same code on GPUs (or --cpu)
+
+    from diffusion.train import TrainConfig, train
+    result = train(TrainConfig(data="data/x.h5", out="runs/x", steps=2000))
+
+Each step draws a batch (a deterministic function of seed and step: epoch e = step // steps_per_epoch uses
+permutation(seed, e)), normalises it per channel, noises it with ``conditioning_input`` (diffusion.run),
+predicts the noise and takes the MSE on the loss channels of the mode (eq. 14 of 2006.11239, masked).
+AdamW, gradient clipping, diffusers ``EMAModel``; the run directory holds the EMA weights.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from diffusers import DDPMScheduler
+from diffusers.training_utils import EMAModel
+from safetensors.torch import load_file, save_file
+
+from datagen.schema import InputError, git_commit, package_versions
+
+from .data import TARGETS, WindowData, load_data, stack_batch
+from .presets import PRESETS, make_unet
+from .run import MODES, conditioning_input, known_mask, loss_mask, read_run_json, replace_dir, save_run
+
+__all__ = ["TrainConfig", "TrainResult", "NonFiniteLoss", "StepBatchSampler", "train", "resume_config"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on; stored in run.json["config"]."""
+
+    data: str = ""
+    """Dataset file (HDF5 schema 1, DESIGN §3)."""
+    out: str = "runs/x"
+    """Run directory to write (DESIGN §4 layout); must not hold a run unless ``resume``."""
+    mode: str = "fixed-target"
+    """``full`` | ``fixed-target`` | ``noisy-target`` (DESIGN §5)."""
+    preset: str = "tiny"
+    """UNet preset (diffusion.presets): ``tiny`` | ``small`` | ``paper``."""
+    steps: int = 1000
+    """Optimiser steps in total (a resumed run continues up to this number)."""
+    known: tuple[str, ...] | None = None
+    """Known (conditioning) channels; None = every channel but ``a`` (history channels included)."""
+    batch_size: int = 64
+    """Windows per step and process."""
+    lr: float = 1e-4
+    """AdamW learning rate (constant after ``lr_warmup_steps``)."""
+    weight_decay: float = 1e-2
+    """AdamW weight decay."""
+    lr_warmup_steps: int = 0
+    """Linear learning-rate warm-up from 0 over this many steps."""
+    grad_clip: float = 1.0
+    """Clip the gradient's global norm to this (0: no clipping)."""
+    num_train_timesteps: int = 1000
+    """DDPMScheduler training steps."""
+    beta_schedule: str = "linear"
+    """DDPMScheduler beta schedule (``linear``, ``scaled_linear``, ``squaredcos_cap_v2``)."""
+    ema_decay: float = 0.9999
+    """EMAModel's maximum decay; its default warm-up (1+k)/(10+k) makes it ~0.99 after 1000 steps."""
+    noisy_target_max_ratio: float = 0.5
+    """``noisy-target``: known channels noised to t_k = floor(r t), r ~ U(0, this)."""
+    checkpoint_every: int = 500
+    """Write checkpoint/ and the run directory every this many steps (and at the end)."""
+    val_every: int = 100
+    """Validation loss (EMA weights, fixed noise) every this many steps and at the end; 0: only at the end."""
+    val_windows: int = 512
+    """At most this many validation windows (evenly spaced over the validation runs)."""
+    log_every: int = 10
+    """One metrics.jsonl line (mean train loss since the last one) every this many steps."""
+    val_fraction: float = 0.1
+    """Share of runs held out for validation (split by run)."""
+    target: str = "auto"
+    """What channel ``s_next`` holds: ``s_next`` | ``setpoint`` | ``mix`` | ``auto`` (setpoint if the file has them)."""
+    history: int = 0
+    """Extra history steps H: channels s_prev2, a_prev2, ... (windows start at t = 1 + H)."""
+    seed: int = 0
+    """Seeds the weights, the split, the data order and the noise."""
+    device: str = "auto"
+    """``auto`` (accelerate's choice, honours ``accelerate launch --cpu``) | ``cpu`` | ``cuda``."""
+    mixed_precision: str = "no"
+    """Accelerate mixed precision: ``no`` | ``fp16`` | ``bf16``."""
+    num_workers: int = 0
+    """DataLoader worker processes (0: load in the training process)."""
+    in_memory: str = "auto"
+    """``auto`` (load files under 1 GiB) | ``yes`` | ``no`` (read windows lazily from HDF5)."""
+    tensorboard: bool = False
+    """Also log to <out>/tensorboard (needs the ``tensorboard`` package)."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+    resume: bool = False
+    """Continue the run in ``out`` from its checkpoint (see ``resume_config``)."""
+
+
+RESUMABLE_CHANGES = {"steps", "checkpoint_every", "val_every", "log_every", "device", "num_workers", "in_memory",
+                     "tensorboard", "progress", "resume", "mixed_precision"}
+"""Fields a resumed run may change; the others must equal those the run was started with."""
+
+
+class NonFiniteLoss(InputError):
+    """The loss became NaN or Inf; training stopped and the last good checkpoint was kept (exit code 2)."""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What ``train`` did: final step, last losses, throughput (steps/s over the loop; median step time)."""
+
+    run_dir: Path
+    step: int
+    start_step: int
+    train_loss: float | None
+    val_loss: float | None
+    steps_per_s: float
+    step_seconds_median: float
+    data_wait_share: float
+    seconds: float
+
+
+def _config_from_dict(d: dict) -> TrainConfig:
+    names = {f.name for f in fields(TrainConfig)}
+    d = {k: v for k, v in d.items() if k in names}
+    if d.get("known") is not None:
+        d["known"] = tuple(d["known"])
+    return TrainConfig(**d)
+
+
+def resume_config(out: str | os.PathLike, overrides: dict | None = None) -> TrainConfig:
+    """The config of the run in ``out`` with ``overrides`` applied, ``resume=True``.
+
+    Overriding a field outside ``RESUMABLE_CHANGES`` with a different value raises ``InputError``.
+    """
+    stored = _config_from_dict(read_run_json(Path(out))["config"])
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    if overrides.get("known") is not None:
+        overrides["known"] = tuple(overrides["known"])
+    for key, value in overrides.items():
+        if key not in RESUMABLE_CHANGES and key != "out" and getattr(stored, key) != value:
+            raise InputError(f"{out} was trained with {key}={getattr(stored, key)!r}, not {value!r}; "
+                             f"drop that option to resume, or start a new run")
+    return replace(stored, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES}, out=str(out), resume=True)
+
+
+def _check_config(cfg: TrainConfig) -> None:
+    if cfg.mode not in MODES:
+        raise InputError(f"unknown mode {cfg.mode!r}; modes are {','.join(MODES)}")
+    if cfg.preset not in PRESETS:
+        raise InputError(f"unknown preset {cfg.preset!r}; presets are {','.join(PRESETS)}")
+    if cfg.target not in TARGETS:
+        raise InputError(f"unknown target {cfg.target!r}; targets are {','.join(TARGETS)}")
+    for name in ("steps", "batch_size", "checkpoint_every", "log_every", "num_train_timesteps"):
+        if getattr(cfg, name) < 1:
+            raise InputError(f"{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if not cfg.lr > 0:
+        raise InputError(f"lr must be > 0, got {cfg.lr}")
+    if not 0 <= cfg.noisy_target_max_ratio <= 1:
+        raise InputError(f"noisy-target max ratio must be in [0, 1], got {cfg.noisy_target_max_ratio}")
+    if cfg.device not in ("auto", "cpu", "cuda"):
+        raise InputError(f"unknown device {cfg.device!r}; use auto, cpu or cuda")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda, but torch sees no CUDA device")
+    if cfg.in_memory not in ("auto", "yes", "no"):
+        raise InputError(f"in-memory must be auto, yes or no, got {cfg.in_memory!r}")
+
+
+class StepBatchSampler(torch.utils.data.Sampler):
+    """Batches of steps ``start_step, start_step + 1, ...`` (endless), a pure function of (seed, step).
+
+    Step k is in epoch e = k // P (P = n // G steps per epoch, G = batch * world) and takes positions
+    [(k % P) G, (k % P + 1) G) of ``numpy.random.default_rng([seed, e]).permutation(n)``; process ``rank``
+    takes its ``batch`` of those G. So a run resumed at any step sees the batches it would have seen.
+    """
+
+    def __init__(self, n: int, batch: int, seed: int, start_step: int = 0, rank: int = 0, world: int = 1):
+        self.n, self.batch, self.seed, self.start, self.rank, self.world = n, batch, seed, start_step, rank, world
+        self.per_epoch = n // (batch * world)
+        if self.per_epoch < 1:
+            raise InputError(f"only {n} training windows, fewer than one batch of {batch * world}; "
+                             f"lower --batch-size or use a bigger dataset")
+
+    def batch_at(self, step: int, perm: np.ndarray | None = None) -> list[int]:
+        """This process's window indices at ``step``."""
+        if perm is None:
+            perm = np.random.default_rng([self.seed, step // self.per_epoch]).permutation(self.n)
+        g = self.batch * self.world
+        lo = (step % self.per_epoch) * g + self.rank * self.batch
+        return perm[lo:lo + self.batch].tolist()
+
+    def __iter__(self):
+        step, epoch, perm = self.start, None, None
+        while True:
+            if step // self.per_epoch != epoch:
+                epoch = step // self.per_epoch
+                perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+            yield self.batch_at(step, perm)
+            step += 1
+
+
+def _masked_mse(pred: torch.Tensor, noise: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the channels where ``mask`` (C,) is True."""
+    sq = torch.square(pred.float() - noise.float())
+    if bool(mask.all()):
+        return sq.mean()
+    return sq[:, mask].mean()
+
+
+def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
+    """Fixed validation inputs: (x_in, t, noise) batches, drawn once from a generator of its own."""
+    if data.val is None:
+        return []
+    n = min(cfg.val_windows, len(data.val))
+    idx = np.unique(np.linspace(0, len(data.val) - 1, n).round().astype(np.int64))
+    x0 = (data.val.__getitems__(idx) - mean.view(1, -1, 1, 1)) / std.view(1, -1, 1, 1)
+    g = torch.Generator().manual_seed(cfg.seed + 104729)
+    noise = torch.randn(x0.shape, generator=g)
+    t = torch.randint(0, cfg.num_train_timesteps, (len(x0),), generator=g)
+    x_in = conditioning_input(x0, noise, t, known, cfg.mode, scheduler, g, max_ratio=cfg.noisy_target_max_ratio)
+    out = []
+    for i in range(0, len(x0), cfg.batch_size):
+        out.append(tuple(v[i:i + cfg.batch_size].to(device) for v in (x_in, t, noise)))
+    return out
+
+
+@torch.no_grad()
+def _val_loss(model, batches, mask) -> float | None:
+    if not batches:
+        return None
+    total, count = 0.0, 0
+    for x_in, t, noise in batches:
+        total += float(_masked_mse(model(x_in, t).sample, noise, mask)) * len(x_in)
+        count += len(x_in)
+    return total / count
+
+
+def _rank_seed(seed: int, rank: int) -> int:
+    return int(np.random.SeedSequence([seed, rank, 0x7A]).generate_state(1)[0])
+
+
+def _save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds) -> None:
+    """checkpoint/: unet.safetensors, ema.safetensors, optimizer.pt, state.pt, rng_rank<r>.pt (weights_only-safe)."""
+    tmp = ckpt.with_name(f".{ckpt.name}.tmp")
+    if accelerator.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    accelerator.wait_for_everyone()
+    torch.save({"generator": gen.get_state(), "torch": torch.get_rng_state()}, tmp / f"rng_rank{accelerator.process_index}.pt")
+    if accelerator.is_main_process:
+        model = accelerator.unwrap_model(unet)
+        names = [n for n, _ in model.named_parameters()]
+        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, tmp / "unet.safetensors")
+        save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
+        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+        ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
+        torch.save({"step": step, "seconds": seconds, "world_size": accelerator.num_processes,
+                    "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        replace_dir(tmp, ckpt)
+    accelerator.wait_for_everyone()
+
+
+def _load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float]:
+    needed = ["unet.safetensors", "ema.safetensors", "optimizer.pt", "state.pt", f"rng_rank{accelerator.process_index}.pt"]
+    missing = [n for n in needed if not (ckpt / n).is_file()]
+    if missing:
+        raise InputError(f"{ckpt}: cannot resume, missing {missing[0]}")
+    try:
+        state = torch.load(ckpt / "state.pt", weights_only=True)
+        if state["world_size"] != accelerator.num_processes:
+            raise InputError(f"{ckpt}: written by {state['world_size']} processes, resumed with "
+                             f"{accelerator.num_processes}; resume with the same number")
+        model = accelerator.unwrap_model(unet)
+        model.load_state_dict(load_file(ckpt / "unet.safetensors"))
+        shadow = load_file(ckpt / "ema.safetensors")
+        ema.load_state_dict({**state["ema"], "shadow_params": [shadow[n] for n, _ in model.named_parameters()]})
+        ema.to(accelerator.device)
+        optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True, map_location="cpu"))
+        lr_sched.load_state_dict(state["lr_scheduler"])
+        rng = torch.load(ckpt / f"rng_rank{accelerator.process_index}.pt", weights_only=True)
+        gen.set_state(rng["generator"])
+        torch.set_rng_state(rng["torch"])
+    except InputError:
+        raise
+    except Exception as exc:  # a damaged checkpoint: say so in one line
+        raise InputError(f"{ckpt}: cannot resume from this checkpoint ({' '.join(str(exc).split())[:200]})") from None
+    return int(state["step"]), float(state["seconds"])
+
+
+def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int, train_loss, val_loss) -> dict:
+    """run.json content (DESIGN §4 / contract run_schema 1) besides run_schema and the weights hash."""
+    return {
+        "mode": cfg.mode, "channels": list(data.channels), "known": list(known), "grid": data.grid,
+        "preset": cfg.preset, "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
+        "target": data.target, "noisy_target_max_ratio": cfg.noisy_target_max_ratio, "step_p95": data.step_p95,
+        "history": cfg.history, "seed": cfg.seed, "step": step, "train_loss": train_loss, "val_loss": val_loss,
+        "data": {"path": data.path, "runs": data.info.runs, "steps": data.info.steps, "grid": data.grid,
+                 "train_windows": len(data.train), "val_runs": data.val_runs.tolist()},
+        "config": {**asdict(cfg), "known": list(known)},
+        "versions": package_versions(), "git_commit": git_commit(),
+    }
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """Keep the metrics lines up to ``step`` (a resumed run rewrites what came after its checkpoint)."""
+    if not path.is_file():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def train(cfg: TrainConfig) -> TrainResult:
+    """Train (or with ``cfg.resume`` continue) a run; writes ``cfg.out`` and returns a ``TrainResult``.
+
+    Raises ``InputError`` for bad input and ``NonFiniteLoss`` (an InputError) when the loss turns NaN/Inf.
+    """
+    from accelerate import Accelerator
+    from tqdm.auto import tqdm
+
+    _check_config(cfg)
+    out = Path(cfg.out)
+    if cfg.resume:
+        stored = _config_from_dict(read_run_json(out)["config"])
+        for f in fields(TrainConfig):
+            if f.name not in RESUMABLE_CHANGES | {"out"} and getattr(stored, f.name) != getattr(cfg, f.name):
+                raise InputError(f"{out} was trained with {f.name}={getattr(stored, f.name)!r}, "
+                                 f"not {getattr(cfg, f.name)!r}; use resume_config to resume it")
+    elif (out / "run.json").exists() or (out / "checkpoint").exists():
+        raise InputError(f"{out} already holds a run; add --resume to continue it, or pick another --out")
+    if not out.parent.is_dir():
+        raise InputError(f"output folder {str(out.parent)!r} does not exist")
+
+    accelerator = Accelerator(cpu=cfg.device == "cpu", mixed_precision=cfg.mixed_precision)
+    device = accelerator.device
+    data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction,
+                     seed=cfg.seed, in_memory={"auto": "auto", "yes": True, "no": False}[cfg.in_memory])
+    known = tuple(cfg.known) if cfg.known is not None else tuple(c for c in data.channels if c != "a")
+    kmask = known_mask(data.channels, known)
+    lmask = loss_mask(kmask, cfg.mode)
+    if not lmask.any():
+        raise InputError(f"every channel is known in mode {cfg.mode}; leave at least one unknown (e.g. --known s_prev,a_prev,s,s_next)")
+
+    torch.manual_seed(cfg.seed)
+    unet = make_unet(cfg.preset, len(data.channels), data.grid)
+    ema_unet = make_unet(cfg.preset, len(data.channels), data.grid).to(device).eval()  # holds EMA weights for val/saving
+    ema = EMAModel(unet.parameters(), decay=cfg.ema_decay, foreach=True)
+    optimizer = torch.optim.AdamW(unet.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    warm = cfg.lr_warmup_steps
+    lr_sched = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: min(1.0, (k + 1) / warm) if warm > 0 else 1.0)
+    scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule)
+    unet, optimizer = accelerator.prepare(unet, optimizer)
+    ema.to(device)
+    gen = torch.Generator(device).manual_seed(_rank_seed(cfg.seed, accelerator.process_index))
+    mean = torch.tensor(data.mean, dtype=torch.float32)
+    std = torch.tensor(data.std, dtype=torch.float32)
+    val = _val_batches(cfg, data, mean, std, kmask, scheduler, device)
+    mean_d, std_d = mean.to(device).view(1, -1, 1, 1), std.to(device).view(1, -1, 1, 1)
+    kmask_d, lmask_d = kmask.to(device), lmask.to(device)
+
+    ckpt, metrics_path = out / "checkpoint", out / "metrics.jsonl"
+    start, seconds0 = 0, 0.0
+    if cfg.resume:
+        start, seconds0 = _load_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen)
+        if start >= cfg.steps:
+            raise InputError(f"{out} is already at step {start}; resume with --steps larger than {start}")
+    out.mkdir(exist_ok=True)
+    if accelerator.is_main_process:
+        _trim_metrics(metrics_path, start)
+    sampler = StepBatchSampler(len(data.train), cfg.batch_size, cfg.seed, start, accelerator.process_index,
+                               accelerator.num_processes)
+    loader = torch.utils.data.DataLoader(data.train, batch_sampler=sampler, collate_fn=stack_batch,
+                                         num_workers=cfg.num_workers, pin_memory=device.type == "cuda")
+    writer = None
+    if cfg.tensorboard and accelerator.is_main_process:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise InputError("--tensorboard needs the tensorboard package: pip install 'setpoint-diffusion[tensorboard]'") from None
+        writer = SummaryWriter(str(out / "tensorboard"))
+
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.mode}", dynamic_ncols=True,
+               disable=not (cfg.progress and accelerator.is_main_process))
+    metrics = open(metrics_path, "a") if accelerator.is_main_process else None
+    t_start = time.perf_counter()
+    step_times, waits = [], []
+    loss_sum, loss_n = torch.zeros((), device=device), 0
+    train_loss = val_loss = None
+    last_good = start if cfg.resume else None
+    step = start
+    it = iter(loader)
+    try:
+        for step in range(start, cfg.steps):
+            t0 = time.perf_counter()
+            raw = next(it)
+            t1 = time.perf_counter()
+            x0 = (raw.to(device, non_blocking=True) - mean_d) / std_d
+            noise = torch.randn(x0.shape, generator=gen, device=device)
+            t = torch.randint(0, cfg.num_train_timesteps, (x0.shape[0],), generator=gen, device=device)
+            x_in = conditioning_input(x0, noise, t, kmask_d, cfg.mode, scheduler, gen, max_ratio=cfg.noisy_target_max_ratio)
+            loss = _masked_mse(unet(x_in, t).sample, noise, lmask_d)
+            accelerator.backward(loss)
+            if cfg.grad_clip > 0 and accelerator.sync_gradients:
+                accelerator.clip_grad_norm_(unet.parameters(), cfg.grad_clip)
+            optimizer.step()
+            lr_sched.step()
+            optimizer.zero_grad(set_to_none=True)
+            ema.step(unet.parameters())
+            loss_sum += loss.detach()
+            loss_n += 1
+            done = step + 1
+            step_times.append(time.perf_counter() - t0)
+            waits.append(t1 - t0)
+            is_last = done == cfg.steps
+            do_val = is_last or (cfg.val_every > 0 and done % cfg.val_every == 0)
+            do_ckpt = is_last or done % cfg.checkpoint_every == 0
+            if not (is_last or do_val or do_ckpt or done % cfg.log_every == 0):
+                continue
+            mean_loss = float(accelerator.reduce(loss_sum, "mean")) / loss_n
+            loss_sum, loss_n = torch.zeros((), device=device), 0
+            if not math.isfinite(mean_loss):
+                kept = (f"the last good checkpoint (step {last_good}) is kept in {ckpt}" if last_good is not None
+                        else "no checkpoint had been written yet")
+                raise NonFiniteLoss(f"training loss became {mean_loss} by step {done}; stopped, {kept}; "
+                                    f"lower --lr or check the data")
+            train_loss = mean_loss
+            if do_val and accelerator.is_main_process:
+                ema.copy_to(ema_unet.parameters())
+                val_loss = _val_loss(ema_unet, val, lmask_d)
+            seconds = seconds0 + time.perf_counter() - t_start
+            lr = lr_sched.get_last_lr()[0]
+            if metrics is not None:
+                row = {"step": done, "train_loss": train_loss, "val_loss": val_loss if do_val else None,
+                       "lr": lr, "seconds": round(seconds, 3)}
+                metrics.write(json.dumps(row) + "\n")
+                metrics.flush()
+                if writer is not None:
+                    writer.add_scalar("train_loss", train_loss, done)
+                    writer.add_scalar("lr", lr, done)
+                    if do_val and val_loss is not None:
+                        writer.add_scalar("val_loss", val_loss, done)
+            bar.set_postfix(loss=f"{train_loss:.4f}", **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
+            if do_ckpt:
+                _save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds)
+                if accelerator.is_main_process:
+                    ema.copy_to(ema_unet.parameters())
+                    save_run(out, ema_unet, scheduler, _meta(cfg, data, known, done, train_loss, val_loss))
+                accelerator.wait_for_everyone()
+                last_good = done
+            bar.update(done - bar.n)
+    finally:
+        bar.close()
+        del it
+        if metrics is not None:
+            metrics.close()
+        if writer is not None:
+            writer.close()
+    loop = time.perf_counter() - t_start
+    n = cfg.steps - start
+    timed = step_times[1:] or step_times  # the first step pays for warm-up
+    return TrainResult(
+        run_dir=out, step=cfg.steps, start_step=start, train_loss=train_loss, val_loss=val_loss,
+        steps_per_s=n / loop if loop > 0 else float("nan"),
+        step_seconds_median=float(np.median(timed)) if timed else float("nan"),
+        data_wait_share=float(np.sum(waits[1:] or waits) / max(np.sum(timed), 1e-12)) if timed else 0.0,
+        seconds=seconds0 + loop,
+    )
