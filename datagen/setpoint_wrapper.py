@@ -33,6 +33,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .schema import InputError
+
 __all__ = ["SETPOINT_MODES", "band_reward", "SetpointSchedule", "random_schedule", "SetpointWrapper",
            "make_setpoint_cartpole"]
 
@@ -102,14 +104,14 @@ def random_schedule(mode: str, amplitude: float, rng: np.random.Generator, *, n_
     ``|offset| + sum |amp_i| <= amplitude``.
     """
     if mode not in SETPOINT_MODES:
-        raise ValueError(f"unknown setpoint mode {mode!r}; choose one of {', '.join(SETPOINT_MODES)}")
+        raise InputError(f"unknown setpoint mode {mode!r}; choose one of {', '.join(SETPOINT_MODES)}")
     if mode == "zero":
         return SetpointSchedule("zero")
     if mode == "constant":
         return SetpointSchedule("constant", offset=float(rng.uniform(-amplitude, amplitude)))
     lo, hi = period_range
     if not 0 < lo <= hi:
-        raise ValueError(f"period_range must satisfy 0 < low <= high, got {period_range}")
+        raise InputError(f"period_range must satisfy 0 < low <= high, got {period_range}")
     w = rng.dirichlet(np.ones(n_sines + 1)) * amplitude * rng.uniform(0.5, 1.0)
     signs = rng.choice([-1.0, 1.0], size=n_sines + 1)
     return SetpointSchedule(
@@ -160,7 +162,8 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     -----
     At reset ``a_{-1} = 0`` and ``s_{-1} = s_0``. ``info`` carries ``setpoint`` (the ``sp_{t+1}`` the reward was
     computed against; at reset the next one) and ``in_band``. The setpoint has its own generator, seeded from
-    ``reset(seed=...)``, so the wrapped environment's random stream is untouched.
+    ``reset(seed=...)``, so the wrapped environment's random stream is untouched. ``reset(options=
+    {"setpoint": value or SetpointSchedule})`` fixes the episode's setpoint; other options go to ``env``.
     """
 
     def __init__(self, env: gym.Env, state_index: int, mode: str = "zero", *, observation: str = "setpoint",
@@ -173,15 +176,15 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         obs_space = env.observation_space
         if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
-            raise ValueError(f"SetpointWrapper needs a 1-D Box observation, got {obs_space}")
+            raise InputError(f"SetpointWrapper needs a 1-D Box observation, got {obs_space}")
         if not 0 <= state_index < obs_space.shape[0]:
-            raise ValueError(f"state_index {state_index} out of range for observation of shape {obs_space.shape}")
+            raise InputError(f"state_index {state_index} out of range for observation of shape {obs_space.shape}")
         if mode not in SETPOINT_MODES:
-            raise ValueError(f"unknown setpoint mode {mode!r}; choose one of {', '.join(SETPOINT_MODES)}")
+            raise InputError(f"unknown setpoint mode {mode!r}; choose one of {', '.join(SETPOINT_MODES)}")
         if observation not in ("setpoint", "original") or reward not in ("setpoint", "original"):
-            raise ValueError(f"observation and reward must be 'setpoint' or 'original', got {observation!r}, {reward!r}")
+            raise InputError(f"observation and reward must be 'setpoint' or 'original', got {observation!r}, {reward!r}")
         if not 0 < sp_fraction <= 1:
-            raise ValueError(f"sp_fraction must be in (0, 1], got {sp_fraction}")
+            raise InputError(f"sp_fraction must be in (0, 1], got {sp_fraction}")
         self.state_index, self.mode = int(state_index), mode
         self.obs_kind, self.reward_kind = observation, reward
         base = env.unwrapped
@@ -189,7 +192,7 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if bound is None:
             bound = base.theta_threshold_radians if is_cartpole_angle else float(obs_space.high[state_index])
         if not np.isfinite(bound) or bound <= 0:
-            raise ValueError(f"bound must be finite and > 0 (pass bound=...), got {bound}")
+            raise InputError(f"bound must be finite and > 0 (pass bound=...), got {bound}")
         self.bound = float(bound)
         self.tol = float(0.05 * 2 * self.bound if tol is None else tol)
         self.sp_amplitude = sp_fraction * self.bound
@@ -202,7 +205,7 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         elif isinstance(env.action_space, spaces.Box):
             a_low, a_high = env.action_space.low.ravel(), env.action_space.high.ravel()
         else:
-            raise ValueError(f"SetpointWrapper needs a Discrete or Box action space, got {env.action_space}")
+            raise InputError(f"SetpointWrapper needs a Discrete or Box action space, got {env.action_space}")
         self._n_act = a_low.size
         if observation == "setpoint":
             s_lo, s_hi = float(obs_space.low[state_index]), float(obs_space.high[state_index])
@@ -228,12 +231,21 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return np.concatenate([self._a_prev, [self._s_prev, self._s, sp_next]]).astype(np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        inner_obs, info = self.env.reset(seed=seed, options=options)
+        options = dict(options or {})
+        fixed = options.pop("setpoint", None)
+        inner_obs, info = self.env.reset(seed=seed, options=options or None)
         if seed is not None:
             self._sp_rng = np.random.default_rng([int(seed), 0x5E7])
         elif self._sp_rng is None:
             self._sp_rng = np.random.default_rng()
         self.schedule = random_schedule(self.mode, self.sp_amplitude, self._sp_rng, period_range=self.period_range)
+        if fixed is not None:
+            if isinstance(fixed, SetpointSchedule):
+                self.schedule = fixed
+            elif abs(float(fixed)) <= self.sp_amplitude:
+                self.schedule = SetpointSchedule("constant", offset=float(fixed))
+            else:
+                raise InputError(f"setpoint {fixed} outside +-{self.sp_amplitude:.4g} (sp_fraction * bound)")
         self._t = 0
         self._s = float(np.asarray(inner_obs)[self.state_index])
         self._a_prev, self._s_prev = np.zeros(self._n_act), self._s

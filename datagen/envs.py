@@ -1,0 +1,355 @@
+"""Gymnasium setpoint environments over the datagen plants (the draft's SPRL environments, §4-§5).
+
+- ``setpoint/LTI-v0`` (``LTIEnv``): one SISO LTI cell of a chosen family (a 1×1 ``Plant``, ``single_cell_plant``);
+  observation ``[a_{t-1}, s_{t-1}, s_t, sp_{t+1}]`` (draft eq. 4), float32 (4,); action ``Box([-1], [1])``;
+  reward draft eq. 8 on the reached ``s_{t+1}`` (``band_reward``); ``truncated`` after ``horizon`` steps.
+- ``setpoint/LTIDiscrete-v0``: the same with ``Discrete(n_actions)`` actions ``linspace(-1, 1, n_actions)``.
+- ``setpoint/LTIGrid-v0`` (``LTIGridVectorEnv``): a native ``gymnasium.vector.VectorEnv`` over one ``Plant``
+  of any topology, one sub-environment per run of the batch, all stepped together by ``Plant.step``;
+  observation (num_envs, 4, N, N) with channels ``OBS_CHANNELS``; reward per env = mean over cells of eq. 8
+  (per-cell rewards in ``info["cell_reward"]``). Make it with ``gymnasium.make_vec``.
+- ``setpoint/CartPole-v1``: ``SetpointWrapper`` around ``CartPole-v1`` on the pole angle (draft §5.1).
+
+Conventions (contract of the datagen package): the band of cell k is ``|s - sp| <= 0.05 * 2 * reach_k``
+(``reachable_range``); setpoints come from ``make_setpoints`` (within 0.9 reach); an episode starts with
+``x0 = plant.reset(...)`` and the probe action ``a_0 = 0``, so the first observation is
+``[0, s_0, s_1, sp_2]`` and the agent acts from t = 1 on, like every controller of ``eval``.
+
+Example::
+
+    import gymnasium as gym
+    from datagen.envs import register_envs
+    register_envs()
+    env = gym.make("setpoint/LTI-v0", family="gain", mode="varying")
+    envs = gym.make_vec("setpoint/LTIGrid-v0", num_envs=16, topology="diffusion", N=8,
+                        vectorization_mode="vector_entry_point")
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+import scipy.sparse as sparse
+
+from .cells import cell_systems
+from .plant import Plant, make_plant
+from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, band_reward, make_setpoint_cartpole
+from .schema import InputError
+from .setpoints import make_setpoints, reachable_range
+
+__all__ = ["OBS_CHANNELS", "BAND_FRACTION", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
+           "register_envs", "SetpointWrapper"]
+
+OBS_CHANNELS: tuple[str, ...] = ("a_prev", "s_prev", "s", "sp_next")
+"""Observation entries/channels in order: ``a_{t-1}, s_{t-1}, s_t, sp_{t+1}`` (draft eq. 4)."""
+
+BAND_FRACTION: float = 0.05
+"""Half-width of the reward band as a fraction of the setpoint range ``2 * reach`` (DESIGN §6)."""
+
+
+def single_cell_plant(family: str, dt: float, rng) -> Plant:
+    """A 1×1 ``Plant`` holding one SISO cell of ``family`` (``make_plant`` wants N >= 2), built the same way."""
+    systems = cell_systems(family, 1, float(dt), np.random.default_rng(rng))
+    return Plant(N=1, topology="independent", family=family, dt=dt, block=1, systems=systems,
+                 W=sparse.csr_matrix((1, 1)))
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in SETPOINT_MODES:
+        raise InputError(f"unknown setpoint mode {mode!r}; choose one of {', '.join(SETPOINT_MODES)}")
+
+
+class _SetpointRuns:
+    """B runs of one plant tracking setpoints: the state both environments share.
+
+    Arrays: ``x`` (B, n_x) plant state at time t; ``s_prev``, ``s``, ``a_prev`` (B, N, N) float64 for
+    ``s_{t-1}, s_t, a_{t-1}``; ``sp`` (B, horizon + 3, N, N) the schedule ``sp_0 ... sp_{horizon+2}``;
+    ``k`` (B,) agent steps taken since the run started (time t = k + 1, after the probe step).
+    """
+
+    def __init__(self, plant: Plant, mode: str, horizon: int, normalize: bool):
+        _check_mode(mode)
+        if int(horizon) < 1:
+            raise InputError(f"horizon must be >= 1 step, got {horizon}")
+        self.plant, self.mode, self.horizon, self.normalize = plant, mode, int(horizon), bool(normalize)
+        self.reach = np.asarray(reachable_range(plant), dtype=np.float64)  # (N, N)
+        self.tol = BAND_FRACTION * 2.0 * self.reach
+        self.batch = 0
+
+    def allocate(self, batch: int) -> None:
+        N = self.plant.N
+        self.batch = batch
+        self.x = np.zeros((batch, self.plant.n_x))
+        self.s_prev, self.s, self.a_prev = (np.zeros((batch, N, N)) for _ in range(3))
+        self.sp = np.zeros((batch, self.horizon + 3, N, N))
+        self.k = np.zeros(batch, dtype=np.int64)
+
+    def restart(self, rows: np.ndarray, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
+        """Start fresh episodes in ``rows`` (int indices): reset, draw setpoints, apply the probe a_0 = 0.
+
+        ``options`` may fix ``"x0"`` (broadcastable to (len(rows), n_x)) and ``"setpoint"`` (broadcastable to
+        (len(rows), horizon + 3, N, N): the schedule ``sp_0 ... sp_{horizon+2}``; a scalar is a constant).
+        """
+        n, N = rows.size, self.plant.N
+        options = options or {}
+        unknown = set(options) - {"x0", "setpoint", "reset_mask"}
+        if unknown:
+            raise InputError(f"unknown reset option {sorted(unknown)[0]!r}; options are x0, setpoint, reset_mask")
+        if "x0" in options:
+            x0 = np.broadcast_to(np.asarray(options["x0"], dtype=np.float64), (n, self.plant.n_x)).copy()
+        else:
+            x0 = np.asarray(self.plant.reset(n, rng), dtype=np.float64)
+        if "setpoint" in options:
+            sp = np.broadcast_to(np.asarray(options["setpoint"], dtype=np.float64), (n, self.horizon + 3, N, N))
+            if np.any(np.abs(sp) > self.reach):
+                raise InputError("setpoint beyond the reachable range of a cell (|sp| <= reachable_range)")
+        else:
+            sp = make_setpoints(self.mode, self.plant, n, self.horizon + 2, rng)
+            if self.mode == "constant" and N == 1:
+                # make_setpoints scales each field to peak 0.9 reach, which for one cell leaves only +-0.9
+                # reach; a random amplitude makes the constant setpoint uniform in [-0.9, 0.9] reach
+                sp = sp * rng.uniform(0.0, 1.0, (n, 1, 1, 1))
+        x1, s1 = self.plant.step(x0, np.zeros((n, self.plant.N, self.plant.N)))
+        self.x[rows] = x1
+        self.s_prev[rows] = self.plant.output(x0)
+        self.s[rows] = s1
+        self.a_prev[rows] = 0.0
+        self.sp[rows] = sp
+        self.k[rows] = 0
+
+    def advance(self, rows: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply actions ``a`` (len(rows), N, N) to ``rows``; return per-cell eq. 8 rewards and truncations."""
+        a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
+        x1, s1 = self.plant.step(self.x[rows], a)
+        sp_next = self.sp[rows, self.k[rows] + 2]  # sp_{t+1}, t = k + 1
+        cell_reward = band_reward(s1, sp_next, self.tol)
+        self.x[rows] = x1
+        self.s_prev[rows], self.s[rows], self.a_prev[rows] = self.s[rows], s1, a
+        self.k[rows] += 1
+        return cell_reward, self.k[rows] >= self.horizon
+
+    def observe(self, rows=slice(None)) -> np.ndarray:
+        """(len(rows), 4, N, N) float32, channels ``OBS_CHANNELS``; states divided by reach if normalising."""
+        scale = self.reach if self.normalize else 1.0
+        sp_next = self.sp[np.arange(self.batch)[rows], self.k[rows] + 2]
+        obs = np.stack([self.a_prev[rows], self.s_prev[rows] / scale, self.s[rows] / scale, sp_next / scale], 1)
+        return obs.astype(np.float32)
+
+    def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of one observation (4, N, N): actions in [-1, 1], states unbounded, setpoints within reach."""
+        N = self.plant.N
+        sp_max = np.ones((N, N)) if self.normalize else self.reach
+        high = np.stack([np.ones((N, N)), np.full((N, N), np.inf), np.full((N, N), np.inf), sp_max])
+        low = -high
+        return low.astype(np.float32), high.astype(np.float32)
+
+
+class LTIEnv(gym.Env):
+    """One SISO LTI cell tracking a setpoint (``setpoint/LTI-v0``, ``setpoint/LTIDiscrete-v0``).
+
+    Parameters
+    ----------
+    family : str
+        Cell family of ``datagen.cells`` (``first-order``, ``gain``, ``second-order``).
+    mode : {"zero", "constant", "varying"}
+        Setpoint scenario of ``make_setpoints``.
+    horizon : int
+        Agent steps per episode; the step that reaches it returns ``truncated=True``.
+    dt : float
+        Sampling time of the discretised cell.
+    plant_seed : int
+        Seed of the cell when ``resample_plant`` is False.
+    resample_plant : bool
+        Draw a new cell of the family at every reset (from the env's seeded generator).
+    n_actions : int, optional
+        ``None``: ``Box([-1], [1])`` actions; an int >= 2: ``Discrete(n_actions)`` mapped to
+        ``linspace(-1, 1, n_actions)``. ``a_{t-1}`` in the observation is always the applied value.
+    normalize : bool
+        Divide ``s_{t-1}, s_t, sp_{t+1}`` of the observation by the cell's reach (the reward is unaffected).
+
+    ``info`` holds ``setpoint`` (the ``sp_{t+1}`` the reward was computed against, at reset the next one),
+    ``in_band``, ``reach`` and ``tol``. ``reset(options=...)`` may fix ``"x0"`` (n_x,) and ``"setpoint"``
+    (a scalar or the schedule ``sp_0 ... sp_{horizon+2}``).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, family: str = "first-order", mode: str = "constant", horizon: int = 200, *,
+                 dt: float = 0.1, plant_seed: int = 0, resample_plant: bool = False,
+                 n_actions: int | None = None, normalize: bool = False):
+        _check_mode(mode)
+        self.family, self.dt, self.resample_plant = family, float(dt), bool(resample_plant)
+        self._runs = _SetpointRuns(single_cell_plant(family, dt, plant_seed), mode, horizon,
+                                   normalize)
+        self._runs.allocate(1)
+        if n_actions is None:
+            self.levels = None
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        else:
+            if int(n_actions) < 2:
+                raise InputError(f"n_actions must be >= 2 for a discrete variant, got {n_actions}")
+            self.levels = np.linspace(-1.0, 1.0, int(n_actions))
+            self.action_space = spaces.Discrete(int(n_actions))
+        self._set_observation_space()
+
+    def _set_observation_space(self) -> None:
+        low, high = self._runs.obs_bounds()
+        self.observation_space = spaces.Box(low.ravel(), high.ravel(), dtype=np.float32)
+
+    @property
+    def plant(self) -> Plant:
+        """The single-cell plant of the current episode."""
+        return self._runs.plant
+
+    def _info(self, sp: float) -> dict[str, Any]:
+        return {"setpoint": sp, "reach": float(self._runs.reach[0, 0]), "tol": float(self._runs.tol[0, 0])}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if self.resample_plant:
+            runs = self._runs
+            plant = single_cell_plant(self.family, self.dt, self.np_random)
+            self._runs = _SetpointRuns(plant, runs.mode, runs.horizon, runs.normalize)
+            self._runs.allocate(1)
+            self._set_observation_space()
+        self._runs.restart(np.array([0]), self.np_random, options)
+        return self._runs.observe()[0].ravel(), self._info(float(self._runs.sp[0, 2, 0, 0]))
+
+    def step(self, action):
+        if self.levels is not None:
+            a = self.levels[int(action)]
+        else:
+            a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        sp_next = float(self._runs.sp[0, self._runs.k[0] + 2, 0, 0])
+        cell_reward, truncated = self._runs.advance(np.array([0]), np.full((1, 1, 1), a))
+        reward = float(cell_reward[0, 0, 0])
+        info = {**self._info(sp_next), "in_band": reward == 1.0}
+        return self._runs.observe()[0].ravel(), reward, False, bool(truncated[0]), info
+
+
+class LTIGridVectorEnv(VectorEnv):
+    """``num_envs`` runs of one N×N ``Plant`` tracking setpoints, stepped together (``setpoint/LTIGrid-v0``).
+
+    Parameters
+    ----------
+    num_envs : int
+        Sub-environments = runs of the batch.
+    topology, N, family, block, dt : see ``make_plant``; ignored when ``plant`` is given.
+    mode : {"zero", "constant", "varying"}
+        Setpoint scenario of ``make_setpoints``.
+    horizon : int
+        Agent steps per episode (every sub-environment truncates after ``horizon`` steps; no termination).
+    plant : Plant, optional
+        Use this plant instead of building one.
+    plant_seed : int
+        Seed of ``make_plant`` when ``plant`` is None.
+    normalize : bool
+        Divide the state and setpoint channels of the observation by ``reachable_range`` (cell by cell).
+    autoreset_mode : AutoresetMode or str
+        ``NEXT_STEP`` (Gymnasium's default: the step after an episode's end resets that sub-environment,
+        ignores its action and returns reward 0) or ``SAME_STEP`` (the ending step returns the reset
+        observation, the final one in ``info["final_obs"]``, masked by ``info["_final_obs"]``).
+        Declared in ``metadata["autoreset_mode"]``.
+    plant_kwargs : dict, optional
+        Extra keyword arguments of ``make_plant`` (e.g. ``coupling``).
+
+    Observations (num_envs, 4, N, N) float32, channels ``OBS_CHANNELS``; actions (num_envs, N, N) in
+    [-1, 1] (clipped); reward (num_envs,) the mean over cells of eq. 8; ``info["cell_reward"]``
+    (num_envs, N, N) the per-cell rewards. ``reset(options={"reset_mask": mask})`` resets only ``mask``;
+    ``"x0"`` and ``"setpoint"`` options fix the initial states and schedules of the runs reset (as ``LTIEnv``).
+    """
+
+    def __init__(self, num_envs: int = 8, *, topology: str = "independent", N: int = 4,
+                 family: str = "first-order", mode: str = "constant", horizon: int = 100,
+                 plant: Plant | None = None, plant_seed: int = 0, block: int = 1, dt: float = 0.1,
+                 normalize: bool = False, autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+                 plant_kwargs: dict[str, Any] | None = None):
+        if int(num_envs) < 1:
+            raise InputError(f"num_envs must be >= 1, got {num_envs}")
+        autoreset_mode = AutoresetMode(autoreset_mode)
+        if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise InputError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode}")
+        if plant is None:
+            plant = make_plant(topology, N, family, block=block, dt=dt, rng=plant_seed, **(plant_kwargs or {}))
+        self.num_envs = int(num_envs)
+        self.autoreset_mode = autoreset_mode
+        self.metadata = {"autoreset_mode": autoreset_mode, "render_modes": []}
+        self._runs = _SetpointRuns(plant, mode, horizon, normalize)
+        self._runs.allocate(self.num_envs)
+        low, high = self._runs.obs_bounds()
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(plant.N, plant.N), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+
+    @property
+    def plant(self) -> Plant:
+        """The plant every sub-environment runs."""
+        return self._runs.plant
+
+    @property
+    def reach(self) -> np.ndarray:
+        """(N, N) reachable range per cell; the band half-width is ``0.05 * 2 * reach``."""
+        return self._runs.reach
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        if isinstance(seed, (list, tuple)):
+            self.np_random = np.random.default_rng([int(s) for s in seed])
+        else:
+            super().reset(seed=seed)
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"])
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                raise InputError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
+        self._runs.restart(np.flatnonzero(mask), self.np_random, options)
+        self._needs_reset[mask] = False
+        return self._runs.observe(), {}
+
+    def step(self, actions):
+        a = np.asarray(actions, dtype=np.float64).reshape(self.action_space.shape)
+        n, N = self.num_envs, self.plant.N
+        cell_reward = np.zeros((n, N, N))
+        truncated = np.zeros(n, dtype=bool)
+        info: dict[str, Any] = {}
+        pending = self._needs_reset.copy()
+        active = np.flatnonzero(~pending)
+        if active.size:
+            cell_reward[active], truncated[active] = self._runs.advance(active, a[active])
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            if pending.any():  # these sub-environments ended last step: reset, ignore their actions
+                self._runs.restart(np.flatnonzero(pending), self.np_random)
+            self._needs_reset = truncated.copy()
+            obs = self._runs.observe()
+        else:  # SAME_STEP
+            obs = self._runs.observe()
+            if truncated.any():
+                final = np.full(n, None, dtype=object)
+                for i in np.flatnonzero(truncated):
+                    final[i] = obs[i].copy()
+                info["final_obs"], info["_final_obs"] = final, truncated.copy()
+                self._runs.restart(np.flatnonzero(truncated), self.np_random)
+                obs = self._runs.observe()
+        info["cell_reward"] = cell_reward
+        reward = cell_reward.mean(axis=(1, 2))
+        return obs, reward, np.zeros(n, dtype=bool), truncated, info
+
+
+def register_envs() -> None:
+    """Register the ``setpoint/*`` environment ids with Gymnasium (idempotent)."""
+    specs = {
+        "setpoint/LTI-v0": dict(entry_point="datagen.envs:LTIEnv"),
+        "setpoint/LTIDiscrete-v0": dict(entry_point="datagen.envs:LTIEnv", kwargs={"n_actions": 11}),
+        "setpoint/LTIGrid-v0": dict(vector_entry_point="datagen.envs:LTIGridVectorEnv"),
+        "setpoint/CartPole-v1": dict(entry_point="datagen.setpoint_wrapper:make_setpoint_cartpole"),
+    }
+    for env_id, spec in specs.items():
+        if env_id not in gym.registry:
+            gym.register(env_id, **spec)
