@@ -14,7 +14,8 @@ controllers; cells: median band reward over episodes and its ratio to the oracle
 
 Reference numbers (the baselines every DDPM controller is compared with) come from::
 
-    python -c "from eval.tables import reference_tables; print(reference_tables())"
+    python -c "from eval.tables import reference, write_json; r = reference(N=16); print(r['markdown']); \
+               write_json('data/eval_reference.json', r)"
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ __all__ = [
     "run_generalisation",
     "baseline_controllers",
     "baseline_comparison",
+    "reference",
     "reference_tables",
+    "write_json",
 ]
 
 TOPOLOGIES: tuple[str, ...] = ("mimo", "independent", "diffusion", "random")
@@ -212,16 +215,53 @@ def baseline_comparison(family: str, topology: str = "independent", N: int = 8, 
     return compare(controllers, plants, config, progress=progress), tunings
 
 
-def reference_tables(families: Sequence[str] = ("gain", "first-order"), topology: str = "independent", N: int = 8,
-                     *, n_plants: int = 4, episodes: int = 16, T: int = 50, seed: int = 0) -> str:
-    """Markdown of the baseline tracking table for each family (the DDPM controller's reference)."""
+def reference(families: Sequence[str] = ("gain", "first-order"), topology: str = "independent", N: int = 16,
+              *, n_plants: int = 4, episodes: int = 16, T: int = 50, seed: int = 0,
+              progress: Callable[[str], None] | None = None) -> dict:
+    """The baselines' tracking tables per family: the reference a DDPM controller is compared with.
+
+    Returns a JSON-ready dict ``{"tables": {family: Table.to_dict()}, "tunings": {family: {pid, lqr}},
+    "markdown": str, "provenance": {...}}``. Same arguments, same numbers.
+    """
+    from datagen.schema import provenance
+
     cfg = ClosedLoopConfig(episodes=episodes, T=T, seed=seed)
-    parts = []
+    tables, tunings, parts = {}, {}, []
     for fam in families:
-        cmp, tunings = baseline_comparison(fam, topology, N, n_plants=n_plants, seed=seed, config=cfg)
+        cmp, tun = baseline_comparison(fam, topology, N, n_plants=n_plants, seed=seed, config=cfg, progress=progress)
+        meta = {"family": fam, "topology": topology, "N": N, "heldout_plants": n_plants,
+                "plants": f"eval.closedloop.heldout_plants({topology!r}, {N}, {fam!r}, n={n_plants}, seed={seed})"}
         t = tracking_table(cmp, title=f"{topology} `{fam}` plants, N = {N}, T = {T}: median band reward "
-                                      f"(ratio to oracle), {n_plants} held-out plants × {episodes} episodes")
+                                      f"(ratio to oracle), {n_plants} held-out plants × {episodes} episodes",
+                           meta=meta)
+        tables[fam], tunings[fam] = t.to_dict(), tun
         parts.append(t.markdown())
-        parts.append(f"PID {tunings['pid']['params']} (training score {tunings['pid']['score']:.3f}); "
-                     f"LQR {tunings['lqr']['params']} (training score {tunings['lqr']['score']:.3f})")
-    return "\n\n".join(parts)
+        parts.append(f"PID tuned on training plants: {tun['pid']['params']} (training score "
+                     f"{tun['pid']['score']:.3f}); LQR: {tun['lqr']['params']} (training score {tun['lqr']['score']:.3f})")
+    args = {"families": list(families), "topology": topology, "N": N, "n_plants": n_plants, "episodes": episodes,
+            "T": T, "seed": seed}
+    prov = provenance(seed, args)
+    return {"tables": tables, "tunings": tunings, "markdown": "\n\n".join(parts), "provenance": prov}
+
+
+def reference_tables(families: Sequence[str] = ("gain", "first-order"), topology: str = "independent", N: int = 16,
+                     **kwargs) -> str:
+    """Markdown of ``reference(...)``: the baseline tracking table of each family."""
+    return reference(families, topology, N, **kwargs)["markdown"]
+
+
+def write_json(path, obj) -> None:
+    """Write ``obj`` as JSON to ``path`` atomically (temporary name, then ``os.replace``)."""
+    import json
+    import os
+
+    from datagen.schema import atomic_path
+
+    tmp = atomic_path(path)
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=1, allow_nan=True)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()

@@ -34,7 +34,7 @@ __all__ = [
 
 PID_GRID: dict[str, tuple[float, ...]] = {
     "kp": (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0),
-    "ki": (0.0, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0),
+    "ki": (0.0, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0),
     "kd": (0.0, 0.1, 0.3, 1.0, 3.0, 10.0),
 }
 """Values tried per PID gain (normalised error units, per step)."""
@@ -135,7 +135,7 @@ def coordinate_search(
 
 
 def _tune(name, make, grid, start, family, topology, N, n_plants, seed, config, sweeps, plant_kwargs):
-    cfg = config or ClosedLoopConfig(scenarios=("constant", "varying"), episodes=8, T=50, seed=seed)
+    cfg = config or ClosedLoopConfig(episodes=8, T=50, seed=seed)
     plants = training_plants(topology, N, family, n=n_plants, seed=seed, **(plant_kwargs or {}))
 
     def objective(params):
@@ -163,8 +163,8 @@ def tune_pid(
 ) -> Tuning:
     """Tune the PID gains (kp, ki, kd) for a plant family on ``n_plants`` training plants.
 
-    Default objective: ``constant`` and ``varying`` scenarios, 8 episodes of T = 50 per plant. A few seconds
-    at N = 8. Returns a ``Tuning``; ``.controller()`` is the tuned ``PIDController``.
+    Default objective: all three scenarios, 8 episodes of T = 50 per plant (episode seed = ``seed``; the
+    plants are ``training_plants(topology, N, family, n_plants, seed)``). A few seconds at N = 8. Returns a ``Tuning``; ``.controller()`` is the tuned ``PIDController``.
     """
     return _tune("pid", lambda p: PIDController(**p), grid, {"kp": 2.0, "ki": 0.1, "kd": 0.0},
                  family, topology, N, n_plants, seed, config, sweeps, plant_kwargs)

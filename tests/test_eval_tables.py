@@ -62,3 +62,19 @@ def test_run_generalisation_on_real_plants():
     # on its own family the tuned-style PID tracks constant setpoints far better than doing nothing
     zero = out["independent (trained)"].results["constant"]["zero"].median_band_reward
     assert t.cells["independent (trained)"]["constant"]["median_band_reward"] > zero + 0.4
+
+
+def test_reference_tunes_compares_and_writes_json(tmp_path):
+    from eval.tables import reference, write_json
+
+    r = reference(("gain",), "independent", 4, n_plants=1, episodes=3, T=12, seed=0)
+    write_json(tmp_path / "ref.json", r)
+    d = json.loads((tmp_path / "ref.json").read_text())
+    t = d["tables"]["gain"]
+    assert t["columns"] == ["zero", "random", "bang-bang", "pid", "lqr", "oracle"]
+    assert t["rows"] == ["zero", "constant", "varying"] and t["meta"]["family"] == "gain"
+    c = t["cells"]["constant"]["pid"]
+    assert f"{c['median_band_reward']:.3f} ({c['ratio_to_oracle']:.3f})" in d["markdown"]
+    assert set(d["tunings"]["gain"]["pid"]["params"]) == {"kp", "ki", "kd"}
+    assert d["provenance"]["seed"] == 0 and "versions" in d["provenance"]
+    assert reference(("gain",), "independent", 4, n_plants=1, episodes=3, T=12, seed=0)["tables"] == r["tables"]
