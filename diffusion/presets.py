@@ -16,8 +16,6 @@ quarter of its width). Each down block but the last halves the grid, so N must d
 
 from __future__ import annotations
 
-from diffusers import UNet2DModel
-
 from datagen.schema import InputError
 
 __all__ = ["PRESETS", "downsampling", "check_grid", "make_unet"]
@@ -61,7 +59,9 @@ def check_grid(preset: str, grid: int) -> None:
         raise InputError(f"preset {preset!r} needs a grid size divisible by {factor}, got N={grid}; {hint}")
 
 
-def make_unet(preset: str, channels: int, grid: int) -> UNet2DModel:
-    """A freshly initialised ``UNet2DModel`` (uses torch's global RNG: seed it first)."""
+def make_unet(preset: str, channels: int, grid: int):
+    """A freshly initialised ``diffusers.UNet2DModel`` (uses torch's global RNG: seed it first)."""
+    from diffusers import UNet2DModel  # imported here: the CLI answers --help and bad input without it
+
     check_grid(preset, grid)
     return UNet2DModel(sample_size=grid, in_channels=channels, out_channels=channels, **PRESETS[preset])

@@ -25,11 +25,14 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
-from diffusers import DDPMScheduler, UNet2DModel
 
 from datagen.schema import InputError, atomic_path
+
+if TYPE_CHECKING:  # diffusers is imported where it is used, so the CLI starts fast
+    from diffusers import DDPMScheduler, UNet2DModel
 
 __all__ = [
     "MODES",
@@ -240,6 +243,8 @@ def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> 
         raise InputError(f"{weights}: missing; the run has no model weights")
     if config.get("weights_sha256") != _sha256(weights):
         raise InputError(f"{weights}: does not match the weights_sha256 in run.json (modified or truncated)")
+    from diffusers import DDPMScheduler, UNet2DModel
+
     try:
         unet = UNet2DModel.from_pretrained(run_dir / "unet", use_safetensors=True)
         scheduler = DDPMScheduler.from_pretrained(run_dir / "scheduler")

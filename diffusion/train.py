@@ -25,8 +25,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from diffusers import DDPMScheduler
-from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
 
 from datagen.schema import InputError, git_commit, package_versions
@@ -35,7 +33,7 @@ from .data import TARGETS, WindowData, load_data, stack_batch
 from .presets import PRESETS, make_unet
 from .run import MODES, conditioning_input, known_mask, loss_mask, read_run_json, replace_dir, save_run
 
-__all__ = ["TrainConfig", "TrainResult", "NonFiniteLoss", "StepBatchSampler", "train", "resume_config"]
+__all__ = ["TrainConfig", "TrainResult", "NonFiniteLoss", "StepBatchSampler", "diffusion_loss", "train", "resume_config"]
 
 
 @dataclass(frozen=True)
@@ -208,11 +206,20 @@ class StepBatchSampler(torch.utils.data.Sampler):
 
 
 def _masked_mse(pred: torch.Tensor, noise: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the channels where ``mask`` (C,) is True."""
+    """Mean squared error over the channels where ``mask`` (C,) is True (a weighted sum: no host sync)."""
     sq = torch.square(pred.float() - noise.float())
-    if bool(mask.all()):
-        return sq.mean()
-    return sq[:, mask].mean()
+    w = mask.to(device=sq.device, dtype=sq.dtype).view(1, -1, 1, 1)
+    return (sq * w).sum() / (w.sum() * sq.shape[0] * sq.shape[2] * sq.shape[3])
+
+
+def diffusion_loss(unet, x0, noise, timesteps, known, mode, scheduler, generator=None, *, max_ratio=0.5):
+    """Training loss of one batch: MSE between ``unet``'s noise prediction and ``noise`` on the loss channels.
+
+    x0, noise: (B, C, N, N) normalised windows and standard normal noise; timesteps (B,) long; known (C,)
+    bool. The input is ``conditioning_input`` of the mode; the loss is on ``loss_mask(known, mode)``.
+    """
+    x_in = conditioning_input(x0, noise, timesteps, known, mode, scheduler, generator, max_ratio=max_ratio)
+    return _masked_mse(unet(x_in, timesteps).sample, noise, loss_mask(known, mode))
 
 
 def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
@@ -325,6 +332,8 @@ def train(cfg: TrainConfig) -> TrainResult:
     Raises ``InputError`` for bad input and ``NonFiniteLoss`` (an InputError) when the loss turns NaN/Inf.
     """
     from accelerate import Accelerator
+    from diffusers import DDPMScheduler
+    from diffusers.training_utils import EMAModel
     from tqdm.auto import tqdm
 
     _check_config(cfg)
@@ -406,8 +415,7 @@ def train(cfg: TrainConfig) -> TrainResult:
             x0 = (raw.to(device, non_blocking=True) - mean_d) / std_d
             noise = torch.randn(x0.shape, generator=gen, device=device)
             t = torch.randint(0, cfg.num_train_timesteps, (x0.shape[0],), generator=gen, device=device)
-            x_in = conditioning_input(x0, noise, t, kmask_d, cfg.mode, scheduler, gen, max_ratio=cfg.noisy_target_max_ratio)
-            loss = _masked_mse(unet(x_in, t).sample, noise, lmask_d)
+            loss = diffusion_loss(unet, x0, noise, t, kmask_d, cfg.mode, scheduler, gen, max_ratio=cfg.noisy_target_max_ratio)
             accelerator.backward(loss)
             if cfg.grad_clip > 0 and accelerator.sync_gradients:
                 accelerator.clip_grad_norm_(unet.parameters(), cfg.grad_clip)
