@@ -25,11 +25,18 @@ Example::
 
 from __future__ import annotations
 
-import control
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from .schema import InputError
+
+if TYPE_CHECKING:
+    import control
+
+# python-control is imported inside the functions that build systems: importing it (scipy.signal) takes
+# seconds, and the command line must answer bad input in well under a second.
 
 __all__ = [
     "FAMILIES",
@@ -110,6 +117,8 @@ def continuous_cell(family: str, params: dict[str, np.ndarray], k: int) -> contr
     First-order cells are ``x' = -p x + p g u, y = x``; second-order cells use the controllable
     canonical form of ``g w^2 / (s^2 + 2 z w s + w^2)``.
     """
+    import control
+
     g = float(params["g"][k])
     if family in ("first-order", "gain"):
         p = float(params["p"][k])
@@ -126,6 +135,8 @@ def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> li
     systems : list of K discrete ``control.StateSpace`` (1 input, 1 output, D = 0), cell k at row
         ``k // sqrt(K)``, column ``k % sqrt(K)`` of the subsystem grid.
     """
+    import control
+
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
     params = cell_parameters(family, K, rng)
@@ -146,6 +157,8 @@ def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random
     -------
     system : discrete ``control.StateSpace`` with ``n_io`` inputs, ``n_io`` outputs, ``n_states`` states.
     """
+    import control
+
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
     if family == "second-order":

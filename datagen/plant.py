@@ -22,8 +22,8 @@ Example::
 from __future__ import annotations
 
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -31,6 +31,9 @@ import scipy.sparse.linalg as spla
 from .cells import FAMILIES, cell_systems, mimo_system, stack_cells
 from .schema import InputError
 from .topology import BOUNDARIES, DEFAULT_COUPLING, TOPOLOGIES, coupling_matrix, spectral_radius, stabilise
+
+if TYPE_CHECKING:
+    import control  # imported lazily (slow import); see datagen.cells
 
 __all__ = ["Plant", "make_plant", "check_block", "patch_matrices", "assemble"]
 
@@ -167,7 +170,7 @@ class Plant:
         x_next = np.ascontiguousarray((self.Abar @ x.T + self.Bbar @ a.T).T)
         return x_next, self.output(x_next)
 
-    def to_control(self) -> control.InterconnectedSystem:
+    def to_control(self) -> "control.InterconnectedSystem":
         """The same grid as a python-control system built with ``control.interconnect``.
 
         Cells are the discrete ``systems`` (inputs ``u[i]``, outputs ``y[i]`` on the stacked indices); a
@@ -175,6 +178,8 @@ class Plant:
         result has inputs ``a[0..N²-1]``, outputs ``s[0..N²-1]`` and the same state order as ``Abar``.
         Slow for large N (python-control's ``interconnect`` scales badly with the number of signals).
         """
+        import control
+
         NN, m, q = self.N * self.N, self.cell_B.shape[2], self.cell_C.shape[1]
         named = [
             control.ss(sys.A, sys.B, sys.C, sys.D, self.dt, name=f"cell{k}",

@@ -1,0 +1,177 @@
+"""Simulate shards of runs, in this process, in worker processes, or on a dask.distributed cluster.
+
+A shard is a contiguous range of runs ``[start, stop)``. Everything random about run r comes from its own
+seed, ``SeedSequence(seed, spawn_key=(1, r))`` (the r-th child of the root's second child, as
+``SeedSequence(seed).spawn(2)[1].spawn(R)[r]``), and plant p from ``SeedSequence(seed, spawn_key=(0, p))``.
+Shard boundaries are fixed by the config, never by the worker count, so the arrays are identical with any
+number of workers and with either executor.
+
+``ShardRunner.run`` keeps at most ``2 × workers`` shards in flight and hands each finished shard to a callback,
+so memory stays bounded however many runs there are.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from functools import lru_cache
+from multiprocessing import get_all_start_methods, get_context
+from typing import Callable, Iterator
+
+import numpy as np
+
+from .plant import Plant, make_plant
+from .policies import draw_episode, rollout, stack_episodes
+
+__all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "ShardRunner"]
+
+
+def plant_seed(seed: int, p: int) -> np.random.SeedSequence:
+    """Seed of plant p: ``SeedSequence(seed).spawn(2)[0].spawn(P)[p]``."""
+    return np.random.SeedSequence(seed, spawn_key=(0, p))
+
+
+def run_seed(seed: int, r: int) -> np.random.SeedSequence:
+    """Seed of run r: ``SeedSequence(seed).spawn(2)[1].spawn(R)[r]``."""
+    return np.random.SeedSequence(seed, spawn_key=(1, r))
+
+
+@lru_cache(maxsize=8)
+def _cached_plant(spec: tuple, p: int) -> Plant:
+    (topology, N, family, block, dt, coupling, boundary, rescale, seed) = spec
+    return make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
+                      rescale_coupling=rescale, rng=np.random.default_rng(plant_seed(seed, p)))
+
+
+def build_plant(cfg: dict, p: int) -> Plant:
+    """Plant p of a generation config (a ``GenerateConfig`` as dict), built once per process."""
+    spec = (cfg["topology"], cfg["grid"], cfg["family"], cfg["subsystem_block"], cfg["dt"], cfg["coupling"],
+            cfg["boundary"], cfg["rescale_coupling"], cfg["seed"])
+    return _cached_plant(spec, p)
+
+
+def shard_ranges(runs: int, shard_runs: int) -> Iterator[tuple[int, int]]:
+    """Consecutive ``(start, stop)`` ranges of at most ``shard_runs`` runs covering ``range(runs)``."""
+    for start in range(0, runs, shard_runs):
+        yield start, min(runs, start + shard_runs)
+
+
+def simulate_shard(cfg: dict, start: int, stop: int) -> dict[str, np.ndarray | int]:
+    """Simulate runs ``start … stop-1`` of a generation config.
+
+    Run r uses plant ``r % plants``; runs of the same plant are stepped together as one batch.
+
+    Returns
+    -------
+    shard : dict
+        ``start`` (int); ``states`` (n, T+1, N, N), ``actions`` (n, T, N, N), ``setpoints``
+        (n, T+1, N, N, only for the ``setpoint`` policy), ``x0`` (n, n_x), all float32;
+        ``run_plant`` (n,) int32; n = stop - start.
+    """
+    T, N, P = cfg["steps"], cfg["grid"], cfg["plants"]
+    runs = np.arange(start, stop)
+    n = runs.size
+    out: dict[str, np.ndarray | int] = {"start": start, "run_plant": (runs % P).astype(np.int32)}
+    for p in np.unique(runs % P):
+        plant = build_plant(cfg, int(p))
+        idx = np.flatnonzero(runs % P == p)
+        x0s, episodes = [], []
+        for r in runs[idx]:  # per-run draws (cheap); the simulation below is batched
+            rng = np.random.default_rng(run_seed(cfg["seed"], int(r)))
+            x0s.append(plant.reset(1, rng, state_block=cfg["state_block"])[0])
+            episodes.append(draw_episode(cfg["policy"], plant, T, rng, input_block=cfg["input_block"],
+                                         scenario=cfg["scenario"], noise=cfg["noise"],
+                                         smooth_sigma=cfg["smooth_sigma"]))
+        x0 = np.stack(x0s)
+        batch = stack_episodes(episodes)
+        states, actions = rollout(plant, x0, T, **batch)
+        for key, arr in (("states", states), ("actions", actions), ("x0", x0), ("setpoints", batch.get("setpoints"))):
+            if arr is None:
+                continue
+            if key not in out:
+                out[key] = np.empty((n,) + arr.shape[1:], dtype=np.float32)
+            out[key][idx] = arr
+    return out
+
+
+def _noop() -> None:
+    return None
+
+
+class ShardRunner:
+    """Runs shards of a generation config; a context manager that owns the pool or dask client.
+
+    Parameters
+    ----------
+    cfg : dict
+        The generation config as a dict (``dataclasses.asdict(GenerateConfig)``).
+    workers : int
+        1 runs in this process (``executor="process"``); more uses a process pool of that size. On Linux
+        the pool forks (no re-import, plants already built are inherited) and every worker is started on
+        entering the context, so a file opened afterwards is never shared with a child.
+    executor : {"process", "dask"}
+        ``dask`` submits the same ``simulate_shard`` to a dask.distributed cluster: the one at
+        ``scheduler`` if given, else a ``LocalCluster`` of ``workers`` single-threaded workers
+        (processes, or threads in this process when ``dask_processes`` is False).
+
+    Example::
+
+        with ShardRunner(cfg, workers=2) as runner:
+            runner.run(list(shard_ranges(R, 64)), handle)
+    """
+
+    def __init__(self, cfg: dict, *, workers: int = 1, executor: str = "process", scheduler: str | None = None,
+                 dask_processes: bool = True):
+        self.cfg, self.workers, self.executor = cfg, workers, executor
+        self.scheduler, self.dask_processes = scheduler, dask_processes
+        self._pool = self._client = self._cluster = None
+
+    def __enter__(self) -> "ShardRunner":
+        if self.executor == "dask":
+            from dask.distributed import Client, LocalCluster  # optional extra: imported only when asked for
+
+            if self.scheduler:
+                self._client = Client(self.scheduler)
+            else:
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
+                                             processes=self.dask_processes, dashboard_address=None)
+                self._client = Client(self._cluster)
+        elif self.workers > 1:
+            method = "fork" if "fork" in get_all_start_methods() else "spawn"
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context(method))
+            self._pool.submit(_noop).result()  # with fork, every worker starts now
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._client is not None:
+            self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+    def run(self, ranges: list[tuple[int, int]], handle: Callable[[dict], None]) -> None:
+        """Simulate every shard and call ``handle(shard)`` for each, in completion order (shards carry
+        ``start``); at most ``2 × workers`` shards are in flight, so memory stays bounded."""
+        todo, in_flight = list(ranges), max(2, 2 * self.workers)
+        if self._client is not None:
+            from dask.distributed import wait as dask_wait
+
+            pending: set = set()
+            while todo or pending:
+                while todo and len(pending) < in_flight:
+                    pending.add(self._client.submit(simulate_shard, self.cfg, *todo.pop(0), pure=False))
+                for fut in dask_wait(pending, return_when="FIRST_COMPLETED").done:
+                    pending.discard(fut)
+                    handle(fut.result())
+                    fut.release()
+        elif self._pool is not None:
+            pending = set()
+            while todo or pending:
+                while todo and len(pending) < in_flight:
+                    pending.add(self._pool.submit(simulate_shard, self.cfg, *todo.pop(0)))
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    handle(fut.result())
+        else:
+            for start, stop in todo:
+                handle(simulate_shard(self.cfg, start, stop))
