@@ -141,10 +141,11 @@ class _SetpointRuns:
         obs = np.stack([self.a_prev[rows], self.s_prev[rows] / scale, self.s[rows] / scale, sp_next / scale], 1)
         return obs.astype(np.float32)
 
-    def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds of one observation (4, N, N): actions in [-1, 1], states unbounded, setpoints within reach."""
+    def obs_bounds(self, fixed_plant: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of one observation (4, N, N): actions in [-1, 1], states unbounded, setpoints within reach
+        (within 1 when normalising; unbounded when the plant, hence its reach, changes between episodes)."""
         N = self.plant.N
-        sp_max = np.ones((N, N)) if self.normalize else self.reach
+        sp_max = np.ones((N, N)) if self.normalize else self.reach if fixed_plant else np.full((N, N), np.inf)
         high = np.stack([np.ones((N, N)), np.full((N, N), np.inf), np.full((N, N), np.inf), sp_max])
         low = -high
         return low.astype(np.float32), high.astype(np.float32)
@@ -199,7 +200,7 @@ class LTIEnv(gym.Env):
         self._set_observation_space()
 
     def _set_observation_space(self) -> None:
-        low, high = self._runs.obs_bounds()
+        low, high = self._runs.obs_bounds(fixed_plant=not self.resample_plant)
         self.observation_space = spaces.Box(low.ravel(), high.ravel(), dtype=np.float32)
 
     @property
@@ -217,11 +218,12 @@ class LTIEnv(gym.Env):
             plant = single_cell_plant(self.family, self.dt, self.np_random)
             self._runs = _SetpointRuns(plant, runs.mode, runs.horizon, runs.normalize)
             self._runs.allocate(1)
-            self._set_observation_space()
         self._runs.restart(np.array([0]), self.np_random, options)
         return self._runs.observe()[0].ravel(), self._info(float(self._runs.sp[0, 2, 0, 0]))
 
     def step(self, action):
+        if self._runs.k[0] >= self._runs.horizon:
+            raise InputError(f"the episode ended at its time limit (horizon={self._runs.horizon}); call reset()")
         if self.levels is not None:
             a = self.levels[int(action)]
         else:

@@ -136,11 +136,27 @@ def test_lti_discrete_levels_and_constant_setpoint():
     assert min(np.abs(sps)) < 0.5 * reach  # not only +-0.9 reach
 
 
+def test_lti_resample_plant_and_normalize():
+    env = LTIEnv(family="first-order", mode="constant", resample_plant=True, normalize=True)
+    _check(env)
+    reaches = {round(env.reset(seed=s)[1]["reach"], 9) for s in range(5)}
+    assert len(reaches) == 5  # a new cell per seeded episode
+    obs, info = env.reset(seed=0)
+    assert abs(obs[3]) <= 0.9 + 1e-6 and env.observation_space.contains(obs)
+    assert_allclose(env.reset(seed=0)[0], obs)
+
+
 def test_bad_input_is_input_error():
     with pytest.raises(InputError, match="setpoint mode"):
         LTIEnv(mode="ramp")
     with pytest.raises(InputError, match="reachable range"):
         LTIEnv().reset(seed=0, options={"setpoint": 100.0})
+    env = LTIEnv(horizon=2)
+    env.reset(seed=0)
+    env.step(np.zeros(1, np.float32))
+    assert env.step(np.zeros(1, np.float32))[3]
+    with pytest.raises(InputError, match="call reset"):
+        env.step(np.zeros(1, np.float32))
     with pytest.raises(InputError, match="topology"):
         LTIGridVectorEnv(2, topology="ring")
 
