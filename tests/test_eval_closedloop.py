@@ -119,3 +119,14 @@ def test_heldout_and_training_plants_differ():
             assert not np.allclose(bs[i], bs[j])
     again = heldout_plants("independent", 4, "gain", n=2, seed=0)
     assert np.array_equal(again[1].cell_B, h[1].cell_B)
+
+
+def test_a_bare_act_controller_runs_like_a_model(plants):
+    class Bare:  # what a DiffusionController needs to offer: act only (no reset, for_plant, name)
+        def act(self, s_prev, a_prev, s, setpoint):
+            return np.clip(setpoint - s, -1, 1).astype(np.float32)
+
+    res = run_closed_loop(Bare(), plants, "constant", episodes=4, T=20, seed=0)
+    zero = run_closed_loop(ZeroController(), plants, "constant", episodes=4, T=20, seed=0)
+    assert res.controller == "Bare" and res.band.shape == (8,)
+    assert res.median_band_reward > zero.median_band_reward
