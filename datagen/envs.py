@@ -208,6 +208,11 @@ class LTIEnv(gym.Env):
         """The single-cell plant of the current episode."""
         return self._runs.plant
 
+    @property
+    def state(self) -> np.ndarray:
+        """(n_x,) copy of the cell's state x_t, for controllers that need it (oracle, LQR)."""
+        return self._runs.x[0].copy()
+
     def _info(self, sp: float) -> dict[str, Any]:
         return {"setpoint": sp, "reach": float(self._runs.reach[0, 0]), "tol": float(self._runs.tol[0, 0])}
 
@@ -300,6 +305,11 @@ class LTIGridVectorEnv(VectorEnv):
     def reach(self) -> np.ndarray:
         """(N, N) reachable range per cell; the band half-width is ``0.05 * 2 * reach``."""
         return self._runs.reach
+
+    @property
+    def state(self) -> np.ndarray:
+        """(num_envs, n_x) copy of the plant states x_t, for controllers that need them (oracle, LQR)."""
+        return self._runs.x.copy()
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         if isinstance(seed, (list, tuple)):

@@ -89,6 +89,23 @@ def test_grid_cell_rewards_and_mean():
     assert_allclose(obs[:, 3], [sp, sp], rtol=1e-6)              # sp_{t+1}
 
 
+def test_grid_oracle_scores_high_zero_action_low():
+    """The one-step oracle with the true plant tracks the band; doing nothing does not (constant setpoints)."""
+    from datagen.policies import oracle_action
+
+    scores = {}
+    for name in ("oracle", "zero"):
+        env = LTIGridVectorEnv(8, topology="diffusion", N=4, family="gain", mode="constant", horizon=30)
+        obs, _ = env.reset(seed=0)
+        total = 0.0
+        for _ in range(30):
+            a = oracle_action(env.plant, env.state, obs[:, 3]) if name == "oracle" else np.zeros((8, 4, 4))
+            obs, r, *_ = env.step(a.astype(np.float32))
+            total += r.mean() / 30
+        scores[name] = total
+    assert scores["oracle"] > 0.8 and scores["zero"] < 0.4, scores
+
+
 # --- single environments -----------------------------------------------------------------------------
 
 
