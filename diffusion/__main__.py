@@ -14,13 +14,20 @@ import importlib
 import importlib.util
 
 from datagen.cli_errors import run_cli
-from datagen.schema import parse_channels
+from datagen.schema import InputError, parse_channels
 
 from .data import TARGETS
 from .presets import PRESETS
 from .run import MODES
 
-__all__ = ["main", "build_parser", "add_train_parser"]
+__all__ = ["main", "build_parser", "add_train_parser", "OneLineParser"]
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are ``InputError``: one line on stderr and exit code 2."""
+
+    def error(self, message: str):
+        raise InputError(f"{self.prog}: {message} (see --help)")
 
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
                  "val_fraction", "target", "history", "seed", "device", "num_workers", "lr_warmup_steps",
@@ -78,8 +85,6 @@ def _train_command(args) -> int:
         cfg = resume_config(args.out, given)
     else:
         if "data" not in given:
-            from datagen.schema import InputError
-
             raise InputError("--data is required (unless --resume)")
         cfg = TrainConfig(out=args.out, **given)
     r = train(cfg)
@@ -97,8 +102,8 @@ def parse_known(spec: str) -> tuple[str, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m diffusion", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample}")
+    parser = OneLineParser(prog="python -m diffusion", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample}", parser_class=OneLineParser)
     add_train_parser(sub)
     if importlib.util.find_spec("diffusion.sample_cli") is not None:
         importlib.import_module("diffusion.sample_cli").add_parser(sub)

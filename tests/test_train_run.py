@@ -1,0 +1,175 @@
+"""Training runs end to end: exact resume, the run directory, the command line's bad-input answers."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from diffusers import DDPMScheduler, UNet2DModel
+from safetensors.torch import load_file
+
+from _tiny_data import write_tiny_dataset
+from datagen.schema import InputError
+from diffusion.__main__ import main
+from diffusion.run import load_run
+from diffusion.train import StepBatchSampler, TrainConfig, resume_config, train
+
+FAST = dict(preset="tiny", batch_size=16, lr=1e-3, val_every=3, log_every=1, progress=False, val_windows=32)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    # 8 runs -> 7 train runs x 11 windows = 77 windows: 4 steps per epoch at batch 16
+    return write_tiny_dataset(tmp_path_factory.mktemp("r") / "d.h5", runs=8, steps=12, grid=8, setpoints=True)
+
+
+def _weights(run_dir):
+    return {f: load_file(run_dir / f) for f in ("checkpoint/unet.safetensors", "checkpoint/ema.safetensors",
+                                                "unet/diffusion_pytorch_model.safetensors")}
+
+
+def test_sampler_order_is_a_function_of_seed_and_step():
+    full = StepBatchSampler(77, 16, seed=5)
+    it = iter(full)
+    first = [next(it) for _ in range(10)]
+    it = iter(StepBatchSampler(77, 16, seed=5, start_step=6))  # mid-epoch 1
+    assert [next(it) for _ in range(4)] == first[6:]
+    assert sorted(sum(first[:4], [])) == sorted(set(sum(first[:4], [])))  # no repeat inside an epoch
+    assert first[:4] != first[4:8]  # a fresh permutation each epoch
+    two = [StepBatchSampler(77, 8, seed=5, rank=r, world=2).batch_at(1) for r in (0, 1)]
+    assert two[0] + two[1] == first[1]  # two processes split the global batch
+    with pytest.raises(InputError, match="fewer than one batch"):
+        StepBatchSampler(10, 16, seed=0)
+
+
+@pytest.mark.parametrize("mode", ["fixed-target", "noisy-target"])
+def test_resume_equals_an_uninterrupted_run(tmp_path, data, mode):
+    whole = train(TrainConfig(data=str(data), out=str(tmp_path / "whole"), mode=mode, steps=7, checkpoint_every=3, **FAST))
+    part = train(TrainConfig(data=str(data), out=str(tmp_path / "part"), mode=mode, steps=3, checkpoint_every=3, **FAST))
+    assert part.step == 3
+    resumed = train(resume_config(tmp_path / "part", {"steps": 7}))  # resumes mid-epoch (4 steps per epoch)
+    assert resumed.start_step == 3 and resumed.step == 7
+    a, b = _weights(tmp_path / "whole"), _weights(tmp_path / "part")
+    for f in a:
+        assert a[f].keys() == b[f].keys()
+        for k in a[f]:
+            torch.testing.assert_close(a[f][k], b[f][k], rtol=1e-6, atol=1e-7, msg=f"{f}:{k}")
+    assert resumed.val_loss == pytest.approx(whole.val_loss, rel=1e-5)
+    # the EMA differs from the raw weights (it is the EMA that the run directory holds)
+    raw, ema = a["checkpoint/unet.safetensors"], a["unet/diffusion_pytorch_model.safetensors"]
+    assert max((raw[k] - ema[k]).abs().max().item() for k in raw) > 1e-4
+    lines = [json.loads(ln) for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    assert [ln["step"] for ln in lines] == list(range(1, 8))
+    assert set(lines[0]) == {"step", "train_loss", "val_loss", "lr", "seconds"}
+    with pytest.raises(InputError, match="was trained with mode='fixed-target'|was trained with mode='noisy-target'"):
+        resume_config(tmp_path / "part", {"steps": 9, "mode": "full"})
+
+
+def test_run_directory_round_trips(tmp_path, data):
+    res = train(TrainConfig(data=str(data), out=str(tmp_path / "run"), mode="fixed-target", steps=4,
+                            checkpoint_every=4, target="mix", history=1, **FAST))
+    run = load_run(res.run_dir)
+    cfg = run.config
+    assert cfg["run_schema"] == 1 and cfg["mode"] == "fixed-target" and cfg["step"] == 4
+    assert cfg["channels"] == ["s_prev", "a_prev", "s", "a", "s_next", "s_prev2", "a_prev2"]
+    assert cfg["known"] == ["s_prev", "a_prev", "s", "s_next", "s_prev2", "a_prev2"]
+    assert cfg["target"] == "mix" and cfg["history"] == 1 and cfg["grid"] == 8 and cfg["preset"] == "tiny"
+    assert len(cfg["norm"]["mean"]) == 7 and cfg["step_p95"] > 0 and cfg["noisy_target_max_ratio"] == 0.5
+    assert "torch" in cfg["versions"] and cfg["config"]["seed"] == 0
+    assert not run.unet.training and isinstance(run.scheduler, DDPMScheduler)
+    assert run.scheduler.config.num_train_timesteps == 1000
+    # from_pretrained alone gives the same (EMA) weights
+    plain = UNet2DModel.from_pretrained(res.run_dir / "unet")
+    ema = load_file(res.run_dir / "checkpoint" / "ema.safetensors")
+    for name, p in plain.named_parameters():
+        assert torch.equal(p, dict(run.unet.named_parameters())[name]) and torch.equal(p, ema[name])
+    x = torch.randn(3, 7, 8, 8)
+    torch.testing.assert_close(run.denormalize(run.normalize(x)), x)
+    assert torch.equal(run.known_mask, torch.tensor([True, True, True, False, True, True, True]))
+    with torch.no_grad():
+        assert run.unet(run.normalize(x), torch.tensor([10, 500, 999])).sample.shape == (3, 7, 8, 8)
+
+
+def test_tampered_or_missing_weights_are_refused(tmp_path, data):
+    res = train(TrainConfig(data=str(data), out=str(tmp_path / "run"), steps=1, checkpoint_every=1, **FAST))
+    weights = res.run_dir / "unet" / "diffusion_pytorch_model.safetensors"
+    raw = bytearray(weights.read_bytes())
+    raw[-5] ^= 0xFF  # one float of the last tensor
+    weights.write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="does not match the weights_sha256"):
+        load_run(res.run_dir)
+    weights.unlink()
+    with pytest.raises(InputError, match="missing"):
+        load_run(res.run_dir)
+    with pytest.raises(InputError, match="not a training run"):
+        load_run(tmp_path)
+
+
+def _cli(capsys, *argv):
+    code = main(list(argv))
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, err
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path, data, capsys):
+    text = tmp_path / "notes.h5"
+    text.write_text("not a dataset\n")
+    out = str(tmp_path / "o")
+    cases = [
+        (["--data", str(tmp_path / "missing.h5")], "no such file"),
+        (["--data", str(text)], "not an HDF5 file"),
+        (["--data", str(data), "--preset", "paper"], "use --preset tiny or small"),
+        (["--data", str(data), "--mode", "half"], "invalid choice: 'half'"),
+        (["--data", str(data), "--known", "s,x"], "unknown channel 'x'"),
+        (["--data", str(data), "--known", "s_prev,a_prev,s,a,s_next"], "every channel is known"),
+        (["--data", str(data), "--batch-size", "500"], "fewer than one batch of 500"),
+        (["--data", str(data), "--history", "11"], "no window with history 11"),
+    ]
+    for extra, message in cases:
+        code, err = _cli(capsys, "train", "--out", out, "--steps", "2", "--no-progress", *extra)
+        assert code == 2 and len(err) == 1 and message in err[0], (extra, err)
+    code, err = _cli(capsys, "train", "--out", str(tmp_path / "never"), "--resume", "--steps", "3")
+    assert code == 2 and err == [f"error: {tmp_path / 'never'}: no such run directory"]
+
+
+def test_nan_loss_stops_with_exit_2_and_keeps_the_last_good_checkpoint(tmp_path, data, capsys, monkeypatch):
+    import diffusion.train as tr
+
+    real, calls = tr.diffusion_loss, []
+
+    def sometimes_nan(*args, **kwargs):
+        calls.append(1)
+        loss = real(*args, **kwargs)
+        return loss * float("nan") if len(calls) == 5 else loss
+
+    monkeypatch.setattr(tr, "diffusion_loss", sometimes_nan)
+    out = tmp_path / "nan"
+    code, err = _cli(capsys, "train", "--data", str(data), "--out", str(out), "--steps", "8", "--batch-size", "16",
+                     "--checkpoint-every", "2", "--log-every", "1", "--no-progress")
+    assert code == 2 and len(err) == 1
+    assert "loss became nan by step 5" in err[0] and "last good checkpoint (step 4)" in err[0]
+    assert json.loads((out / "run.json").read_text())["step"] == 4
+    run = load_run(out)
+    assert all(torch.isfinite(p).all() for p in run.unet.parameters())
+
+
+def test_command_line_trains_and_prints_a_summary(tmp_path, data):
+    """The real command in a subprocess: a tiny run, then its bad-input exit code."""
+    out = tmp_path / "cli"
+    res = subprocess.run([sys.executable, "-m", "diffusion", "train", "--data", str(data), "--out", str(out),
+                          "--mode", "full", "--steps", "3", "--batch-size", "16", "--no-progress"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert f"{out}: full tiny, steps 0->3, train loss" in res.stdout and "steps/s" in res.stdout
+    assert json.loads((out / "run.json").read_text())["mode"] == "full"
+    assert np.isfinite(json.loads((out / "run.json").read_text())["train_loss"])
+
+
+def test_refuses_to_overwrite_a_run(tmp_path, data, capsys):
+    out = tmp_path / "once"
+    assert _cli(capsys, "train", "--data", str(data), "--out", str(out), "--steps", "1", "--batch-size", "16",
+                "--no-progress")[0] == 0
+    code, err = _cli(capsys, "train", "--data", str(data), "--out", str(out), "--steps", "3")
+    assert code == 2 and len(err) == 1 and "already holds a run; add --resume" in err[0]
