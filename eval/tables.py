@@ -181,17 +181,18 @@ def run_generalisation(
 
 
 def baseline_controllers(family: str, topology: str = "independent", N: int = 8, *, seed: int = 0,
-                         tune_N: int | None = None) -> tuple[dict, dict]:
+                         tune_N: int | None = None, plant_kwargs: Mapping | None = None) -> tuple[dict, dict]:
     """Every baseline of issue 5, PID and LQR tuned for ``family``/``topology`` on training plants.
 
-    Returns ``(controllers, tunings)``: name -> controller in table order (zero, random, bang-bang, pid, lqr,
-    oracle) and name -> ``Tuning.to_dict()`` for the tuned ones.
+    ``plant_kwargs`` (dt, block, coupling, ... of ``make_plant``) shape the training plants; pass the same
+    ones as for the held-out plants. Returns ``(controllers, tunings)``: name -> controller in table order
+    (zero, random, bang-bang, pid, lqr, oracle) and name -> ``Tuning.to_dict()`` for the tuned ones.
     """
     from .tuning import tune_lqr, tune_pid
 
     tn = tune_N or N
-    pid = tune_pid(family, topology, tn, seed=seed)
-    lqr = tune_lqr(family, topology, tn, seed=seed)
+    pid = tune_pid(family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
+    lqr = tune_lqr(family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
     controllers = {
         "zero": ZeroController(),
         "random": RandomController(seed),
@@ -204,14 +205,14 @@ def baseline_controllers(family: str, topology: str = "independent", N: int = 8,
 
 
 def baseline_comparison(family: str, topology: str = "independent", N: int = 8, *, n_plants: int = 4,
-                        seed: int = 0, config: ClosedLoopConfig | None = None,
+                        seed: int = 0, config: ClosedLoopConfig | None = None, plant_kwargs: Mapping | None = None,
                         progress: Callable[[str], None] | None = None) -> tuple[Comparison, dict]:
     """Tune PID and LQR on training plants, then compare every baseline on ``n_plants`` held-out plants.
 
     Returns ``(Comparison, tunings)``.
     """
-    controllers, tunings = baseline_controllers(family, topology, N, seed=seed)
-    plants = heldout_plants(topology, N, family, n=n_plants, seed=seed)
+    controllers, tunings = baseline_controllers(family, topology, N, seed=seed, plant_kwargs=plant_kwargs)
+    plants = heldout_plants(topology, N, family, n=n_plants, seed=seed, **(plant_kwargs or {}))
     return compare(controllers, plants, config, progress=progress), tunings
 
 

@@ -61,6 +61,8 @@ class Tuning:
     config: ClosedLoopConfig
     tried: tuple = field(default=(), repr=False)
     """Every ``(params, score)`` evaluated, in order."""
+    plant_kwargs: dict = field(default_factory=dict)
+    """Extra ``make_plant`` arguments of the training plants (dt, block, coupling, ...)."""
 
     def controller(self):
         cls = {"pid": PIDController, "lqr": LQRController}[self.controller_name]
@@ -77,7 +79,8 @@ class Tuning:
             "N": self.N,
             "n_plants": self.n_plants,
             "plant_seed": self.plant_seed,
-            "plants": "eval.closedloop.training_plants(topology, N, family, n_plants, plant_seed)",
+            "plants": "eval.closedloop.training_plants(topology, N, family, n_plants, plant_seed, **plant_kwargs)",
+            "plant_kwargs": dict(self.plant_kwargs),
             "scenarios": list(self.config.scenarios),
             "episodes": self.config.episodes,
             "T": self.config.T,
@@ -146,7 +149,8 @@ def _tune(name, make, grid, start, family, topology, N, n_plants, seed, config, 
         ])
 
     params, score, tried = coordinate_search(objective, grid, start, sweeps)
-    return Tuning(name, params, score, family, topology, int(N), int(n_plants), int(seed), cfg, tuple(tried))
+    return Tuning(name, params, score, family, topology, int(N), int(n_plants), int(seed), cfg, tuple(tried),
+                  dict(plant_kwargs or {}))
 
 
 def tune_pid(
