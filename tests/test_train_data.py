@@ -127,3 +127,20 @@ def test_presets_fit_grid_or_name_one_that_does():
         check_grid("paper", 16)
     unet = make_unet("tiny", 9, 6)
     assert (unet.config.in_channels, unet.config.out_channels, unet.config.block_out_channels) == (9, 9, (32, 64))
+
+
+def test_reads_a_file_from_the_real_generator(tmp_path):
+    """datagen.generate's output (virtual `windows`, setpoints) passes the checks and gives its windows."""
+    from datagen.generate import GenerateConfig, generate
+
+    path = tmp_path / "gen.h5"
+    generate(GenerateConfig(topology="independent", family="gain", grid=4, runs=6, steps=6, seed=1,
+                            policy="setpoint", out=str(path)))
+    info = check_file(path)
+    assert (info.runs, info.steps, info.grid, info.has_setpoints) == (6, 6, 4, True)
+    d = load_data(path, target="s_next")
+    with h5py.File(path, "r") as f:
+        W = f["windows"][...]
+    r, t = d.train.index(np.arange(len(d.train)))
+    assert np.array_equal(d.train.__getitems__(np.arange(len(d.train))).numpy(), W[r * 5 + (t - 1)])
+    assert load_data(path).target == "setpoint"

@@ -1,0 +1,134 @@
+"""Training throughput: the project's loop (``diffusion.train``) against a bare diffusers loop (DESIGN §7).
+
+    python -m diffusion.bench_train [--quick] [--out bench.json]
+    from diffusion.bench_train import run_bench; run_bench(quick=True)
+
+Per preset, in one process run and alternating (so both see the same machine load): ``train`` on a
+generated independent-``gain`` dataset (mode fixed-target, validation only at the end, one checkpoint at the
+end), and the bare loop of diffusers' unconditional-training example (``add_noise``, ``UNet2DModel``, MSE,
+backward, gradient clipping, AdamW, ``EMAModel``) on the same model, batch size and optimiser with batches
+drawn from an in-memory tensor. Reported: median seconds per step of each (the first step of each repeat is
+warm-up and left out), the project's overhead = median_project / median_bare - 1 (target <= 5%), its
+loop-level steps/s (including logging, validation and the final checkpoint), and the share of its step time
+spent waiting for data. These machines are noisy: read medians and ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["run_bench", "bare_loop"]
+
+_GRID = {"tiny": 16, "small": 16, "paper": 32}
+
+
+def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_size: int, steps: int, *,
+              lr: float = 1e-4, seed: int = 0) -> list[float]:
+    """Seconds per step of a bare diffusers DDPM loop on windows ``batch`` ((M, C, N, N), normalised)."""
+    from diffusers import DDPMScheduler
+    from diffusers.training_utils import EMAModel
+
+    from .presets import make_unet
+
+    data = torch.as_tensor(batch)
+    torch.manual_seed(seed)
+    model = make_unet(preset, data.shape[1], grid)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-2)
+    ema = EMAModel(model.parameters(), decay=0.9999, foreach=True)
+    sched = DDPMScheduler(num_train_timesteps=1000)
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        x0 = data[torch.randint(0, len(data), (batch_size,))]
+        noise = torch.randn_like(x0)
+        t = torch.randint(0, 1000, (batch_size,))
+        pred = model(sched.add_noise(x0, noise, t), t).sample
+        loss = torch.nn.functional.mse_loss(pred, noise)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        ema.step(model.parameters())
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, steps: int | None = None,
+              repeats: int | None = None, batch_size: int = 64) -> dict:
+    """Time both loops per preset; returns a JSON-able dict (see the module docstring)."""
+    from datagen.generate import GenerateConfig, generate
+    from datagen.schema import package_versions
+
+    from .data import load_data
+    from .train import TrainConfig, train
+
+    presets = presets or (("tiny",) if quick else ("tiny", "small", "paper"))
+    steps = steps or (8 if quick else 30)
+    repeats = repeats or (1 if quick else 3)
+    out = {"threads": torch.get_num_threads(), "device": "cpu", "batch_size": batch_size, "steps": steps,
+           "repeats": repeats, "mode": "fixed-target", "versions": package_versions(), "presets": {}}
+    with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
+        tmp = Path(tmp)
+        for preset in presets:
+            grid = 8 if quick else _GRID[preset]
+            path = tmp / f"gain{grid}.h5"
+            if not path.exists():
+                generate(GenerateConfig(topology="independent", family="gain", grid=grid, runs=64, steps=20,
+                                        seed=0, out=str(path)))
+            data = load_data(path)
+            x = data.train.__getitems__(np.arange(len(data.train)))
+            x = (x - torch.tensor(data.mean, dtype=torch.float32).view(1, -1, 1, 1)) / torch.tensor(
+                data.std, dtype=torch.float32).view(1, -1, 1, 1)
+            proj, bare, loop_rate, waits = [], [], [], []
+            for r in range(repeats):
+                bare += bare_loop(preset, grid, x, batch_size, steps)[1:]
+                res = train(TrainConfig(data=str(path), out=str(tmp / f"{preset}_{r}"), preset=preset, steps=steps,
+                                        batch_size=batch_size, checkpoint_every=steps, val_every=0, progress=False,
+                                        val_windows=batch_size))
+                proj.append(res.step_seconds_median)
+                loop_rate.append(res.steps_per_s)
+                waits.append(res.data_wait_share)
+            p, b = float(np.median(proj)), float(np.median(bare))
+            out["presets"][preset] = {
+                "grid": grid, "project_step_s": p, "bare_step_s": b, "project_steps_per_s": 1 / p,
+                "bare_steps_per_s": 1 / b, "overhead": p / b - 1, "project_loop_steps_per_s": float(np.median(loop_rate)),
+                "data_wait_share": float(np.median(waits)),
+            }
+    return out
+
+
+def _table(res: dict) -> str:
+    rows = [f"threads {res['threads']}, batch {res['batch_size']}, {res['steps']} steps x {res['repeats']} repeats, "
+            f"mode {res['mode']}",
+            "preset  N   project steps/s  bare steps/s  overhead  loop steps/s  data wait"]
+    for name, r in res["presets"].items():
+        rows.append(f"{name:<7} {r['grid']:<3} {r['project_steps_per_s']:>15.2f} {r['bare_steps_per_s']:>13.2f} "
+                    f"{100 * r['overhead']:>8.1f}% {r['project_loop_steps_per_s']:>13.2f} {100 * r['data_wait_share']:>9.2f}%")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m diffusion.bench_train", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny preset only, N=8, a few steps")
+    parser.add_argument("--presets", help="comma-separated presets (default tiny,small,paper)")
+    parser.add_argument("--steps", type=int, help="steps per loop and repeat")
+    parser.add_argument("--repeats", type=int, help="alternating repeats")
+    parser.add_argument("--out", help="also write the result as JSON here")
+    args = parser.parse_args(argv)
+    res = run_bench(args.quick, presets=tuple(args.presets.split(",")) if args.presets else None, steps=args.steps,
+                    repeats=args.repeats)
+    print(_table(res))
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
