@@ -131,6 +131,8 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
         x = sample(run.unet, run.scheduler, x0, mask, mode=run.mode, config=scfg, conditioning=conditioning,
                    generator=gen, shape=(hi - lo, C, grid, grid))
         generated[lo:hi] = run.denormalize(x).cpu().numpy()
+        if true is not None:  # known channels exactly as given (not through normalise/de-normalise rounding)
+            generated[lo:hi, mask.numpy()] = true[lo:hi, mask.numpy()]
     seconds = time.perf_counter() - t0
     actions = [i for i, c in enumerate(channels) if (c == "a" or c.startswith("a_prev")) and c not in known]
     generated[:, actions] = np.clip(generated[:, actions], -1.0, 1.0)
