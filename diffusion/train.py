@@ -254,7 +254,7 @@ def _rank_seed(seed: int, rank: int) -> int:
     return int(np.random.SeedSequence([seed, rank, 0x7A]).generate_state(1)[0])
 
 
-def _save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds) -> None:
+def _save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds, cpu_seconds) -> None:
     """checkpoint/: unet.safetensors, ema.safetensors, optimizer.pt, state.pt, rng_rank<r>.pt (weights_only-safe)."""
     tmp = ckpt.with_name(f".{ckpt.name}.tmp")
     if accelerator.is_main_process:
@@ -269,7 +269,7 @@ def _save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, ge
         save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
         torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
         ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
-        torch.save({"step": step, "seconds": seconds, "world_size": accelerator.num_processes,
+        torch.save({"step": step, "seconds": seconds, "cpu_seconds": cpu_seconds, "world_size": accelerator.num_processes,
                     "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
@@ -277,7 +277,7 @@ def _save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, ge
     accelerator.wait_for_everyone()
 
 
-def _load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float]:
+def _load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float, float]:
     needed = ["unet.safetensors", "ema.safetensors", "optimizer.pt", "state.pt", f"rng_rank{accelerator.process_index}.pt"]
     missing = [n for n in needed if not (ckpt / n).is_file()]
     if missing:
@@ -301,7 +301,7 @@ def _load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, ge
         raise
     except Exception as exc:  # a damaged checkpoint: say so in one line
         raise InputError(f"{ckpt}: cannot resume from this checkpoint ({' '.join(str(exc).split())[:200]})") from None
-    return int(state["step"]), float(state["seconds"])
+    return int(state["step"]), float(state["seconds"]), float(state.get("cpu_seconds", 0.0))
 
 
 def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int, train_loss, val_loss) -> dict:
@@ -377,9 +377,9 @@ def train(cfg: TrainConfig) -> TrainResult:
     kmask_d, lmask_d = kmask.to(device), lmask.to(device)
 
     ckpt, metrics_path = out / "checkpoint", out / "metrics.jsonl"
-    start, seconds0 = 0, 0.0
+    start, seconds0, cpu0 = 0, 0.0, 0.0
     if cfg.resume:
-        start, seconds0 = _load_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen)
+        start, seconds0, cpu0 = _load_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen)
         if start >= cfg.steps:
             raise InputError(f"{out} is already at step {start}; resume with --steps larger than {start}")
     out.mkdir(exist_ok=True)
@@ -400,7 +400,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.mode}", dynamic_ncols=True,
                disable=not (cfg.progress and accelerator.is_main_process))
     metrics = open(metrics_path, "a") if accelerator.is_main_process else None
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     step_times, waits = [], []
     loss_sum, loss_n = torch.zeros((), device=device), 0
     train_loss = val_loss = None
@@ -445,10 +445,11 @@ def train(cfg: TrainConfig) -> TrainResult:
                 ema.copy_to(ema_unet.parameters())
                 val_loss = _val_loss(ema_unet, val, lmask_d)
             seconds = seconds0 + time.perf_counter() - t_start
+            cpu_seconds = cpu0 + time.process_time() - c_start
             lr = lr_sched.get_last_lr()[0]
             if metrics is not None:
                 row = {"step": done, "train_loss": train_loss, "val_loss": val_loss if do_val else None,
-                       "lr": lr, "seconds": round(seconds, 3)}
+                       "lr": lr, "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3)}
                 metrics.write(json.dumps(row) + "\n")
                 metrics.flush()
                 if writer is not None:
@@ -458,7 +459,7 @@ def train(cfg: TrainConfig) -> TrainResult:
                         writer.add_scalar("val_loss", val_loss, done)
             bar.set_postfix(loss=f"{train_loss:.4f}", **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
             if do_ckpt:
-                _save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds)
+                _save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds, cpu_seconds)
                 if accelerator.is_main_process:
                     ema.copy_to(ema_unet.parameters())
                     save_run(out, ema_unet, scheduler, _meta(cfg, data, known, done, train_loss, val_loss))

@@ -62,7 +62,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, data, mode):
     assert max((raw[k] - ema[k]).abs().max().item() for k in raw) > 1e-4
     lines = [json.loads(ln) for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert [ln["step"] for ln in lines] == list(range(1, 8))
-    assert set(lines[0]) == {"step", "train_loss", "val_loss", "lr", "seconds"}
+    assert set(lines[0]) == {"step", "train_loss", "val_loss", "lr", "seconds", "cpu_seconds"}
     with pytest.raises(InputError, match="was trained with mode='fixed-target'|was trained with mode='noisy-target'"):
         resume_config(tmp_path / "part", {"steps": 9, "mode": "full"})
 
@@ -155,16 +155,23 @@ def test_nan_loss_stops_with_exit_2_and_keeps_the_last_good_checkpoint(tmp_path,
     assert all(torch.isfinite(p).all() for p in run.unet.parameters())
 
 
-def test_command_line_trains_and_prints_a_summary(tmp_path, data):
-    """The real command in a subprocess: a tiny run, then its bad-input exit code."""
+def test_command_line_trains_and_prints_a_summary(tmp_path, data, capsys):
     out = tmp_path / "cli"
-    res = subprocess.run([sys.executable, "-m", "diffusion", "train", "--data", str(data), "--out", str(out),
-                          "--mode", "full", "--steps", "3", "--batch-size", "16", "--no-progress"],
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    assert f"{out}: full tiny, steps 0->3, train loss" in res.stdout and "steps/s" in res.stdout
-    assert json.loads((out / "run.json").read_text())["mode"] == "full"
-    assert np.isfinite(json.loads((out / "run.json").read_text())["train_loss"])
+    code = main(["train", "--data", str(data), "--out", str(out), "--mode", "full", "--steps", "3",
+                 "--batch-size", "16", "--no-progress"])
+    printed = capsys.readouterr().out
+    assert code == 0
+    assert f"{out}: full tiny, steps 0->3, train loss" in printed and "steps/s" in printed
+    rj = json.loads((out / "run.json").read_text())
+    assert rj["mode"] == "full" and np.isfinite(rj["train_loss"])
+
+
+def test_real_command_exits_2_with_one_line(tmp_path):
+    """``python -m diffusion`` in a subprocess: bad input is exit code 2 and one stderr line, no traceback."""
+    res = subprocess.run([sys.executable, "-m", "diffusion", "train", "--data", str(tmp_path / "none.h5"),
+                          "--out", str(tmp_path / "o"), "--steps", "3"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.strip() == f"error: {tmp_path / 'none.h5'}: no such file"
 
 
 def test_refuses_to_overwrite_a_run(tmp_path, data, capsys):
