@@ -96,6 +96,7 @@ class Plant:
     cell_A (K, n, n), cell_B (K, n, m), cell_C (K, q, n), cell_D (K, q, m) : discrete cell matrices.
     W : (K·m, K·q) CSR, ``u = M a + W y`` on stacked cell inputs/outputs.
     Abar (n_x, n_x), Bbar (n_x, N²), Cbar (N², n_x) : CSR closed-grid matrices.
+    ops : (Abar, Bbar, Cbar) as used by ``step``: each the CSR matrix, or a dense array when over 25% full.
     n_x : int, total state size ``K·n``.
     coupling, boundary : coupling gain used and diffusion boundary.
     radius : spectral radius of ``Abar``; ``stability`` says whether the coupling was rescaled.
@@ -112,6 +113,10 @@ class Plant:
         self.coupling, self.boundary = float(coupling), boundary
         self.Abar, self.Bbar, self.Cbar = assemble(self.cell_A, self.cell_B, self.cell_C, self.W, self.N, self.block)
         self.n_x = self.Abar.shape[0]
+        # operators of step(): CSR, or a dense array where a matrix is dense anyway (mimo), since BLAS beats
+        # sparse products there
+        self.ops = tuple(m.toarray() if m.nnz > 0.25 * m.shape[0] * m.shape[1] else m
+                         for m in (self.Abar, self.Bbar, self.Cbar))
         self.radius = spectral_radius(self.Abar) if radius is None else float(radius)
         self.stability = stability or f"spectral radius {self.radius:.4f}"
 
@@ -133,25 +138,30 @@ class Plant:
         a = np.asarray(a, dtype=float).reshape(-1, self.N * self.N)
         return np.ascontiguousarray(self._steady_lu.solve(np.asarray(self.Bbar @ a.T)).T)
 
-    def reset(self, batch: int, rng=None, state_block: int = 1) -> np.ndarray:
-        """Initial states of ``batch`` runs, (batch, n_x) float64.
+    def initial_actions(self, batch: int, rng=None, state_block: int = 1) -> np.ndarray:
+        """The constant action fields ``reset`` starts runs at rest under, (batch, N, N) float64.
 
-        Each run starts at rest at the steady state of a constant random action field, uniform in
-        [-1, 1] and drawn on the coarse ``(N/state_block)²`` grid then repeated over blocks (the state
-        division of DESIGN §2). So ``s_0`` lies within the reachable range and is consistent with the
-        coupling.
+        Uniform in [-1, 1], drawn on the coarse ``(N/state_block)²`` grid and repeated over blocks.
         """
         sb = check_block(state_block, self.N, "state block")
         rng = np.random.default_rng(rng)
         side = self.N // sb
         coarse = rng.uniform(-1.0, 1.0, (batch, side, side))
-        a0 = np.repeat(np.repeat(coarse, sb, axis=1), sb, axis=2)
-        return self.steady_state(a0)
+        return np.repeat(np.repeat(coarse, sb, axis=1), sb, axis=2)
+
+    def reset(self, batch: int, rng=None, state_block: int = 1) -> np.ndarray:
+        """Initial states of ``batch`` runs, (batch, n_x) float64.
+
+        Each run starts at rest at the steady state of a constant random action field
+        (``initial_actions``: uniform in [-1, 1] on the ``(N/state_block)²`` grid, the state division of
+        DESIGN §2). So ``s_0`` lies within the reachable range and is consistent with the coupling.
+        """
+        return self.steady_state(self.initial_actions(batch, rng, state_block))
 
     def output(self, x: np.ndarray) -> np.ndarray:
         """Grid outputs ``s = Cbar x``; x (B, n_x) -> (B, N, N)."""
         x = np.asarray(x, dtype=float)
-        return np.asarray(self.Cbar @ x.T).T.reshape(x.shape[0], self.N, self.N)
+        return np.asarray(self.ops[2] @ x.T).T.reshape(x.shape[0], self.N, self.N)
 
     def step(self, x: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One step of every run: ``x' = Abar x + Bbar a``, ``s' = Cbar x'``.
@@ -167,7 +177,8 @@ class Plant:
         """
         x = np.asarray(x, dtype=float)
         a = np.asarray(a, dtype=float).reshape(x.shape[0], self.N * self.N)
-        x_next = np.ascontiguousarray((self.Abar @ x.T + self.Bbar @ a.T).T)
+        A, B, _ = self.ops
+        x_next = np.ascontiguousarray((A @ x.T + B @ a.T).T)
         return x_next, self.output(x_next)
 
     def to_control(self) -> "control.InterconnectedSystem":

@@ -51,17 +51,25 @@ _ORACLE_CACHE: "weakref.WeakKeyDictionary[Plant, tuple]" = weakref.WeakKeyDictio
 def block_uniform(rng: np.random.Generator, shape: tuple[int, ...], N: int, block: int, scale=None) -> np.ndarray:
     """Random values on the coarse ``(N/block)²`` grid, repeated over ``block × block`` blocks.
 
-    Uniform in [-1, 1] when ``scale`` is None, else normal with standard deviation ``scale``.
-    Returns ``shape + (N, N)`` float64.
+    Uniform in [-1, 1) when ``scale`` is None (drawn in float32, the precision actions are stored in, which
+    halves the cost of the largest draw of a run), else normal float64 with standard deviation ``scale``.
+    Returns ``shape + (N, N)``.
     """
     side = N // block
     size = tuple(shape) + (side, side)
-    coarse = rng.uniform(-1.0, 1.0, size) if scale is None else rng.normal(0.0, scale, size)
+    if scale is None:
+        coarse = rng.random(size, dtype=np.float32)
+        coarse *= 2.0
+        coarse -= 1.0
+    else:
+        coarse = rng.normal(0.0, scale, size)
+    if block == 1:
+        return coarse
     return np.repeat(np.repeat(coarse, block, axis=-2), block, axis=-1)
 
 
 def random_actions(rng: np.random.Generator, T: int, N: int, input_block: int = 1) -> np.ndarray:
-    """``random`` policy: (T, N, N) float64 uniform in [-1, 1] on the input-block grid."""
+    """``random`` policy: (T, N, N) float32 uniform in [-1, 1) on the input-block grid."""
     return block_uniform(rng, (T,), N, input_block)
 
 
@@ -71,7 +79,7 @@ def smooth_actions(rng: np.random.Generator, T: int, N: int, input_block: int = 
     The smoothed signal is divided by the kernel's L2 norm, which restores the standard deviation of the
     white input (1/sqrt(3)), then clipped to [-1, 1].
     """
-    white = block_uniform(rng, (T,), N, input_block)
+    white = block_uniform(rng, (T,), N, input_block).astype(np.float64)
     radius = int(4.0 * sigma + 0.5)
     kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
     kernel /= kernel.sum()
@@ -83,6 +91,8 @@ def _oracle_operators(plant: Plant):
     """(Cbar Abar, inverse) with inverse a (N²,) diagonal or a (N², N²) pseudo-inverse; cached per plant."""
     if plant not in _ORACLE_CACHE:
         CA = (plant.Cbar @ plant.Abar).tocsr()
+        if CA.nnz > 0.25 * CA.shape[0] * CA.shape[1]:
+            CA = CA.toarray()  # dense anyway (mimo): BLAS is faster
         if plant.topology != "mimo" and plant.block == 1:
             gain = (plant.cell_C @ plant.cell_B).reshape(-1)  # Cbar Bbar = diag(C_k B_k)
             inverse = 1.0 / gain
@@ -159,6 +169,7 @@ def rollout(
     actions: np.ndarray | None = None,
     setpoints: np.ndarray | None = None,
     noise: np.ndarray | None = None,
+    dtype=np.float64,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Simulate a batch of runs for T steps, open loop or tracking setpoints with the oracle.
 
@@ -174,26 +185,35 @@ def rollout(
         Schedule to track: ``a_0 = 0``, then ``a_t = clip(oracle(x_t, sp_{t+1}) + noise_t, -1, 1)``.
     noise : (B, T, N, N), optional
         Exploration noise added to the oracle's action (zero when None).
+    dtype : numpy dtype
+        Of the returned arrays (the simulation itself is float64; ``float32`` saves a copy when storing).
 
     Returns
     -------
-    states : (B, T+1, N, N) float64, ``s_0 … s_T``.
-    actions : (B, T, N, N) float64, ``a_0 … a_{T-1}``.
+    states : (B, T+1, N, N), ``s_0 … s_T``.
+    actions : (B, T, N, N), ``a_0 … a_{T-1}`` (the given array when open loop and of ``dtype``).
     """
     x = np.asarray(x0, dtype=float)
     B, N = x.shape[0], plant.N
-    states = np.empty((B, T + 1, N, N))
-    states[:, 0] = plant.output(x)
+    NN = N * N
+    states = np.empty((B, T + 1, N, N), dtype=dtype)
     closed = actions is None
     if closed:
         if setpoints is None:
             raise InputError("rollout needs either actions or setpoints")
-        actions = np.zeros((B, T, N, N))
+        actions = np.zeros((B, T, N, N), dtype=dtype)
+    flat_a = actions.reshape(B, T, NN)
+    flat_s = states.reshape(B, T + 1, NN)
+    # the state batch is kept as (n_x, B), C-contiguous: CSR @ contiguous dense is the fast sparse product
+    X = np.ascontiguousarray(x.T)
+    Aop, Bop, Cop = plant.ops
+    flat_s[:, 0] = (Cop @ X).T
     for t in range(T):
         if closed and t >= 1:
-            a = oracle_action(plant, x, setpoints[:, t + 1], clip=False)
+            a = oracle_action(plant, X.T, setpoints[:, t + 1], clip=False)
             if noise is not None:
                 a = a + noise[:, t]
             actions[:, t] = np.clip(a, -1.0, 1.0)
-        x, states[:, t + 1] = plant.step(x, actions[:, t])
+        X = Aop @ X + Bop @ np.asarray(flat_a[:, t], dtype=float).T
+        flat_s[:, t + 1] = (Cop @ X).T
     return states, actions

@@ -20,7 +20,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from .plant import Plant, make_plant
-from .policies import draw_episode, rollout, stack_episodes
+from .policies import draw_episode, rollout
 
 __all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "ShardRunner"]
 
@@ -74,16 +74,25 @@ def simulate_shard(cfg: dict, start: int, stop: int) -> dict[str, np.ndarray | i
     for p in np.unique(runs % P):
         plant = build_plant(cfg, int(p))
         idx = np.flatnonzero(runs % P == p)
-        x0s, episodes = [], []
-        for r in runs[idx]:  # per-run draws (cheap); the simulation below is batched
+        m = idx.size
+        a0 = np.empty((m, N, N))
+        batch: dict[str, np.ndarray] = {}
+        for i, r in enumerate(runs[idx]):  # per-run draws (cheap); the simulation below is batched
             rng = np.random.default_rng(run_seed(cfg["seed"], int(r)))
-            x0s.append(plant.reset(1, rng, state_block=cfg["state_block"])[0])
-            episodes.append(draw_episode(cfg["policy"], plant, T, rng, input_block=cfg["input_block"],
-                                         scenario=cfg["scenario"], noise=cfg["noise"],
-                                         smooth_sigma=cfg["smooth_sigma"]))
-        x0 = np.stack(x0s)
-        batch = stack_episodes(episodes)
-        states, actions = rollout(plant, x0, T, **batch)
+            a0[i] = plant.initial_actions(1, rng, state_block=cfg["state_block"])[0]
+            episode = draw_episode(cfg["policy"], plant, T, rng, input_block=cfg["input_block"],
+                                   scenario=cfg["scenario"], noise=cfg["noise"], smooth_sigma=cfg["smooth_sigma"])
+            for key, arr in episode.items():
+                if key not in batch:  # actions are stored as float32; setpoints and noise stay float64
+                    batch[key] = np.empty((m,) + arr.shape, np.float32 if key == "actions" else np.float64)
+                batch[key][i] = arr
+        x0 = plant.steady_state(a0)  # = plant.reset(...) run by run, in one sparse solve
+        states, actions = rollout(plant, x0, T, dtype=np.float32, **batch)
+        if P == 1:
+            out.update(states=states, actions=actions, x0=x0.astype(np.float32))
+            if "setpoints" in batch:
+                out["setpoints"] = batch["setpoints"].astype(np.float32)
+            continue
         for key, arr in (("states", states), ("actions", actions), ("x0", x0), ("setpoints", batch.get("setpoints"))):
             if arr is None:
                 continue
