@@ -139,13 +139,15 @@ def resume_config(out: str | os.PathLike, overrides: dict | None = None) -> Trai
 
     Overriding a field outside ``RESUMABLE_CHANGES`` with a different value raises ``InputError``.
     """
-    stored = _config_from_dict(read_run_json(Path(out))["config"])
+    run_json = read_run_json(Path(out))
+    stored = _config_from_dict(run_json["config"])
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     if overrides.get("known") is not None:
         overrides["known"] = tuple(overrides["known"])
     for key, value in overrides.items():
-        if key not in RESUMABLE_CHANGES and key != "out" and getattr(stored, key) != value:
-            raise InputError(f"{out} was trained with {key}={getattr(stored, key)!r}, not {value!r}; "
+        before = tuple(run_json["known"]) if key == "known" else getattr(stored, key, None)
+        if key not in RESUMABLE_CHANGES and key != "out" and before != value:
+            raise InputError(f"{out} was trained with {key.replace('_', '-')}={before!r}, not {value!r}; "
                              f"drop that option to resume, or start a new run")
     return replace(stored, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES}, out=str(out), resume=True)
 
@@ -313,7 +315,7 @@ def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int,
         "history": cfg.history, "seed": cfg.seed, "step": step, "train_loss": train_loss, "val_loss": val_loss,
         "data": {"path": data.path, "runs": data.info.runs, "steps": data.info.steps, "grid": data.grid,
                  "train_windows": len(data.train), "val_runs": data.val_runs.tolist()},
-        "config": {**asdict(cfg), "known": list(known)},
+        "config": asdict(cfg),
         "versions": package_versions(), "git_commit": git_commit(),
     }
 
@@ -348,6 +350,11 @@ def train(cfg: TrainConfig) -> TrainResult:
         raise InputError(f"{out} already holds a run; add --resume to continue it, or pick another --out")
     if not out.parent.is_dir():
         raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    if cfg.tensorboard:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise InputError("--tensorboard needs the tensorboard package: pip install 'setpoint-diffusion[tensorboard]'") from None
 
     accelerator = Accelerator(cpu=cfg.device == "cpu", mixed_precision=cfg.mixed_precision)
     device = accelerator.device
@@ -391,10 +398,6 @@ def train(cfg: TrainConfig) -> TrainResult:
                                          num_workers=cfg.num_workers, pin_memory=device.type == "cuda")
     writer = None
     if cfg.tensorboard and accelerator.is_main_process:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            raise InputError("--tensorboard needs the tensorboard package: pip install 'setpoint-diffusion[tensorboard]'") from None
         writer = SummaryWriter(str(out / "tensorboard"))
 
     bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.mode}", dynamic_ncols=True,

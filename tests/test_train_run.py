@@ -63,8 +63,9 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, data, mode):
     lines = [json.loads(ln) for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert [ln["step"] for ln in lines] == list(range(1, 8))
     assert set(lines[0]) == {"step", "train_loss", "val_loss", "lr", "seconds", "cpu_seconds"}
-    with pytest.raises(InputError, match="was trained with mode='fixed-target'|was trained with mode='noisy-target'"):
+    with pytest.raises(InputError, match=f"was trained with mode='{mode}', not 'full'"):
         resume_config(tmp_path / "part", {"steps": 9, "mode": "full"})
+    assert resume_config(tmp_path / "part", {"known": ("s_prev", "a_prev", "s", "s_next")}).known is None
 
 
 def test_run_directory_round_trips(tmp_path, data):
@@ -77,7 +78,7 @@ def test_run_directory_round_trips(tmp_path, data):
     assert cfg["known"] == ["s_prev", "a_prev", "s", "s_next", "s_prev2", "a_prev2"]
     assert cfg["target"] == "mix" and cfg["history"] == 1 and cfg["grid"] == 8 and cfg["preset"] == "tiny"
     assert len(cfg["norm"]["mean"]) == 7 and cfg["step_p95"] > 0 and cfg["noisy_target_max_ratio"] == 0.5
-    assert "torch" in cfg["versions"] and cfg["config"]["seed"] == 0
+    assert "torch" in cfg["versions"] and cfg["config"]["seed"] == 0 and cfg["config"]["known"] is None
     assert not run.unet.training and isinstance(run.scheduler, DDPMScheduler)
     assert run.scheduler.config.num_train_timesteps == 1000
     # from_pretrained alone gives the same (EMA) weights
@@ -180,3 +181,16 @@ def test_refuses_to_overwrite_a_run(tmp_path, data, capsys):
                 "--no-progress")[0] == 0
     code, err = _cli(capsys, "train", "--data", str(data), "--out", str(out), "--steps", "3")
     assert code == 2 and len(err) == 1 and "already holds a run; add --resume" in err[0]
+
+
+def test_tensorboard_is_optional(tmp_path, data, capsys):
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        code, err = _cli(capsys, "train", "--data", str(data), "--out", str(tmp_path / "tb"), "--steps", "1",
+                         "--batch-size", "16", "--tensorboard")
+        assert code == 2 and len(err) == 1 and "needs the tensorboard package" in err[0]
+        assert not (tmp_path / "tb").exists()
+    else:
+        train(TrainConfig(data=str(data), out=str(tmp_path / "tb"), steps=2, tensorboard=True, **FAST))
+        assert any((tmp_path / "tb" / "tensorboard").iterdir())
