@@ -177,7 +177,11 @@ def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random
     C = rng.standard_normal((n_io, n_states))
     dc = C @ np.linalg.solve(-A, B)
     C *= np.mean(GAIN_RANGE) / np.median(np.abs(dc).sum(axis=1))
-    return control.c2d(control.ss(A, B, C, np.zeros((n_io, n_io))), dt, method="zoh")
+    # ZOH is linear in B: Bd = (int_0^dt e^{A s} ds) B. So c2d the n-input system (A, I, C) (an expm of
+    # size 2n, not n + n_io: 1 s -> 10 ms at N = 32) and apply the integral to B; same matrices as
+    # c2d(ss(A, B, C, 0)) up to rounding (tests/test_datagen_plant.py checks it).
+    unit = control.c2d(control.ss(A, np.eye(n_states), C, np.zeros((n_io, n_states))), dt, method="zoh")
+    return control.ss(unit.A, np.asarray(unit.B) @ B, unit.C, np.zeros((n_io, n_io)), dt)
 
 
 def stack_cells(systems: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

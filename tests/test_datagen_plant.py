@@ -129,3 +129,23 @@ def test_same_seed_same_plant_and_sparse_csr():
     # the gain family's field is smooth in space: neighbours differ far less than random pairs
     g = (p1.cell_C[:, 0, 0] * p1.cell_B[:, 0, 0] / (1 - p1.cell_A[:, 0, 0])).reshape(8, 8)
     assert np.abs(np.diff(g, axis=1)).mean() < 0.5 * np.abs(g.ravel()[:, None] - g.ravel()[None, :]).mean()
+
+
+def test_mimo_zoh_equals_c2d_of_full_system():
+    """cells.mimo_system discretises (A, I, C) and applies the ZOH integral to B; same as c2d of (A, B, C)."""
+    import control
+
+    from datagen.cells import mimo_system
+
+    sys_d = mimo_system("second-order", 16, 8, 0.1, np.random.default_rng(0))
+    rng = np.random.default_rng(0)  # replay the draws of mimo_system to rebuild the continuous system
+    z, w = rng.uniform(0.3, 1.2, 4), rng.uniform(1.0, 5.0, 4)
+    Lam = np.zeros((8, 8))
+    for i in range(4):
+        Lam[2 * i:2 * i + 2, 2 * i:2 * i + 2] = [[0.0, w[i]], [-w[i], -2.0 * z[i] * w[i]]]
+    V, _ = np.linalg.qr(rng.standard_normal((8, 8)))
+    A, B = V @ Lam @ V.T, rng.standard_normal((8, 16))
+    ref = control.c2d(control.ss(A, B, np.eye(8), np.zeros((8, 16))), 0.1, method="zoh")
+    np.testing.assert_allclose(sys_d.A, ref.A, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(sys_d.B, ref.B, rtol=1e-10, atol=1e-13)
+    assert sys_d.dt == 0.1 and not np.any(sys_d.D)
