@@ -1,0 +1,238 @@
+"""``python -m eval report``: evaluate trained models offline and in closed loop, write the report.
+
+    python -m eval report --model runs/fixed --model runs/full --data data/heldout.h5 --out reports/x
+
+For each model: the three offline generation methods on held-out windows of ``--data`` (``eval.offline``).
+Then, closed loop, on fresh plants of the data's topology and family that no model or baseline saw
+(``eval.closedloop.heldout_plants``, the data file's dt, coupling and block): every model as a
+``DiffusionController`` beside every baseline (PID and LQR tuned on training plants), in the three setpoint
+scenarios, each score also as a ratio to the one-step oracle on the same episodes. ``--generalisation``
+adds the same comparison on every topology. Everything shown lands in ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from datagen.schema import InputError, provenance
+
+from . import figures
+from .report import write_report
+
+__all__ = ["ReportConfig", "add_report_arguments", "build_report", "evaluate"]
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """What ``eval report`` evaluates and how."""
+
+    models: tuple[str, ...]
+    """Run directories (``python -m diffusion train --out``)."""
+    data: str
+    """Held-out schema-1 dataset: its windows for offline scores; its topology, family, dt for the plants."""
+    out: str = "reports/x"
+    """Folder for report.html and metrics.json."""
+    episodes: int = 16
+    """Closed-loop episodes per plant and scenario."""
+    T: int = 50
+    """Steps per closed-loop episode."""
+    plants: int = 2
+    """Fresh held-out plants for closed loop."""
+    scenarios: tuple[str, ...] = ("zero", "constant", "varying")
+    """Setpoint scenarios (DESIGN §6)."""
+    sampler: str = "ddim"
+    """Sampler of the DDPM controllers and the offline generation."""
+    steps: int | None = 10
+    """Denoising steps (None: DDIM 10, DDPM full schedule)."""
+    samples: int = 1
+    """Samples per control step (median); DESIGN §8."""
+    governor: bool = False
+    """Reference governor on the DDPM controllers' requested setpoint (DESIGN §8)."""
+    offline_windows: int = 256
+    """Held-out windows for the offline methods (0: skip offline evaluation)."""
+    generalisation: bool = False
+    """Also run the closed-loop comparison on every topology (claim i)."""
+    baselines: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr")
+    """Baselines beside the oracle."""
+    seed: int = 0
+    """Seed of plants, episodes, sampling."""
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "ReportConfig":
+        models = tuple(m for spec in args.model for m in spec.split(",") if m)
+        return cls(models=models, data=args.data, out=args.out, episodes=args.episodes, T=args.T, plants=args.plants,
+                   scenarios=tuple(args.scenarios.split(",")), sampler=args.sampler, steps=args.steps,
+                   samples=args.samples, governor=args.governor, offline_windows=args.offline_windows,
+                   generalisation=args.generalisation, seed=args.seed)
+
+
+def add_report_arguments(p: argparse.ArgumentParser) -> None:
+    d = ReportConfig.__dataclass_fields__
+    p.add_argument("--model", action="append", required=True, help="run directory (repeat, or comma-separate)")
+    p.add_argument("--data", required=True, help="held-out dataset (HDF5, schema 1)")
+    p.add_argument("--out", default=d["out"].default)
+    p.add_argument("--episodes", type=int, default=d["episodes"].default)
+    p.add_argument("--T", type=int, default=d["T"].default)
+    p.add_argument("--plants", type=int, default=d["plants"].default)
+    p.add_argument("--scenarios", default="zero,constant,varying")
+    p.add_argument("--sampler", default="ddim", choices=("ddim", "ddpm"))
+    p.add_argument("--steps", type=int, default=d["steps"].default)
+    p.add_argument("--samples", type=int, default=d["samples"].default)
+    p.add_argument("--governor", action="store_true")
+    p.add_argument("--offline-windows", type=int, default=d["offline_windows"].default)
+    p.add_argument("--generalisation", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def _data_info(path: str) -> dict:
+    """Topology, family, N and plant settings of a dataset file (InputError when unreadable)."""
+    from diffusion.data import check_file
+
+    check_file(path)
+    with h5py.File(path, "r") as f:
+        attrs = dict(f.attrs)
+    cfg = json.loads(attrs.get("config", "{}"))
+    plant_kwargs = {"dt": float(attrs.get("dt", cfg.get("dt", 0.1)))}
+    for key, arg in (("coupling", "coupling"), ("boundary", "boundary"), ("subsystem_block", "block")):
+        if cfg.get(key) is not None:
+            plant_kwargs[arg] = cfg[key]
+    return {"topology": str(attrs["topology"]), "family": str(attrs["family"]), "N": int(attrs["N"]),
+            "plant_kwargs": plant_kwargs, "seed": int(attrs.get("seed", -1))}
+
+
+def _loss_curve(run_dir: Path) -> dict:
+    curve = {"step": [], "train_loss": [], "val_loss": []}
+    path = run_dir / "metrics.jsonl"
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            rec = json.loads(line)
+            curve["step"].append(rec["step"])
+            curve["train_loss"].append(rec.get("train_loss"))
+            curve["val_loss"].append(rec.get("val_loss"))
+    return curve
+
+
+def _model_names(models: tuple[str, ...]) -> dict[str, str]:
+    """``ddpm-<mode>`` per model, or the run folder's name where modes repeat."""
+    from diffusion.run import read_run_json
+
+    modes = {m: read_run_json(Path(m))["mode"] for m in models}
+    counts = {v: list(modes.values()).count(v) for v in modes.values()}
+    return {m: f"ddpm-{modes[m]}" if counts[modes[m]] == 1 else f"ddpm-{Path(m).name}" for m in models}
+
+
+def _controllers(cfg: ReportConfig, names: dict[str, str]) -> dict:
+    from diffusion import DiffusionController
+
+    return {name: DiffusionController.from_pretrained(m, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
+                                                      seed=cfg.seed, governor=cfg.governor)
+            for m, name in names.items()}
+
+
+def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
+    """Run every evaluation of ``cfg``; returns ``(metrics, figures)`` (JSON-ready dict, name -> PNG bytes)."""
+    from .closedloop import ClosedLoopConfig, compare, heldout_plants
+    from .tables import TOPOLOGIES, baseline_controllers, run_generalisation
+
+    if not cfg.models:
+        raise InputError("give at least one --model")
+    info = _data_info(cfg.data)
+    names = _model_names(cfg.models)
+    figs: dict[str, bytes] = {}
+    metrics: dict = {
+        "summary": (f"{len(cfg.models)} model(s) on held-out {info['topology']} `{info['family']}` plants, "
+                    f"N = {info['N']}; closed loop: {cfg.plants} fresh plants × {cfg.episodes} episodes × "
+                    f"{cfg.T} steps per scenario; {cfg.sampler} {cfg.steps} steps, {cfg.samples} sample(s)"
+                    f"{', governor' if cfg.governor else ''}."),
+        "provenance": provenance(cfg.seed, asdict(cfg)),
+        "data": info,
+        "models": {},
+    }
+    curves = {}
+    for m, name in names.items():
+        from diffusion.run import read_run_json
+
+        rj = read_run_json(Path(m))
+        metrics["models"][name] = {"run": str(m), "mode": rj["mode"], "preset": rj.get("preset"),
+                                   "target": rj.get("target"), "history": rj.get("history", 0),
+                                   "step": rj.get("step"), "known": rj.get("known")}
+        curves[name] = _loss_curve(Path(m))
+        metrics["models"][name]["loss_curve"] = curves[name]
+    if any(c["step"] for c in curves.values()):
+        figs["loss"] = figures.loss_curves_png(curves)
+
+    if cfg.offline_windows > 0:
+        from .offline import offline_evaluation
+
+        metrics["offline"] = {}
+        for m, name in names.items():
+            progress(f"offline: {name}")
+            res = offline_evaluation(m, cfg.data, windows=cfg.offline_windows, sampler=cfg.sampler, steps=cfg.steps,
+                                     seed=cfg.seed)
+            channels = res.pop("channels")
+            metrics["offline"][name] = {k: v for k, v in res.items() if isinstance(v, dict)}
+            for method, r in metrics["offline"][name].items():
+                key = "corr_structure" if method == "complete" else "corr"
+                figs[f"corr-{name}-{method}"] = figures.correlation_heatmap_png(r[key], channels, f"{name}: {method}")
+
+    baselines, tunings = baseline_controllers(info["family"], info["topology"], info["N"], seed=cfg.seed)
+    baselines = {k: v for k, v in baselines.items() if k in cfg.baselines or k == "oracle"}
+    metrics["tunings"] = tunings
+    ddpm = _controllers(cfg, names)
+    ctls = {**ddpm, **baselines}
+    cl_cfg = ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed, keep_traces=True)
+    plants = heldout_plants(info["topology"], info["N"], info["family"], n=cfg.plants, seed=cfg.seed,
+                            **info["plant_kwargs"])
+    cmp = compare(ctls, plants, cl_cfg, progress=lambda s: progress(f"closed loop: {s}"))
+    set_name = f"{info['topology']}/{info['family']}"
+    metrics["closed_loop"] = {set_name: cmp.to_dict()}
+    figs["band-reward"] = figures.band_reward_boxplot_png(cmp.rewards())
+    figs["traces"], figs["snapshots"] = _episode_figures(cmp, next(iter(ddpm)) if ddpm else "oracle")
+
+    if cfg.generalisation:
+        metrics["generalisation"] = {}
+        for name, ctl in ddpm.items():
+            gen = run_generalisation({name: ctl, "oracle": baselines["oracle"]}, info["family"], info["N"],
+                                     trained_on=info["topology"], topologies=TOPOLOGIES, n_plants=cfg.plants,
+                                     seed=cfg.seed, config=ClosedLoopConfig(scenarios=cfg.scenarios,
+                                                                            episodes=cfg.episodes, T=cfg.T,
+                                                                            seed=cfg.seed),
+                                     progress=lambda s: progress(f"generalisation: {s}"))
+            metrics["generalisation"][name] = {topo: {sc: {k: v for k, v in d[name].items() if k != "band_rewards"}
+                                                      for sc, d in c.to_dict().items()} for topo, c in gen.items()}
+    return metrics, figs
+
+
+def _episode_figures(cmp, controller: str) -> tuple[bytes, bytes]:
+    """Tracking traces of three cells of episode 0 (varying scenario if run) and grid snapshots of one controller."""
+    scenario = "varying" if "varying" in cmp.results else cmp.scenarios[-1]
+    by = cmp.results[scenario]
+    tr = by[controller].traces
+    N = tr["s"].shape[-1]
+    cells = [(0, 0), (N // 2, N // 3), (N - 1, N - 1)]
+    traces = {c: {"s": [r.traces["s"][0, :, i, j].tolist() for i, j in cells],
+                  "sp": [r.traces["sp"][0, :, i, j].tolist() for i, j in cells]} for c, r in by.items()
+              if c in (controller, "oracle", "pid", "bang-bang")}
+    T = tr["a"].shape[1]
+    times = sorted({1, T // 4, T // 2, T - 1})
+    s, a, sp = tr["s"][0], tr["a"][0], tr["sp"][0]
+    frames = {"s": [s[t] for t in times], f"a ({controller})": [a[t] for t in times],
+              "setpoint": [sp[t] for t in times], "error s - sp": [s[t] - sp[t] for t in times]}
+    return (figures.tracking_traces_png(traces, [f"{i},{j}" for i, j in cells]),
+            figures.grid_snapshots_png(frames, times))
+
+
+def build_report(cfg: ReportConfig, progress=print) -> Path:
+    """Evaluate as ``cfg`` says and write ``report.html`` + ``metrics.json`` to ``cfg.out``; returns the page."""
+    out = Path(cfg.out)
+    if not out.parent.is_dir() and str(out.parent):
+        raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    metrics, figs = evaluate(cfg, progress=progress)
+    return write_report(out, metrics, figs)
