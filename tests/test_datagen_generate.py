@@ -140,3 +140,16 @@ def test_bad_config_writes_nothing(tmp_path):
         generate(_cfg(tmp_path))
     generate(_cfg(tmp_path, overwrite=True, seed=9))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5"]  # no temporary left behind
+
+
+def test_dask_scheduler_address(tmp_path):
+    """--scheduler ADDRESS: shards go to an already running cluster; arrays as with one local worker."""
+    from dask.distributed import LocalCluster
+
+    kw = dict(topology="independent", family="gain", runs=10, steps=6, shard_runs=3)
+    ref = _arrays(generate(_cfg(tmp_path, "ref.h5", **kw))["path"])
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        got = _arrays(generate(_cfg(tmp_path, "sched.h5", executor="dask", scheduler=cluster.scheduler_address,
+                                    **kw))["path"])
+    for k in ref:
+        assert np.array_equal(ref[k], got[k]), k
