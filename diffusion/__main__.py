@@ -88,6 +88,8 @@ def _train_command(args) -> int:
             raise InputError("--data is required (unless --resume)")
         cfg = TrainConfig(out=args.out, **given)
     r = train(cfg)
+    if not r.main_process:
+        return 0
     fmt = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
     print(f"{r.run_dir}: {cfg.mode} {cfg.preset}, steps {r.start_step}->{r.step}, train loss {fmt(r.train_loss)}, "
           f"val loss {fmt(r.val_loss)}, {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%")

@@ -124,6 +124,7 @@ class TrainResult:
     step_seconds_median: float
     data_wait_share: float
     seconds: float
+    main_process: bool = True
 
 
 def _config_from_dict(d: dict) -> TrainConfig:
@@ -356,7 +357,9 @@ def train(cfg: TrainConfig) -> TrainResult:
         except ImportError:
             raise InputError("--tensorboard needs the tensorboard package: pip install 'setpoint-diffusion[tensorboard]'") from None
 
-    accelerator = Accelerator(cpu=cfg.device == "cpu", mixed_precision=cfg.mixed_precision)
+    has_accelerator = torch.cuda.is_available() or bool(getattr(torch, "accelerator", None) and torch.accelerator.is_available())
+    # cpu=True also when there is no accelerator: accelerate then runs torchrun-launched processes as MULTI_CPU (gloo)
+    accelerator = Accelerator(cpu=cfg.device == "cpu" or not has_accelerator, mixed_precision=cfg.mixed_precision)
     device = accelerator.device
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction,
                      seed=cfg.seed, in_memory={"auto": "auto", "yes": True, "no": False}[cfg.in_memory])
@@ -484,5 +487,5 @@ def train(cfg: TrainConfig) -> TrainResult:
         steps_per_s=n / loop if loop > 0 else float("nan"),
         step_seconds_median=float(np.median(timed)) if timed else float("nan"),
         data_wait_share=float(np.sum(waits[1:] or waits) / max(np.sum(timed), 1e-12)) if timed else 0.0,
-        seconds=seconds0 + loop,
+        seconds=seconds0 + loop, main_process=accelerator.is_main_process,
     )
