@@ -10,7 +10,8 @@ backward, gradient clipping, AdamW, ``EMAModel``) on the same model, batch size 
 drawn from an in-memory tensor. Reported: median seconds per step of each (the first step of each repeat is
 warm-up and left out), the project's overhead = median_project / median_bare - 1 (target <= 5%), its
 loop-level steps/s (including logging, validation and the final checkpoint), and the share of its step time
-spent waiting for data. These machines are noisy: read medians and ratios.
+spent waiting for data. These machines are noisy: read medians and ratios. The result has ``rows`` (one
+flat dict per preset) and ``notes`` for ``python -m eval bench``.
 """
 
 from __future__ import annotations
@@ -101,6 +102,14 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
                 "bare_steps_per_s": 1 / b, "overhead": p / b - 1, "project_loop_steps_per_s": float(np.median(loop_rate)),
                 "data_wait_share": float(np.median(waits)),
             }
+    out["rows"] = [{"preset": name, "N": r["grid"], "batch": batch_size, "project_steps_per_s": r["project_steps_per_s"],
+                    "bare_steps_per_s": r["bare_steps_per_s"], "overhead_pct": 100 * r["overhead"],
+                    "loop_steps_per_s": r["project_loop_steps_per_s"], "data_wait_pct": 100 * r["data_wait_share"]}
+                   for name, r in out["presets"].items()]
+    out["notes"] = [f"{name}: overhead {100 * r['overhead']:.1f}% is above the 5% target" for name, r in
+                    out["presets"].items() if r["overhead"] > 0.05]
+    out["notes"].append("medians of per-step seconds (first step of each repeat left out); bare = diffusers "
+                        "add_noise + UNet2DModel + MSE + clip + AdamW + EMAModel on an in-memory tensor")
     return out
 
 

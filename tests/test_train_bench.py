@@ -13,3 +13,4 @@ def test_quick_bench_reports_overhead_and_data_wait():
     assert tiny["project_steps_per_s"] > 0 and tiny["bare_steps_per_s"] > 0
     assert -0.5 < tiny["overhead"] < 0.5  # same model and batch: within noise of each other
     assert 0 <= tiny["data_wait_share"] < 0.2  # an in-memory batch is never the bottleneck
+    assert res["rows"][0]["preset"] == "tiny" and res["rows"][0]["overhead_pct"] == 100 * tiny["overhead"]
