@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import h5py
 import numpy as np
@@ -25,7 +24,8 @@ import torch
 
 from datagen.schema import CHANNELS, SCHEMA_VERSION, InputError
 
-__all__ = ["TARGETS", "WindowDataset", "WindowData", "channel_names", "load_data", "check_file"]
+__all__ = ["TARGETS", "WindowDataset", "WindowData", "StepBatchSampler", "channel_names", "load_data", "check_file",
+           "stack_batch"]
 
 TARGETS = ("auto", "s_next", "setpoint", "mix")
 """What channel ``s_next`` holds in training; ``auto`` = ``setpoint`` when the file has setpoints."""
@@ -308,3 +308,36 @@ def load_data(path: str | os.PathLike, *, history: int = 0, target: str = "auto"
     mean, std, p95 = _fit(train)
     return WindowData(str(path), train, val, train.channels, info.grid, mean, std, p95, target, history,
                       train_runs, val_runs, info)
+
+
+class StepBatchSampler(torch.utils.data.Sampler):
+    """Batches of steps ``start_step, start_step + 1, ...`` (endless), a pure function of (seed, step).
+
+    Step k is in epoch e = k // P (P = n // G steps per epoch, G = batch * world) and takes positions
+    [(k % P) G, (k % P + 1) G) of ``numpy.random.default_rng([seed, e]).permutation(n)``; process ``rank``
+    takes its ``batch`` of those G. So a run resumed at any step sees the batches it would have seen.
+    """
+
+    def __init__(self, n: int, batch: int, seed: int, start_step: int = 0, rank: int = 0, world: int = 1):
+        self.n, self.batch, self.seed, self.start, self.rank, self.world = n, batch, seed, start_step, rank, world
+        self.per_epoch = n // (batch * world)
+        if self.per_epoch < 1:
+            raise InputError(f"only {n} training windows, fewer than one batch of {batch * world}; "
+                             f"lower --batch-size or use a bigger dataset")
+
+    def batch_at(self, step: int, perm: np.ndarray | None = None) -> list[int]:
+        """This process's window indices at ``step``."""
+        if perm is None:
+            perm = np.random.default_rng([self.seed, step // self.per_epoch]).permutation(self.n)
+        g = self.batch * self.world
+        lo = (step % self.per_epoch) * g + self.rank * self.batch
+        return perm[lo:lo + self.batch].tolist()
+
+    def __iter__(self):
+        step, epoch, perm = self.start, None, None
+        while True:
+            if step // self.per_epoch != epoch:
+                epoch = step // self.per_epoch
+                perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+            yield self.batch_at(step, perm)
+            step += 1

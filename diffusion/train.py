@@ -18,20 +18,19 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
 from datagen.schema import InputError, git_commit, package_versions
 
-from .data import TARGETS, WindowData, load_data, stack_batch
+from .checkpoint import load_checkpoint, save_checkpoint
+from .data import TARGETS, StepBatchSampler, WindowData, load_data, stack_batch
 from .presets import PRESETS, make_unet
-from .run import MODES, conditioning_input, known_mask, loss_mask, read_run_json, replace_dir, save_run
+from .run import MODES, conditioning_input, known_mask, loss_mask, read_run_json, save_run
 
 __all__ = ["TrainConfig", "TrainResult", "NonFiniteLoss", "StepBatchSampler", "diffusion_loss", "train", "resume_config"]
 
@@ -175,39 +174,6 @@ def _check_config(cfg: TrainConfig) -> None:
         raise InputError(f"in-memory must be auto, yes or no, got {cfg.in_memory!r}")
 
 
-class StepBatchSampler(torch.utils.data.Sampler):
-    """Batches of steps ``start_step, start_step + 1, ...`` (endless), a pure function of (seed, step).
-
-    Step k is in epoch e = k // P (P = n // G steps per epoch, G = batch * world) and takes positions
-    [(k % P) G, (k % P + 1) G) of ``numpy.random.default_rng([seed, e]).permutation(n)``; process ``rank``
-    takes its ``batch`` of those G. So a run resumed at any step sees the batches it would have seen.
-    """
-
-    def __init__(self, n: int, batch: int, seed: int, start_step: int = 0, rank: int = 0, world: int = 1):
-        self.n, self.batch, self.seed, self.start, self.rank, self.world = n, batch, seed, start_step, rank, world
-        self.per_epoch = n // (batch * world)
-        if self.per_epoch < 1:
-            raise InputError(f"only {n} training windows, fewer than one batch of {batch * world}; "
-                             f"lower --batch-size or use a bigger dataset")
-
-    def batch_at(self, step: int, perm: np.ndarray | None = None) -> list[int]:
-        """This process's window indices at ``step``."""
-        if perm is None:
-            perm = np.random.default_rng([self.seed, step // self.per_epoch]).permutation(self.n)
-        g = self.batch * self.world
-        lo = (step % self.per_epoch) * g + self.rank * self.batch
-        return perm[lo:lo + self.batch].tolist()
-
-    def __iter__(self):
-        step, epoch, perm = self.start, None, None
-        while True:
-            if step // self.per_epoch != epoch:
-                epoch = step // self.per_epoch
-                perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
-            yield self.batch_at(step, perm)
-            step += 1
-
-
 def _masked_mse(pred: torch.Tensor, noise: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean squared error over the channels where ``mask`` (C,) is True (a weighted sum: no host sync)."""
     sq = torch.square(pred.float() - noise.float())
@@ -255,56 +221,6 @@ def _val_loss(model, batches, mask) -> float | None:
 
 def _rank_seed(seed: int, rank: int) -> int:
     return int(np.random.SeedSequence([seed, rank, 0x7A]).generate_state(1)[0])
-
-
-def _save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds, cpu_seconds) -> None:
-    """checkpoint/: unet.safetensors, ema.safetensors, optimizer.pt, state.pt, rng_rank<r>.pt (weights_only-safe)."""
-    tmp = ckpt.with_name(f".{ckpt.name}.tmp")
-    if accelerator.is_main_process:
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-    accelerator.wait_for_everyone()
-    torch.save({"generator": gen.get_state(), "torch": torch.get_rng_state()}, tmp / f"rng_rank{accelerator.process_index}.pt")
-    if accelerator.is_main_process:
-        model = accelerator.unwrap_model(unet)
-        names = [n for n, _ in model.named_parameters()]
-        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, tmp / "unet.safetensors")
-        save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
-        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-        ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
-        torch.save({"step": step, "seconds": seconds, "cpu_seconds": cpu_seconds, "world_size": accelerator.num_processes,
-                    "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
-    accelerator.wait_for_everyone()
-    if accelerator.is_main_process:
-        replace_dir(tmp, ckpt)
-    accelerator.wait_for_everyone()
-
-
-def _load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float, float]:
-    needed = ["unet.safetensors", "ema.safetensors", "optimizer.pt", "state.pt", f"rng_rank{accelerator.process_index}.pt"]
-    missing = [n for n in needed if not (ckpt / n).is_file()]
-    if missing:
-        raise InputError(f"{ckpt}: cannot resume, missing {missing[0]}")
-    try:
-        state = torch.load(ckpt / "state.pt", weights_only=True)
-        if state["world_size"] != accelerator.num_processes:
-            raise InputError(f"{ckpt}: written by {state['world_size']} processes, resumed with "
-                             f"{accelerator.num_processes}; resume with the same number")
-        model = accelerator.unwrap_model(unet)
-        model.load_state_dict(load_file(ckpt / "unet.safetensors"))
-        shadow = load_file(ckpt / "ema.safetensors")
-        ema.load_state_dict({**state["ema"], "shadow_params": [shadow[n] for n, _ in model.named_parameters()]})
-        ema.to(accelerator.device)
-        optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True, map_location="cpu"))
-        lr_sched.load_state_dict(state["lr_scheduler"])
-        rng = torch.load(ckpt / f"rng_rank{accelerator.process_index}.pt", weights_only=True)
-        gen.set_state(rng["generator"])
-        torch.set_rng_state(rng["torch"])
-    except InputError:
-        raise
-    except Exception as exc:  # a damaged checkpoint: say so in one line
-        raise InputError(f"{ckpt}: cannot resume from this checkpoint ({' '.join(str(exc).split())[:200]})") from None
-    return int(state["step"]), float(state["seconds"]), float(state.get("cpu_seconds", 0.0))
 
 
 def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int, train_loss, val_loss) -> dict:
@@ -389,7 +305,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     ckpt, metrics_path = out / "checkpoint", out / "metrics.jsonl"
     start, seconds0, cpu0 = 0, 0.0, 0.0
     if cfg.resume:
-        start, seconds0, cpu0 = _load_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen)
+        start, seconds0, cpu0 = load_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen)
         if start >= cfg.steps:
             raise InputError(f"{out} is already at step {start}; resume with --steps larger than {start}")
     out.mkdir(exist_ok=True)
@@ -465,7 +381,7 @@ def train(cfg: TrainConfig) -> TrainResult:
                         writer.add_scalar("val_loss", val_loss, done)
             bar.set_postfix(loss=f"{train_loss:.4f}", **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
             if do_ckpt:
-                _save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds, cpu_seconds)
+                save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds, cpu_seconds)
                 if accelerator.is_main_process:
                     ema.copy_to(ema_unet.parameters())
                     save_run(out, ema_unet, scheduler, _meta(cfg, data, known, done, train_loss, val_loss))

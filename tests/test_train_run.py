@@ -14,7 +14,8 @@ from _tiny_data import write_tiny_dataset
 from datagen.schema import InputError
 from diffusion.__main__ import main
 from diffusion.run import load_run
-from diffusion.train import StepBatchSampler, TrainConfig, resume_config, train
+from diffusion.data import StepBatchSampler
+from diffusion.train import TrainConfig, resume_config, train
 
 FAST = dict(preset="tiny", batch_size=16, lr=1e-3, val_every=3, log_every=1, progress=False, val_windows=32)
 

@@ -1,0 +1,75 @@
+"""The training checkpoint: what ``--resume`` needs to continue a run exactly (no pickle).
+
+    <run>/checkpoint/unet.safetensors     training (non-EMA) weights
+    <run>/checkpoint/ema.safetensors      EMAModel shadow parameters, by parameter name
+    <run>/checkpoint/optimizer.pt         AdamW state_dict (tensors and numbers: torch.load(weights_only=True))
+    <run>/checkpoint/state.pt             step, seconds, cpu_seconds, world_size, lr-scheduler and EMA scalars
+    <run>/checkpoint/rng_rank<r>.pt       process r's noise generator and torch RNG states
+
+The data order needs nothing: it is a function of (seed, step) (``diffusion.data.StepBatchSampler``).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from datagen.schema import InputError
+
+from .run import replace_dir
+
+__all__ = ["save_checkpoint", "load_checkpoint"]
+
+
+def save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds, cpu_seconds) -> None:
+    """Write ``ckpt`` (via a temporary folder): every process its RNG, the main process the rest."""
+    tmp = ckpt.with_name(f".{ckpt.name}.tmp")
+    if accelerator.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    accelerator.wait_for_everyone()
+    torch.save({"generator": gen.get_state(), "torch": torch.get_rng_state()}, tmp / f"rng_rank{accelerator.process_index}.pt")
+    if accelerator.is_main_process:
+        model = accelerator.unwrap_model(unet)
+        names = [n for n, _ in model.named_parameters()]
+        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, tmp / "unet.safetensors")
+        save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
+        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+        ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
+        torch.save({"step": step, "seconds": seconds, "cpu_seconds": cpu_seconds, "world_size": accelerator.num_processes,
+                    "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        replace_dir(tmp, ckpt)
+    accelerator.wait_for_everyone()
+
+
+def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float, float]:
+    """Restore everything ``save_checkpoint`` wrote into the live objects; returns (step, seconds, cpu_seconds)."""
+    needed = ["unet.safetensors", "ema.safetensors", "optimizer.pt", "state.pt", f"rng_rank{accelerator.process_index}.pt"]
+    missing = [n for n in needed if not (ckpt / n).is_file()]
+    if missing:
+        raise InputError(f"{ckpt}: cannot resume, missing {missing[0]}")
+    try:
+        state = torch.load(ckpt / "state.pt", weights_only=True)
+        if state["world_size"] != accelerator.num_processes:
+            raise InputError(f"{ckpt}: written by {state['world_size']} processes, resumed with "
+                             f"{accelerator.num_processes}; resume with the same number")
+        model = accelerator.unwrap_model(unet)
+        model.load_state_dict(load_file(ckpt / "unet.safetensors"))
+        shadow = load_file(ckpt / "ema.safetensors")
+        ema.load_state_dict({**state["ema"], "shadow_params": [shadow[n] for n, _ in model.named_parameters()]})
+        ema.to(accelerator.device)
+        optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True, map_location="cpu"))
+        lr_sched.load_state_dict(state["lr_scheduler"])
+        rng = torch.load(ckpt / f"rng_rank{accelerator.process_index}.pt", weights_only=True)
+        gen.set_state(rng["generator"])
+        torch.set_rng_state(rng["torch"])
+    except InputError:
+        raise
+    except Exception as exc:  # a damaged checkpoint: say so in one line
+        raise InputError(f"{ckpt}: cannot resume from this checkpoint ({' '.join(str(exc).split())[:200]})") from None
+    return int(state["step"]), float(state["seconds"]), float(state.get("cpu_seconds", 0.0))
