@@ -19,7 +19,7 @@ import torch
 from datagen.schema import InputError
 
 from .run import load_run
-from .sample import SamplerConfig, resolve_conditioning, sample
+from .sample import SamplerConfig, make_scheduler, resolve_conditioning, sample
 
 __all__ = ["DiffusionController"]
 
@@ -45,7 +45,7 @@ class DiffusionController:
         Reference governor (DESIGN §8): request ``s + clip(setpoint - s, -step_p95, step_p95)``, a step
         toward the setpoint no larger than the training data's 95th-percentile one-step change.
     device : str
-    eta, jump_length, resample : see ``SamplerConfig``.
+    eta, jump_length, resample, unet_dtype : see ``SamplerConfig`` (``unet_dtype="bfloat16"`` for speed).
     """
 
     def __init__(
@@ -62,6 +62,7 @@ class DiffusionController:
         eta: float = 0.0,
         jump_length: int = 1,
         resample: int = 1,
+        unet_dtype: str = "float32",
     ):
         cfg = run.config
         self.run = run
@@ -86,8 +87,9 @@ class DiffusionController:
         if self.governor and not self.step_p95:
             raise InputError("governor=True needs run.json's step_p95, which this model lacks")
         self.sampler_config = SamplerConfig(
-            sampler=sampler, steps=steps, eta=eta, jump_length=jump_length, resample=resample
+            sampler=sampler, steps=steps, eta=eta, jump_length=jump_length, resample=resample, unet_dtype=unet_dtype
         )
+        self._sampling_scheduler = make_scheduler(dict(run.scheduler.config), self.sampler_config)
         self.device = torch.device(device)
         self.unet = run.unet.to(self.device).eval()
         mask = torch.tensor([c in self.known for c in self.channels])
@@ -199,6 +201,7 @@ class DiffusionController:
             conditioning=self.conditioning,
             mode=self.mode,
             generator=self.generator,
+            sampling_scheduler=self._sampling_scheduler,
         )
         a = self.run.denormalize(gen)[:, self._a].reshape(self.samples, B, self.grid, self.grid)
         a = a.median(dim=0).values if self.samples > 1 else a[0]

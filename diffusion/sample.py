@@ -72,6 +72,9 @@ class SamplerConfig:
     """RePaint resample count r: passes over each jump (1 = no resampling)."""
     clip_sample: float | None = None
     """Clamp the predicted x0 to [-c, c] in normalised units at each step; None: no clamping."""
+    unet_dtype: str = "float32"
+    """``float32``, or ``bfloat16``: the UNet runs under ``torch.autocast`` (about 1.5x faster on CPUs with
+    AMX/AVX-512 bf16; noise prediction relative error ~1%); the sampler arithmetic stays float32."""
 
     def __post_init__(self):
         if self.sampler not in SAMPLERS:
@@ -82,6 +85,8 @@ class SamplerConfig:
             raise InputError("jump_length and resample must be >= 1")
         if self.eta < 0:
             raise InputError(f"eta must be >= 0, got {self.eta}")
+        if self.unet_dtype not in ("float32", "bfloat16"):
+            raise InputError(f"unet_dtype must be float32 or bfloat16, got {self.unet_dtype!r}")
 
 
 def make_scheduler(scheduler_config: dict, config: SamplerConfig) -> DDPMScheduler | DDIMScheduler:
@@ -167,6 +172,7 @@ def sample(
     conditioning: str = "replacement",
     generator: torch.Generator | None = None,
     shape: tuple[int, ...] | None = None,
+    sampling_scheduler=None,
 ) -> torch.Tensor:
     """Generate normalised windows, conditioned on known channels.
 
@@ -189,6 +195,9 @@ def sample(
         All randomness (x_T, DDPM noise, replacement noise, resampling noise) comes from it.
     shape : tuple, optional
         (B, C, N, N) for unconditional sampling when ``x0`` is None.
+    sampling_scheduler : optional
+        ``make_scheduler(scheduler.config, config)`` made once by a caller that samples often (the
+        controller); diffusers' schedulers keep no state between ``step`` calls, so one can be reused.
 
     Returns
     -------
@@ -215,7 +224,8 @@ def sample(
     # output for the known channels is never used: they are rebuilt from x0 at every step.
     cond_mode = {"trained": mode, "replacement": "replace"}.get(conditioning)
 
-    sched = make_scheduler(dict(scheduler.config), config)
+    sched = sampling_scheduler if sampling_scheduler is not None else make_scheduler(dict(scheduler.config), config)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.unet_dtype == "bfloat16")
     timesteps = sched.timesteps
     K = len(timesteps)
     abar_all = sched.alphas_cumprod.to(device=device, dtype=torch.float32)
@@ -236,7 +246,8 @@ def sample(
             else:
                 t_b = t.to(device).long().expand(B)
                 x_in = conditioning_input(x0, randn(), t_b, known_mask, cond_mode, scheduler, generator, x_t=x)
-            out = unet(x_in, t).sample
+            with autocast:
+                out = unet(x_in, t).sample.float()
             x = sched.step(out, t, x, generator=generator, **step_kw).prev_sample
         else:
             # Go back one level: q(x_lvl | x_prev) = N(sqrt(abar_lvl / abar_prev) x, (1 - ratio) I), the

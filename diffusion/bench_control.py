@@ -1,0 +1,136 @@
+"""Controller latency: one ``DiffusionController.act`` per control step, at N = 32 (DESIGN §7, issue 4).
+
+    python -m diffusion.bench_control [--quick] [--presets tiny,small] [--out bench_control.json]
+    from diffusion.bench_control import run_bench; run_bench(quick=True)
+
+Per preset (random weights: latency does not depend on training), batch B in (1, 64) and sampler
+(DDIM 10 steps; DDPM over the full 1000-step schedule), the median wall time of ``act`` over repeats after
+one warm-up call, and, measured in the same run as the reference, the median time of the same number of
+bare ``unet(x, t)`` forward passes on the same batch: ``overhead`` = act / bare - 1 is what the sampling
+loop, the conditioning and the normalisation add. Full-schedule DDPM runs of the bigger presets would take
+minutes, so they are timed over ``ddpm_measured_steps`` steps and scaled to 1000 (``extrapolated`` = True;
+the per-step cost is the same at every step). Target: tiny, B = 1, DDIM-10 <= 100 ms. These machines are
+noisy: read medians and ratios, and the thread count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["run_bench", "TARGET_MS"]
+
+TARGET_MS = 100.0
+"""Latency target of one control step for the tiny preset at B = 1 with DDIM-10."""
+
+GRID = 32
+
+
+def _random_run(path: Path, preset: str, grid: int) -> Path:
+    from datagen.schema import CHANNELS, package_versions
+    from diffusers import DDPMScheduler
+
+    from .presets import make_unet
+    from .run import save_run
+
+    torch.manual_seed(0)
+    unet = make_unet(preset, len(CHANNELS), grid)
+    meta = {"mode": "fixed-target", "channels": list(CHANNELS), "known": [c for c in CHANNELS if c != "a"],
+            "grid": grid, "preset": preset, "norm": {"mean": [0.0] * 5, "std": [1.0] * 5}, "target": "s_next",
+            "noisy_target_max_ratio": 0.5, "step_p95": 0.1, "history": 0, "seed": 0, "step": 0,
+            "config": {"bench": True}, "versions": package_versions()}
+    return save_run(path, unet, DDPMScheduler(num_train_timesteps=1000), meta)
+
+
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """(median, min) seconds of ``fn()`` over ``repeats`` calls."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), float(np.min(times))
+
+
+def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, batches: tuple[int, ...] = (1, 64),
+              repeats: int | None = None, ddpm_measured_steps: int | None = None) -> dict:
+    """Time one control step per preset, batch and sampler; returns ``{"rows": [...], "notes": [...], ...}``."""
+    from datagen.schema import package_versions
+
+    from .controller import DiffusionController
+
+    presets = presets or (("tiny",) if quick else ("tiny", "small", "paper"))
+    repeats = repeats or (3 if quick else 7)
+    rng = np.random.default_rng(0)
+    rows, notes = [], []
+    with tempfile.TemporaryDirectory(prefix="bench_control_") as tmp, torch.inference_mode():
+        for preset in presets:
+            run = _random_run(Path(tmp) / preset, preset, GRID)
+            for B in batches:
+                obs = [rng.normal(0, 0.3, (B, GRID, GRID)).astype(np.float32) for _ in range(4)]
+                for sampler, steps, dtype in (("ddim", 10, "float32"), ("ddim", 10, "bfloat16"), ("ddpm", 1000, "float32")):
+                    measured = steps
+                    if sampler == "ddpm":
+                        full = preset == "tiny" and not quick
+                        measured = 1000 if full else (ddpm_measured_steps or (20 if quick else 100))
+                    ctrl = DiffusionController.from_pretrained(run, sampler=sampler, steps=measured, unet_dtype=dtype)
+                    ctrl.act(*obs)  # warm-up
+                    reps = repeats if sampler == "ddim" else 1
+                    act_s, act_min = _time(lambda: ctrl.act(*obs), reps)
+                    x = torch.randn(B, 5, GRID, GRID)
+                    t = torch.tensor(500)
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+                        bare_s, _ = _time(lambda: [ctrl.unet(x, t) for _ in range(measured)], reps)
+                    scale = steps / measured
+                    rows.append({
+                        "preset": preset, "N": GRID, "B": B, "sampler": sampler, "steps": steps, "dtype": dtype,
+                        "ms_per_control_step": 1e3 * act_s * scale, "min_ms": 1e3 * act_min * scale,
+                        "bare_unet_ms": 1e3 * bare_s * scale, "overhead": act_s / bare_s - 1,
+                        "us_per_cell": 1e6 * act_s * scale / (B * GRID * GRID), "repeats": reps,
+                        "extrapolated": measured != steps,
+                    })
+    for r in rows:
+        if r["preset"] == "tiny" and r["B"] == 1 and r["sampler"] == "ddim":
+            ms = r["ms_per_control_step"]
+            notes.append(f"tiny, B=1, DDIM-10, {r['dtype']}: median {ms:.1f} ms, min {r['min_ms']:.1f} ms per control "
+                         f"step (target <= {TARGET_MS:.0f} ms: {'met' if ms <= TARGET_MS else 'missed'})")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    notes.append(f"1-min load average at the end {load:.1f} on {os.cpu_count()} CPUs" if load is not None else "")
+    return {"grid": GRID, "threads": torch.get_num_threads(), "device": "cpu", "repeats": repeats,
+            "load_average": load, "cpu_count": os.cpu_count(), "versions": package_versions(), "rows": rows,
+            "notes": [n for n in notes if n]}
+
+
+def _table(res: dict) -> str:
+    lines = [f"N={res['grid']}, {res['threads']} torch threads, medians over {res['repeats']} repeats (DDPM: 1)",
+             "preset  B    sampler    dtype     ms/step (median)  min ms   bare UNet ms  overhead  extrapolated"]
+    for r in res["rows"]:
+        lines.append(f"{r['preset']:<7} {r['B']:<4} {r['sampler']}-{r['steps']:<5} {r['dtype']:<9} "
+                     f"{r['ms_per_control_step']:>16.1f} {r['min_ms']:>8.1f} {r['bare_unet_ms']:>13.1f} "
+                     f"{100 * r['overhead']:>8.1f}%  {r['extrapolated']}")
+    return "\n".join(lines + [f"note: {n}" for n in res["notes"]])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m diffusion.bench_control", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny preset only, fewer repeats, DDPM extrapolated")
+    parser.add_argument("--presets", help="comma-separated presets (default tiny,small,paper)")
+    parser.add_argument("--repeats", type=int, help="timed repeats of each DDIM configuration")
+    parser.add_argument("--out", help="also write the result as JSON here")
+    args = parser.parse_args(argv)
+    res = run_bench(args.quick, presets=tuple(args.presets.split(",")) if args.presets else None, repeats=args.repeats)
+    print(_table(res))
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
