@@ -1,7 +1,12 @@
-"""Turn library errors into the exit codes of DESIGN §4: 0 ok, 2 bad input (one line), 1 unexpected."""
+"""Turn library errors into the exit codes of DESIGN §4: 0 ok, 2 bad input (one line), 1 unexpected.
+
+File-system errors on the user's paths are one line too: an unusable path (permission, read-only file
+system, a file where a folder is expected) is bad input (2); a full disk or quota is exit code 1.
+"""
 
 from __future__ import annotations
 
+import errno
 import sys
 from typing import Callable
 
@@ -9,9 +14,14 @@ from .schema import InputError
 
 __all__ = ["run_cli"]
 
+_ONE_LINE_ERRNOS = (errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.EEXIST,
+                    errno.ENOSPC, errno.EDQUOT)
+"""OSErrors reported as one line (the user must free space or pick another path); others keep a traceback."""
+
 
 def run_cli(main: Callable[[list[str] | None], int | None], argv: list[str] | None = None) -> int:
-    """Call ``main(argv)``; ``InputError`` (and ``FileNotFoundError``) give one stderr line and code 2."""
+    """Call ``main(argv)``; ``InputError`` (and ``FileNotFoundError``) give one stderr line and code 2;
+    file-system errors of ``_ONE_LINE_ERRNOS`` one line and code 2 (1 for a full disk)."""
     try:
         code = main(argv)
     except InputError as exc:
@@ -20,6 +30,12 @@ def run_cli(main: Callable[[list[str] | None], int | None], argv: list[str] | No
     except FileNotFoundError as exc:
         print(f"error: {exc.filename or exc}: no such file", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if exc.errno not in _ONE_LINE_ERRNOS:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1 if exc.errno in (errno.ENOSPC, errno.EDQUOT) else 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

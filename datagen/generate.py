@@ -19,8 +19,10 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +39,8 @@ from .setpoints import SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
 from .topology import BOUNDARIES, TOPOLOGIES
 
-__all__ = ["GenerateConfig", "COMPRESSIONS", "EXECUTORS", "validate", "shard_size", "generate", "write_plant"]
+__all__ = ["GenerateConfig", "COMPRESSIONS", "EXECUTORS", "validate", "shard_size", "estimated_bytes", "generate",
+           "write_plant"]
 
 COMPRESSIONS: tuple[str, ...] = ("none", "lzf", "gzip")
 EXECUTORS: tuple[str, ...] = ("process", "dask")
@@ -153,6 +156,29 @@ def write_plant(group: h5py.Group, plant: Plant) -> None:
                         "spectral_radius": plant.radius, "stability": plant.stability})
 
 
+def estimated_bytes(cfg: GenerateConfig, plants: list[Plant]) -> int:
+    """Upper bound of the file size of ``cfg`` (uncompressed arrays, plants, 1 MiB for HDF5 metadata)."""
+    R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
+    frames = R * (T + 1) * (2 if cfg.policy == "setpoint" else 1) + R * T
+    arrays = 4 * (frames * N * N + R * n_x + R)
+    plant_bytes = sum(getattr(p, m).nbytes for p in plants for m in ("cell_A", "cell_B", "cell_C", "cell_D"))
+    plant_bytes += sum(16 * p.W.nnz for p in plants)
+    return int(1.02 * arrays) + plant_bytes + (1 << 20)
+
+
+def _abandon(f: h5py.File, tmp: Path) -> None:
+    """Close a file whose writing failed. HDF5 segfaults when a file's close fails, e.g. on a full disk
+    (h5py issue 914), so first truncate the temporary file to 0 bytes (freeing its space), then close it."""
+    try:
+        os.truncate(tmp, 0)
+    except OSError:
+        pass
+    try:
+        f.close()
+    except Exception:  # the file is being thrown away; the original error is the one to report
+        pass
+
+
 def _windows_layout(R: int, T: int, N: int) -> h5py.VirtualLayout:
     """Virtual (R·(T-1), 5, N, N) layout over ``states`` (R, T+1, N, N) and ``actions`` (R, T, N, N)."""
     layout = h5py.VirtualLayout(shape=(R * (T - 1), len(CHANNELS), N, N), dtype=np.float32)
@@ -162,6 +188,48 @@ def _windows_layout(R: int, T: int, N: int) -> h5py.VirtualLayout:
     for c, src in enumerate((s[:, 0:T - 1], a[:, 0:T - 1], s[:, 1:T], a[:, 1:T], s[:, 2:T + 1])):
         layout[:, c] = src
     return layout
+
+
+def _write_file(f: h5py.File, cfg: GenerateConfig, cfgd: dict, plants: list[Plant], runner: ShardRunner,
+                progress: Callable[[int], None] | None) -> None:
+    """Write attributes, plants and the (virtual) windows into the open file ``f``, then every shard of runs."""
+    R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
+    comp = {"none": {}, "lzf": {"compression": "lzf"}, "gzip": {"compression": "gzip", "compression_opts": 4}}
+    comp = comp[cfg.compression]
+    tchunk = max(1, min(T + 1, (1 << 18) // (N * N)))  # about 1 MiB of float32 per chunk at most
+    f.attrs.update({"schema_version": SCHEMA_VERSION, "channels": list(CHANNELS), "N": N, "T": T,
+                    "dt": cfg.dt, "topology": cfg.topology, "family": cfg.family, "policy": cfg.policy,
+                    "n_x": n_x, "plants": cfg.plants})
+    f.attrs.update(provenance(cfg.seed, cfgd))
+    ds = {"states": f.create_dataset("states", (R, T + 1, N, N), np.float32,
+                                     chunks=(1, tchunk, N, N), **comp),
+          "actions": f.create_dataset("actions", (R, T, N, N), np.float32,
+                                      chunks=(1, min(tchunk, T), N, N), **comp),
+          "x0": f.create_dataset("x0", (R, n_x), np.float32),
+          "run_plant": f.create_dataset("run_plant", (R,), np.int32)}
+    if cfg.policy == "setpoint":
+        ds["setpoints"] = f.create_dataset("setpoints", (R, T + 1, N, N), np.float32,
+                                           chunks=(1, tchunk, N, N), **comp)
+    for p, plant in enumerate(plants):
+        write_plant(f.create_group(f"plants/{p}"), plant)
+    f.create_virtual_dataset("windows", _windows_layout(R, T, N))
+    done = 0
+
+    def handle(shard: dict) -> None:
+        nonlocal done
+        start = shard["start"]
+        n = shard["run_plant"].shape[0]
+        for name, dset in ds.items():
+            dset[start:start + n] = shard[name]
+        done += n
+        if progress is not None:
+            progress(n)
+
+    ranges = list(shard_ranges(R, shard_size(cfg)))
+    if progress is not None:
+        progress(0)  # every input error is behind us: a progress bar may appear now
+    runner.run(ranges, handle)
+    assert done == R, f"{done} of {R} runs written"
 
 
 def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None) -> dict:
@@ -191,47 +259,30 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
     R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
     out = Path(cfg.out)
     tmp = atomic_path(out)
-    comp = {"none": {}, "lzf": {"compression": "lzf"}, "gzip": {"compression": "gzip", "compression_opts": 4}}
-    comp = comp[cfg.compression]
-    tchunk = max(1, min(T + 1, (1 << 18) // (N * N)))  # about 1 MiB of float32 per chunk at most
+    need, free = estimated_bytes(cfg, plants), shutil.disk_usage(tmp.parent).free
+    if free < need:  # refuse up front: HDF5 may crash when the disk fills while it writes (h5py issue 914)
+        raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the dataset needs "
+                         f"about {need / 2**20:.1f} MiB")
     runner = ShardRunner(cfgd, workers=cfg.workers, executor=cfg.executor, scheduler=cfg.scheduler,
                          dask_processes=cfg.dask_processes)
     try:
-        with runner, h5py.File(tmp, "w") as f:  # workers start before the file is opened
-            f.attrs.update({"schema_version": SCHEMA_VERSION, "channels": list(CHANNELS), "N": N, "T": T,
-                            "dt": cfg.dt, "topology": cfg.topology, "family": cfg.family, "policy": cfg.policy,
-                            "n_x": n_x, "plants": cfg.plants})
-            f.attrs.update(provenance(cfg.seed, cfgd))
-            ds = {"states": f.create_dataset("states", (R, T + 1, N, N), np.float32,
-                                             chunks=(1, tchunk, N, N), **comp),
-                  "actions": f.create_dataset("actions", (R, T, N, N), np.float32,
-                                              chunks=(1, min(tchunk, T), N, N), **comp),
-                  "x0": f.create_dataset("x0", (R, n_x), np.float32),
-                  "run_plant": f.create_dataset("run_plant", (R,), np.int32)}
-            if cfg.policy == "setpoint":
-                ds["setpoints"] = f.create_dataset("setpoints", (R, T + 1, N, N), np.float32,
-                                                   chunks=(1, tchunk, N, N), **comp)
-            for p, plant in enumerate(plants):
-                write_plant(f.create_group(f"plants/{p}"), plant)
-            f.create_virtual_dataset("windows", _windows_layout(R, T, N))
-            done = 0
-
-            def handle(shard: dict) -> None:
-                nonlocal done
-                start = shard["start"]
-                n = shard["run_plant"].shape[0]
-                for name, dset in ds.items():
-                    dset[start:start + n] = shard[name]
-                done += n
-                if progress is not None:
-                    progress(n)
-
-            ranges = list(shard_ranges(R, shard_size(cfg)))
-            if progress is not None:
-                progress(0)  # every input error is behind us: a progress bar may appear now
-            runner.run(ranges, handle)
-            assert done == R, f"{done} of {R} runs written"
+        with runner:  # workers start before the file is opened
+            f = h5py.File(tmp, "w")
+            try:
+                _write_file(f, cfg, cfgd, plants, runner, progress)
+                f.flush()  # a full disk fails here, while the file is still open (see _abandon)
+            except BaseException:
+                _abandon(f, tmp)
+                raise
+            f.close()
         os.replace(tmp, out)
+    except (OSError, RuntimeError) as exc:  # h5py reports a failed flush as RuntimeError, with errno in the text
+        tmp.unlink(missing_ok=True)
+        code = getattr(exc, "errno", None) or next((e for e in (errno.ENOSPC, errno.EDQUOT)
+                                                    if f"errno = {e}," in str(exc)), None)
+        if code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
+            raise OSError(code, f"{os.strerror(code)}; no file was written", str(out)) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
