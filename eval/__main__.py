@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from datagen.cli_errors import run_cli
+from datagen.schema import InputError
 
 __all__ = ["main"]
 
@@ -40,9 +41,16 @@ def _demo(args) -> int:
     return 0
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """Usage errors as ``InputError``: one line on stderr and exit code 2, not argparse's usage block."""
+
+    def error(self, message: str):
+        raise InputError(f"{self.prog}: {message} (see --help)")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m eval", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _OneLineParser(prog="python -m eval", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
 
     b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
     b.add_argument("--quick", action="store_true", help="small sizes, under two minutes on 2 cores")
