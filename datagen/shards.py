@@ -21,6 +21,7 @@ import numpy as np
 
 from .plant import Plant, make_plant
 from .policies import draw_episode, rollout
+from .schema import InputError
 
 __all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "ShardRunner"]
 
@@ -136,10 +137,15 @@ class ShardRunner:
 
     def __enter__(self) -> "ShardRunner":
         if self.executor == "dask":
-            from dask.distributed import Client, LocalCluster  # optional extra: imported only when asked for
-
+            try:  # optional extra: imported only when asked for
+                from dask.distributed import Client, LocalCluster
+            except ImportError:
+                raise InputError("--executor dask needs dask.distributed: pip install 'setpoint-diffusion[dask]'") from None
             if self.scheduler:
-                self._client = Client(self.scheduler)
+                try:
+                    self._client = Client(self.scheduler, timeout="10s")
+                except (OSError, TimeoutError, ValueError) as exc:
+                    raise InputError(f"cannot reach the dask scheduler at {self.scheduler!r} ({exc})") from None
             else:
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1,
                                              processes=self.dask_processes, dashboard_address=None)
