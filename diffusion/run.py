@@ -250,8 +250,34 @@ def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> 
         scheduler = DDPMScheduler.from_pretrained(run_dir / "scheduler")
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(f"{run_dir}: cannot load the model ({' '.join(str(exc).split())[:200]})") from None
+    _check_consistent(run_dir, config, unet)
     unet.to(device).eval()
     norm = config["norm"]
     mean = torch.tensor(norm["mean"], dtype=torch.float32)
     std = torch.tensor(norm["std"], dtype=torch.float32)
     return TrainedRun(run_dir, unet, scheduler, config, mean, std)
+
+
+def _check_consistent(run_dir: Path, config: dict, unet) -> None:
+    """InputError when run.json (not covered by the weights hash) disagrees with itself or with the UNet."""
+    where = run_dir / "run.json"
+    missing = [k for k in ("mode", "channels", "known", "grid", "norm") if k not in config]
+    if missing:
+        raise InputError(f"{where}: no {missing[0]!r} entry; not a complete training run")
+    if config["mode"] not in MODES:
+        raise InputError(f"{where}: unknown mode {config['mode']!r}; modes are {','.join(MODES)}")
+    channels, C = list(config["channels"]), int(unet.config.in_channels)
+    if len(channels) != C or int(unet.config.out_channels) != C:
+        raise InputError(f"{where}: {len(channels)} channels {','.join(channels)}, but the UNet has {C}")
+    bad = [k for k in config["known"] if k not in channels]
+    if bad:
+        raise InputError(f"{where}: known channel {bad[0]!r} is not one of the channels {','.join(channels)}")
+    norm = config["norm"]
+    if not all(isinstance(norm.get(k), list) and len(norm[k]) == C for k in ("mean", "std")):
+        raise InputError(f"{where}: norm mean/std must hold {C} numbers, one per channel")
+    if not all(v > 0 for v in norm["std"]):
+        raise InputError(f"{where}: norm std must be > 0")
+    size = unet.config.sample_size
+    size = size[0] if isinstance(size, (list, tuple)) else size
+    if int(config["grid"]) != int(size):
+        raise InputError(f"{where}: grid {config['grid']}, but the UNet was built for {size}x{size}")
