@@ -115,7 +115,8 @@ def make_setpoints(
     sigma_space : float, optional
         Spatial smoothing in subsystem cells (default a quarter of the subsystem grid side).
     sigma_time : float, optional
-        Temporal smoothing of ``varying`` in steps (default ``max(2, T / 8)``).
+        Temporal smoothing of ``varying`` in steps (default ``max(2, T / 8)``); the field is drawn on
+        keyframes every ``sigma_time // 3`` steps and interpolated linearly in between.
 
     Returns
     -------
@@ -132,10 +133,22 @@ def make_setpoints(
     sigma_space = max(side / 4.0, 0.5) if sigma_space is None else sigma_space
     sigma_time = max(2.0, T / 8.0) if sigma_time is None else sigma_time
     if scenario == "constant":
-        z = np.repeat(smooth_fields(rng, batch, None, side, sigma_space, None)[:, None], T + 1, axis=1)
+        z = smooth_fields(rng, batch, None, side, sigma_space, None)[:, None]  # (batch, 1, side, side)
+        h = 1
     else:
-        z = smooth_fields(rng, batch, T + 1, side, sigma_space, sigma_time)
-    z = np.repeat(np.repeat(z, b, axis=2), b, axis=3).reshape(-1, N, N)
+        # Keyframes every h ~ sigma_time / 3 steps, linearly interpolated in time. Smoothing, the steady-state
+        # map and interpolation are all linear, so this is interpolating sp itself, and every sp_t stays the
+        # steady state of an action field within [-0.9, 0.9] (a convex combination of two). The error is
+        # about h^2 / (8 sigma_time^2) ~ 1% of the amplitude; the cost (filter, sparse solves) drops h-fold.
+        h = max(1, int(sigma_time // 3))
+        z = smooth_fields(rng, batch, -(-T // h) + 1, side, sigma_space, sigma_time / h)
+    z = np.repeat(np.repeat(z, b, axis=-2), b, axis=-1)
+    K = z.shape[1]
     # steady state through the sparse LU of I - Abar: cheaper than the dense (N², N²) gain for many fields
-    sp = plant.output(plant.steady_state(SETPOINT_FRACTION * z))
-    return sp.reshape(batch, T + 1, N, N)
+    sp = plant.output(plant.steady_state(SETPOINT_FRACTION * z.reshape(-1, N, N))).reshape(batch, K, N, N)
+    if scenario == "constant":
+        return np.repeat(sp, T + 1, axis=1)
+    t = np.arange(T + 1) / h
+    i0 = np.minimum(t.astype(int), K - 2)
+    w = (t - i0)[None, :, None, None]
+    return (1.0 - w) * sp[:, i0] + w * sp[:, i0 + 1]
