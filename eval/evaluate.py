@@ -103,6 +103,9 @@ def _data_info(path: str) -> dict:
     for key, arg in (("coupling", "coupling"), ("boundary", "boundary"), ("subsystem_block", "block")):
         if cfg.get(key) is not None:
             plant_kwargs[arg] = cfg[key]
+    missing = [k for k in ("topology", "family", "N") if k not in attrs]
+    if missing:
+        raise InputError(f"{path}: no {missing[0]!r} attribute; the report needs a dataset from `python -m datagen`")
     return {"topology": str(attrs["topology"]), "family": str(attrs["family"]), "N": int(attrs["N"]),
             "plant_kwargs": plant_kwargs, "seed": int(attrs.get("seed", -1))}
 
@@ -143,8 +146,17 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
 
     if not cfg.models:
         raise InputError("give at least one --model")
+    ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed)  # checks, before minutes of work
+    if cfg.plants < 1:
+        raise InputError(f"plants must be >= 1, got {cfg.plants}")
     info = _data_info(cfg.data)
     names = _model_names(cfg.models)
+    for m in cfg.models:
+        from diffusion.run import read_run_json
+
+        grid = read_run_json(Path(m)).get("grid")
+        if grid is not None and int(grid) != info["N"]:
+            raise InputError(f"{cfg.data} has grid {info['N']}; the model {m} was trained on {grid}x{grid}")
     figs: dict[str, bytes] = {}
     metrics: dict = {
         "summary": (f"{len(cfg.models)} model(s) on held-out {info['topology']} `{info['family']}` plants, "
@@ -234,5 +246,7 @@ def build_report(cfg: ReportConfig, progress=print) -> Path:
     out = Path(cfg.out)
     if not out.parent.is_dir() and str(out.parent):
         raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {str(out)!r} is a file; the report needs a folder")
     metrics, figs = evaluate(cfg, progress=progress)
     return write_report(out, metrics, figs)
