@@ -37,7 +37,7 @@ class DiffusionController:
     conditioning : {"auto", "trained", "replacement"}
         ``auto``: as the model was trained (fixed-target, noisy-target), by replacement for ``full``.
     samples : int
-        k samples per call; the action is their median per cell.
+        k samples per call; the action is their median per cell (the lower middle one for even k).
     seed : int
         Seeds the controller's ``torch.Generator``; ``reset`` reseeds it, so the same seed and the same
         inputs give the same actions.

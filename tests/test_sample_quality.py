@@ -9,7 +9,7 @@ Measured (2 CPU cores, seed 0; bars are set below them with margin for seed/plat
 
 | training | sampler | corr (1 sample) | corr (median of 5) | precision@5% (median of 5) |
 |---|---|---|---|---|
-| 300 steps, lr 5e-3 (default test, ~30-70 s) | DDIM-10 | 0.67 | 0.90 | 0.45 |
+| 300 steps, lr 5e-3 (default test, 30-120 s) | DDIM-10 | 0.674 | 0.900 | 0.443 |
 | 3000 steps, lr 2e-3 (slow test) | DDIM-10 | see test_long_training_model | | |
 """
 
@@ -62,9 +62,15 @@ def test_brief_model_recovers_the_action(brief_run, held_out):
     print(f"brief model: corr 1 sample {corr1:.3f}, median of 5 {corr5:.3f}, precision@5% {prec5:.3f}")
     assert corr1 > 0.55  # measured 0.67
     assert corr5 > 0.80  # measured 0.90: the median of 5 samples removes most sampling noise
-    assert prec5 > 0.30  # measured 0.45 (zero action scores ~0.10)
+    assert prec5 > 0.30  # measured 0.443 (zero action scores ~0.10)
     zero_prec = float(np.mean(np.abs(w[:, 3]) <= 0.1))
     assert prec5 > 2 * zero_prec
+    # bfloat16 UNet (the speed option): same seed, same noise, actions within a few hundredths
+    fast = DiffusionController.from_pretrained(brief_run, sampler="ddim", steps=10, seed=0, unet_dtype="bfloat16")
+    single.reset()
+    diff = np.abs(fast.act(w[:, 0], w[:, 1], w[:, 2], w[:, 4]) - single.act(w[:, 0], w[:, 1], w[:, 2], w[:, 4]))
+    print(f"bf16 vs fp32: mean |diff| {diff.mean():.4f}, 99th pct {np.percentile(diff, 99):.4f}")
+    assert diff.mean() < 0.05
 
 
 def test_sample_command_on_held_out_windows(brief_run, held_out, tmp_path):
