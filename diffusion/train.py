@@ -267,6 +267,10 @@ def train(cfg: TrainConfig) -> TrainResult:
         raise InputError(f"{out} already holds a run; add --resume to continue it, or pick another --out")
     if not out.parent.is_dir():
         raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {str(out)!r} is a file; a run is a folder")
+    if not os.access(out if out.is_dir() else out.parent, os.W_OK):
+        raise InputError(f"output folder {str(out if out.is_dir() else out.parent)!r} is not writable")
     if cfg.tensorboard:
         try:
             from torch.utils.tensorboard import SummaryWriter
