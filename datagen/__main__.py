@@ -18,7 +18,11 @@ import argparse
 import sys
 
 from .cli_errors import run_cli
+from .cells import FAMILIES
 from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate
+from .policies import POLICIES
+from .setpoints import SCENARIOS
+from .topology import TOPOLOGIES
 from .schema import InputError
 
 __all__ = ["build_parser", "config_from_args", "main"]
@@ -37,16 +41,17 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser; choices are checked by ``datagen.generate.validate`` (one-line errors)."""
     p = _Parser(prog="python -m datagen", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--topology", required=True, help="mimo, independent, diffusion or random")
+    p.add_argument("--topology", required=True, metavar="{" + ",".join(TOPOLOGIES) + "}", help="coupling topology")
     p.add_argument("--grid", type=int, required=True, help="grid side N (N >= 2)")
     p.add_argument("--runs", type=int, required=True, help="number of runs R")
     p.add_argument("--steps", type=int, required=True, help="steps T per run (T >= 2)")
     p.add_argument("--plants", type=int, default=_D.plants, help="number of random plants P (run r uses r %% P)")
     p.add_argument("--seed", type=int, default=_D.seed, help="root seed")
     p.add_argument("--out", required=True, help="output HDF5 file (its folder must exist)")
-    p.add_argument("--family", default=_D.family, help="cell family: first-order, gain or second-order")
-    p.add_argument("--policy", default=_D.policy, help="excitation: random, smooth or setpoint")
-    p.add_argument("--scenario", default=_D.scenario, help="setpoint scenario (setpoint policy): zero, constant, varying")
+    p.add_argument("--family", default=_D.family, metavar="{" + ",".join(FAMILIES) + "}", help="cell family")
+    p.add_argument("--policy", default=_D.policy, metavar="{" + ",".join(POLICIES) + "}", help="excitation policy")
+    p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(SCENARIOS) + "}",
+                   help="setpoint scenario of the setpoint policy")
     p.add_argument("--noise", type=float, default=_D.noise, help="exploration noise std of the setpoint policy")
     p.add_argument("--smooth-sigma", type=float, default=_D.smooth_sigma, help="time smoothing (steps), smooth policy")
     p.add_argument("--dt", type=float, default=_D.dt, help="sampling time, seconds")
@@ -56,10 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subsystem-block", type=int, default=_D.subsystem_block, help="subsystem block b (power of two)")
     p.add_argument("--input-block", type=int, default=_D.input_block, help="excitation block (power of two)")
     p.add_argument("--state-block", type=int, default=_D.state_block, help="initial-state block (power of two)")
-    p.add_argument("--compression", default=_D.compression, help=f"HDF5 compression: {', '.join(COMPRESSIONS)}")
+    p.add_argument("--compression", default=_D.compression, metavar="{" + ",".join(COMPRESSIONS) + "}",
+                   help="HDF5 compression")
     p.add_argument("--shard-runs", type=int, default=None, help="runs per shard (default: about 32 MiB)")
     p.add_argument("--workers", type=int, default=_D.workers, help="parallel workers")
-    p.add_argument("--executor", default=_D.executor, help=f"executor: {', '.join(EXECUTORS)}")
+    p.add_argument("--executor", default=_D.executor, metavar="{" + ",".join(EXECUTORS) + "}",
+                   help="where shards run (dask: the dask extra)")
     p.add_argument("--scheduler", default=None, help="dask scheduler address (default: a LocalCluster)")
     p.add_argument("--dask-threads", action="store_true", help="LocalCluster workers as threads, not processes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
