@@ -272,7 +272,9 @@ def make_plant(
         n_states = mimo_states or max(2, min(4 * N, side * side) // 2 * 2)
         systems = [mimo_system(family, side * side, int(n_states), dt, rng)]
         W = coupling_matrix("mimo", 1, 0.0, rng, n_io=side * side)
-        return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=W)
+        radius = float(np.abs(np.linalg.eigvals(np.asarray(systems[0].A))).max())  # stable by construction
+        return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=W, radius=radius,
+                     stability=f"stable (spectral radius {radius:.4f})")
     systems = cell_systems(family, side * side, dt, rng)
     W_unit = coupling_matrix(topology, side, 1.0, rng, boundary=boundary)
     cell_A, cell_B, cell_C, _ = stack_cells(systems)
