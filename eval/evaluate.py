@@ -151,10 +151,10 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
         raise InputError(f"plants must be >= 1, got {cfg.plants}")
     info = _data_info(cfg.data)
     names = _model_names(cfg.models)
-    for m in cfg.models:
-        from diffusion.run import read_run_json
+    for m in cfg.models:  # a missing, tampered or mismatched model fails now, not after other models' evaluation
+        from diffusion.run import load_run
 
-        grid = read_run_json(Path(m)).get("grid")
+        grid = load_run(m).config.get("grid")
         if grid is not None and int(grid) != info["N"]:
             raise InputError(f"{cfg.data} has grid {info['N']}; the model {m} was trained on {grid}x{grid}")
     figs: dict[str, bytes] = {}
