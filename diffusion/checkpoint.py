@@ -11,6 +11,7 @@ The data order needs nothing: it is a function of (seed, step) (``diffusion.data
 
 from __future__ import annotations
 
+import errno
 import shutil
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from datagen.schema import InputError
 
 from .run import replace_dir
 
-__all__ = ["save_checkpoint", "load_checkpoint"]
+__all__ = ["save_checkpoint", "load_checkpoint", "write_error"]
 
 
 def save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds, cpu_seconds) -> None:
@@ -31,20 +32,36 @@ def save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
     accelerator.wait_for_everyone()
-    torch.save({"generator": gen.get_state(), "torch": torch.get_rng_state()}, tmp / f"rng_rank{accelerator.process_index}.pt")
-    if accelerator.is_main_process:
-        model = accelerator.unwrap_model(unet)
-        names = [n for n, _ in model.named_parameters()]
-        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, tmp / "unet.safetensors")
-        save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
-        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
-        ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
-        torch.save({"step": step, "seconds": seconds, "cpu_seconds": cpu_seconds, "world_size": accelerator.num_processes,
-                    "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
+    try:
+        torch.save({"generator": gen.get_state(), "torch": torch.get_rng_state()}, tmp / f"rng_rank{accelerator.process_index}.pt")
+        if accelerator.is_main_process:
+            model = accelerator.unwrap_model(unet)
+            names = [n for n, _ in model.named_parameters()]
+            save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, tmp / "unet.safetensors")
+            save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
+            torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+            ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
+            torch.save({"step": step, "seconds": seconds, "cpu_seconds": cpu_seconds, "world_size": accelerator.num_processes,
+                        "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
+    except Exception as exc:
+        shutil.rmtree(tmp, ignore_errors=True)  # a partial checkpoint must not fill the disk; checkpoint/ is intact
+        raise write_error(exc, ckpt, 4 * sum(p.numel() * p.element_size() for p in unet.parameters())) from None
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
         replace_dir(tmp, ckpt)
     accelerator.wait_for_everyone()
+
+
+def write_error(exc: Exception, path: Path, need: int) -> Exception:
+    """The error to raise when writing ``path`` failed: torch.save and safetensors report a full disk as a
+    RuntimeError without errno, so when less than ``need`` bytes are free say so as ``OSError(ENOSPC)``."""
+    if isinstance(exc, OSError) and exc.errno is not None:
+        return exc
+    free = shutil.disk_usage(path.parent).free
+    if free < need:
+        return OSError(errno.ENOSPC, f"No space left on device ({free / 2**20:.1f} MiB free, about {need / 2**20:.1f} "
+                       f"MiB needed); the last complete checkpoint and run files are kept", str(path))
+    return exc
 
 
 def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float, float]:

@@ -165,7 +165,13 @@ def save_run(run_dir: str | os.PathLike, unet: UNet2DModel, scheduler: DDPMSched
     for name, obj in (("unet", unet), ("scheduler", scheduler)):
         tmp = run_dir / f".{name}.tmp.{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
-        obj.save_pretrained(tmp, **({"safe_serialization": True} if name == "unet" else {}))
+        try:
+            obj.save_pretrained(tmp, **({"safe_serialization": True} if name == "unet" else {}))
+        except Exception as exc:
+            shutil.rmtree(tmp, ignore_errors=True)  # no partial folder left behind (e.g. on a full disk)
+            from .checkpoint import write_error
+
+            raise write_error(exc, run_dir / name, sum(p.numel() * p.element_size() for p in unet.parameters())) from None
         replace_dir(tmp, run_dir / name)
     meta = {"run_schema": RUN_SCHEMA, **meta, "weights_sha256": _sha256(run_dir / "unet" / WEIGHTS)}
     write_json(run_dir / "run.json", meta)
