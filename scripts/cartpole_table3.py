@@ -24,6 +24,7 @@ import os
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,8 @@ def run(cfg: Table3Config) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {}
+    prov = provenance(cfg.seed, asdict(cfg))  # the commit the run started from
+    prov["rl_versions"] = json.dumps({p: metadata.version(p) for p in ("gymnasium", "stable-baselines3")})
     for i, name in enumerate(cfg.models):
         model, summary = train(name, cfg, cfg.seed + i)
         t0 = time.perf_counter()
@@ -181,7 +184,7 @@ def run(cfg: Table3Config) -> dict:
         print(f"{MODELS[name]['label']}: " + ", ".join(f"{t}={v['median_reward_per_step']:.3f}" for t, v in tests.items())
               + f" (train {summary['train_seconds']:.0f} s)", flush=True)
         doc = {"config": asdict(cfg), "dqn": DQN_KWARGS, "draft_table3": DRAFT_TABLE3, "results": results,
-               **provenance(cfg.seed, asdict(cfg))}
+               **prov}
         _write(out / "table3.json", json.dumps(doc, indent=1, ensure_ascii=False))
         _write(out / "table3.md", markdown(results, cfg))
     return results
