@@ -12,6 +12,8 @@ so memory stays bounded however many runs there are.
 
 from __future__ import annotations
 
+import os
+import signal
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from functools import lru_cache
 from multiprocessing import get_all_start_methods, get_context
@@ -107,6 +109,20 @@ def _noop() -> None:
     return None
 
 
+def _die_with_parent(parent: int) -> None:
+    """Pool-worker initializer: exit when the parent process dies. Forked workers share the task pipe's write
+    end, so a SIGKILLed parent would leave them blocked on it forever, each holding a copy of the plants.
+    Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; elsewhere a no-op."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 class ShardRunner:
     """Runs shards of a generation config; a context manager that owns the pool or dask client.
 
@@ -152,7 +168,8 @@ class ShardRunner:
                 self._client = Client(self._cluster)
         elif self.workers > 1:
             method = "fork" if "fork" in get_all_start_methods() else "spawn"
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context(method))
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=get_context(method),
+                                             initializer=_die_with_parent, initargs=(os.getpid(),))
             self._pool.submit(_noop).result()  # with fork, every worker starts now
         return self
 
