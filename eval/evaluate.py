@@ -248,5 +248,8 @@ def build_report(cfg: ReportConfig, progress=print) -> Path:
         raise InputError(f"output folder {str(out.parent)!r} does not exist")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file; the report needs a folder")
+    folder = out if out.is_dir() else (out.parent if str(out.parent) else Path("."))
+    if not os.access(folder, os.W_OK):
+        raise InputError(f"output folder {str(folder)!r} is not writable")
     metrics, figs = evaluate(cfg, progress=progress)
     return write_report(out, metrics, figs)
