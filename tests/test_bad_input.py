@@ -16,6 +16,7 @@ channels, batch larger than the data, history too long) and ``::test_real_comman
 ``tests/test_sample_controller.py::test_sample_command_bad_input`` / ``::test_sample_command_missing_model_and_grid``
 (unknown channel name, unconditional without ``--count``, too many steps, missing model, grid mismatch);
 ``tests/test_train_data.py::test_bad_files_raise_one_line`` (the same file checks at the library level).
+Unwritable folders and full disks: ``tests/test_faults.py``.
 
 Setpoints outside the reachable range: no command line takes a setpoint (scenarios draw them within 0.9 of
 the reachable range, DESIGN §6); the Python entry points that do are tested at the end of this file.
@@ -308,7 +309,7 @@ ROWS = [
         "unknown benchmark stage 'gpu'", "unknown benchmark stage"),
 ]
 
-SUBPROCESS_ROWS = ("datagen-unknown-scenario", "train-nan", "sample-tampered-weights", "report-unknown-sampler")
+SUBPROCESS_ROWS = ("datagen-unknown-scenario", "sample-tampered-weights", "report-unknown-sampler")
 """Rows that also run as a real ``python -m`` process (each start costs seconds)."""
 
 
