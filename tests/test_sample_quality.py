@@ -10,7 +10,8 @@ Measured (2 CPU cores, seed 0; bars are set below them with margin for seed/plat
 | training | sampler | corr (1 sample) | corr (median of 5) | precision@5% (median of 5) |
 |---|---|---|---|---|
 | 300 steps, lr 5e-3 (default test, 30-120 s) | DDIM-10 | 0.674 | 0.900 | 0.443 |
-| 3000 steps, lr 2e-3 (slow test) | DDIM-10 | see test_long_training_model | | |
+| 3000 steps, lr 2e-3 (slow test, ~20 min on a busy machine) | DDIM-10 | 0.945 | 0.972 | 0.594 (0.541 for 1 sample) |
+| same model | DDPM-1000, 1 sample, 40 windows | 0.957 | | 0.506 |
 """
 
 from __future__ import annotations
@@ -30,9 +31,9 @@ def _metrics(a_hat, a):
     return float(np.corrcoef(a_hat.ravel(), a.ravel())[0, 1]), float(np.mean(np.abs(a_hat - a) <= 0.1))
 
 
-def _train(tmp, steps, lr):
+def _train(tmp, steps, lr, mode="fixed-target"):
     data = write_gain_dataset(tmp / "train.h5", plants=8, runs=16, steps=24, grid=N, seed=0)
-    cfg = TrainConfig(data=str(data), out=str(tmp / "run"), mode="fixed-target", preset="tiny", steps=steps, lr=lr,
+    cfg = TrainConfig(data=str(data), out=str(tmp / "run"), mode=mode, preset="tiny", steps=steps, lr=lr,
                       batch_size=64, ema_decay=0.99, val_every=0, checkpoint_every=10**9, progress=False,
                       device="cpu", seed=0)
     train(cfg)
@@ -97,7 +98,22 @@ def test_long_training_model(tmp_path, held_out):
     ddpm = DiffusionController.from_pretrained(run, sampler="ddpm", seed=0)
     results["ddpm"] = _metrics(ddpm.act(w[:40, 0], w[:40, 1], w[:40, 2], w[:40, 4]), w[:40, 3])
     print("long model (corr, precision@5%):", results)
-    assert results[1][0] > 0.85
-    assert results[5][0] > 0.90
-    assert results[5][1] > 0.45
-    assert results["ddpm"][0] > 0.85
+    assert results[1][0] > 0.88  # measured 0.945
+    assert results[5][0] > 0.93  # measured 0.972
+    assert results[5][1] > 0.45  # measured 0.594
+    assert results["ddpm"][0] > 0.88  # measured 0.957
+
+
+@pytest.mark.slow
+def test_full_model_by_replacement(tmp_path, held_out):
+    """A ``full`` model (every channel noised in training) conditioned by replacement, with and without
+    RePaint resampling."""
+    run = _train(tmp_path, steps=3000, lr=2e-3, mode="full")
+    _, w = held_out
+    results = {}
+    for label, kw in (("plain", {}), ("resample", {"resample": 3, "jump_length": 1})):
+        ctrl = DiffusionController.from_pretrained(run, sampler="ddim", steps=10, samples=5, seed=0, **kw)
+        assert ctrl.conditioning == "replacement"
+        results[label] = _metrics(ctrl.act(w[:, 0], w[:, 1], w[:, 2], w[:, 4]), w[:, 3])
+    print("full model by replacement (corr, precision@5%):", results)
+    assert results["resample"][0] > 0.5
