@@ -320,30 +320,44 @@ def test_chmod_unwritable_output_folder(tmp_path, capsys):
 # -- scale-out ---------------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_accelerate_launch_two_cpu_processes_trains_with_the_same_cli(tmp_path, train_data):
-    """``accelerate launch --cpu --num_processes 2 -m diffusion train ...``: two gloo processes, one run
-    directory, the checkpoint records world size 2 and resuming it with two processes continues it."""
+    """``accelerate launch ... -m diffusion train ...`` with 2 processes on this CPU-only machine.
+
+    ``--multi_gpu --num_processes 2`` goes through torchrun; with no GPU the trainer runs the two processes as
+    MULTI_CPU (gloo): one run directory, one summary, the checkpoint records world size 2 and resuming with two
+    processes continues it. ``--cpu --num_processes 2`` trains too, but accelerate's simple launcher starts
+    more than one process only with ``--mpirun_hostfile`` (MPI), so it runs ONE process (world size 1)."""
     import shutil
 
     accelerate = shutil.which("accelerate") or str(Path(sys.executable).parent / "accelerate")
-    run = tmp_path / "run"
-    launch = [accelerate, "launch", "--cpu", "--num_processes", "2", "--num_machines", "1", "--mixed_precision", "no",
-              "--dynamo_backend", "no", "-m", "diffusion"]
-    argv = ["train", "--data", str(train_data), "--out", str(run), "--steps", "4", "--checkpoint-every", "2",
-            "--batch-size", "2", "--log-every", "1", "--no-progress"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    t0 = time.time()
-    res = subprocess.run([*launch, *argv], cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
-    assert res.returncode == 0, res.stderr[-3000:]
-    seconds = time.time() - t0
+
+    def launch(kind, *argv):
+        cmd = [accelerate, "launch", kind, "--num_processes", "2", "--num_machines", "1", "--mixed_precision", "no",
+               "--dynamo_backend", "no", "-m", "diffusion", *argv]
+        t0 = time.time()
+        res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
+        assert res.returncode == 0, res.stderr[-3000:]
+        return res, time.time() - t0
+
+    def world(run):
+        return torch.load(run / "checkpoint" / "state.pt", weights_only=True)["world_size"]
+
+    train = ["--steps", "4", "--checkpoint-every", "2", "--batch-size", "2", "--log-every", "1", "--no-progress"]
+    run = tmp_path / "run"
+    res, seconds = launch("--multi_gpu", "train", "--data", str(train_data), "--out", str(run), *train)
     assert res.stdout.count("steps 0->4") == 1  # one summary, from the main process
     cfg = json.loads((run / "run.json").read_text())
     assert cfg["step"] == 4 and np.isfinite(cfg["train_loss"])
-    assert torch.load(run / "checkpoint" / "state.pt", weights_only=True)["world_size"] == 2
+    assert world(run) == 2
     assert sorted(p.name for p in (run / "checkpoint").glob("rng_rank*.pt")) == ["rng_rank0.pt", "rng_rank1.pt"]
-    res = subprocess.run([*launch, "train", "--out", str(run), "--resume", "--steps", "6", "--no-progress"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=900, env=env)
-    assert res.returncode == 0 and "steps 4->6" in res.stdout, res.stderr[-3000:]
-    print(f"accelerate launch --cpu --num_processes 2: 4 steps in {seconds:.1f} s (including start-up)")
+    res, _ = launch("--multi_gpu", "train", "--out", str(run), "--resume", "--steps", "6", "--no-progress")
+    assert "steps 4->6" in res.stdout and json.loads((run / "run.json").read_text())["step"] == 6
+
+    cpu = tmp_path / "cpu"
+    res, cpu_seconds = launch("--cpu", "train", "--data", str(train_data), "--out", str(cpu), *train)
+    assert json.loads((cpu / "run.json").read_text())["step"] == 4
+    print(f"accelerate launch --multi_gpu --num_processes 2 (CPU, gloo): 4 steps in {seconds:.1f} s, world size 2; "
+          f"--cpu --num_processes 2: {cpu_seconds:.1f} s, world size {world(cpu)}")
 
 
 # -- nothing executes code from a data or model file -------------------------------------------------------
