@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -121,6 +122,11 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
         M = cfg.count
 
     C = len(channels)
+    need = (2 if true is not None else 1) * M * C * grid * grid * 4 + (1 << 20)  # uncompressed: an upper bound
+    free = shutil.disk_usage(tmp.parent).free
+    if free < need:  # before sampling, and before HDF5 meets a full disk (it may crash then, h5py issue 914)
+        raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the samples need "
+                         f"up to {need / 2**20:.1f} MiB")
     mask = torch.tensor([c in known for c in channels])
     gen = torch.Generator(cfg.device).manual_seed(cfg.seed)
     generated = np.empty((M, C, grid, grid), np.float32)
