@@ -269,6 +269,18 @@ def test_disk_filling_during_generation_leaves_no_file(tmp_path):
         assert list(full.iterdir()) == []
 
 
+def test_full_disk_is_refused_before_sampling(tmp_path, train_data, capsys):
+    from test_bad_input import _save_random_run
+
+    model = _save_random_run(tmp_path / "model")
+    with _tmpfs(tmp_path / "full", "64k") as full:
+        code = _cli("diffusion")(["sample", "--model", str(model), "--data", str(train_data), "--out",
+                                  str(full / "s.h5"), "--steps", "2"])
+        line = _one_line(capsys)
+        assert code == 2 and "MiB free; the samples need up to" in line, line
+        assert list(full.iterdir()) == []
+
+
 def test_full_disk_during_training_keeps_the_last_checkpoint(tmp_path, train_data, capsys):
     """First checkpoint + run files fit (13 MB), the second checkpoint does not: one line, exit 1, the partial
     checkpoint removed, checkpoint/ and run.json still those of step 3, and the run loads."""
