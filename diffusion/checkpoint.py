@@ -20,7 +20,7 @@ from safetensors.torch import load_file, save_file
 
 from datagen.schema import InputError
 
-from .run import replace_dir
+from .run import recover_dir, replace_dir
 
 __all__ = ["save_checkpoint", "load_checkpoint", "write_error"]
 
@@ -66,6 +66,9 @@ def write_error(exc: Exception, path: Path, need: int) -> Exception:
 
 def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float, float]:
     """Restore everything ``save_checkpoint`` wrote into the live objects; returns (step, seconds, cpu_seconds)."""
+    if accelerator.is_main_process:
+        recover_dir(ckpt)  # killed between replace_dir's renames: the previous checkpoint is complete
+    accelerator.wait_for_everyone()
     needed = ["unet.safetensors", "ema.safetensors", "optimizer.pt", "state.pt", f"rng_rank{accelerator.process_index}.pt"]
     missing = [n for n in needed if not (ckpt / n).is_file()]
     if missing:

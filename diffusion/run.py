@@ -47,6 +47,7 @@ __all__ = [
     "load_run",
     "write_json",
     "replace_dir",
+    "recover_dir",
 ]
 
 MODES = ("full", "fixed-target", "noisy-target")
@@ -142,12 +143,26 @@ def write_json(path: Path, obj) -> None:
 
 
 def replace_dir(tmp: Path, final: Path) -> None:
-    """Put the finished folder ``tmp`` at ``final`` (the old one, if any, is removed afterwards)."""
+    """Put the finished folder ``tmp`` at ``final`` (the old one, if any, is removed afterwards).
+
+    A process killed between the two renames leaves no ``final`` but ``.<name>.old.<pid>``, the previous
+    complete version; ``recover_dir`` puts it back.
+    """
     old = final.with_name(f".{final.name}.old.{os.getpid()}")
     if final.exists():
         os.replace(final, old)
     os.replace(tmp, final)
     shutil.rmtree(old, ignore_errors=True)
+
+
+def recover_dir(final: Path) -> None:
+    """If ``final`` is missing because ``replace_dir`` was killed between its renames, restore the previous
+    version (``.<name>.old.<pid>``, the newest if several); it is the one run.json's weights hash names."""
+    if final.exists():
+        return
+    olds = sorted(final.parent.glob(f".{final.name}.old.*"), key=lambda p: p.stat().st_mtime)
+    if olds and olds[-1].is_dir():
+        os.replace(olds[-1], final)
 
 
 def _sha256(path: Path) -> str:
@@ -244,6 +259,8 @@ def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> 
     """Load a run directory written by ``save_run``; InputError for a missing, foreign or tampered run."""
     run_dir = Path(run_dir)
     config = read_run_json(run_dir)
+    for name in ("unet", "scheduler"):
+        recover_dir(run_dir / name)
     weights = run_dir / "unet" / WEIGHTS
     if not weights.is_file():
         raise InputError(f"{weights}: missing; the run has no model weights")
