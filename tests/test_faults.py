@@ -229,6 +229,25 @@ def test_sigkill_during_training_then_resume_gives_the_same_weights(tmp_path, tr
     assert all(n.startswith(".") for n in stray), stray  # leftovers of the dead run are hidden, never read
 
 
+def test_killed_between_the_renames_of_a_folder_swap(tmp_path, train_data, capsys):
+    """``replace_dir`` swaps a finished folder in with two renames; a kill between them leaves no
+    ``checkpoint/`` (or ``unet/``) but ``.checkpoint.old.<pid>``: loading and ``--resume`` restore it."""
+    from diffusion.run import load_run
+
+    main = _cli("diffusion")
+    run = tmp_path / "run"
+    assert main(_train_argv(train_data, run, steps=3)) == 0
+    for name in ("checkpoint", "unet"):
+        os.replace(run / name, run / f".{name}.old.99999")
+    (run / ".checkpoint.tmp").mkdir()
+    (run / ".checkpoint.tmp" / "state.pt").write_bytes(b"half a file")  # the newer one, being written
+    assert load_run(run).config["step"] == 3  # unet/ restored, and its hash matches run.json
+    capsys.readouterr()
+    assert main(["train", "--out", str(run), "--resume", "--steps", "6", "--no-progress"]) == 0
+    assert "steps 3->6" in capsys.readouterr().out
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint", "metrics.jsonl", "run.json", "scheduler", "unet"]
+
+
 def test_same_seed_same_training_loss_curve(tmp_path, train_data):
     main = _cli("diffusion")
     for name in ("a", "b"):
