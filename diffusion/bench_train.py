@@ -8,7 +8,9 @@ generated independent-``gain`` dataset (mode fixed-target, validation only at th
 end), and the bare loop of diffusers' unconditional-training example (``add_noise``, ``UNet2DModel``, MSE,
 backward, gradient clipping, AdamW, ``EMAModel``) on the same model, batch size and optimiser with batches
 drawn from an in-memory tensor. Reported: median seconds per step of each (the first step of each repeat is
-warm-up and left out), the project's overhead = median_project / median_bare - 1 (target <= 5%), its
+warm-up and left out), the project's overhead = median over repeats of (project / bare median step time of
+that repeat) - 1 (target <= 5%; the pair of a repeat runs back to back, so load changes cancel), the
+same ratio of per-step *CPU* time (``time.process_time``; steadier than wall time on a shared machine), its
 loop-level steps/s (including logging, validation and the final checkpoint), and the share of its step time
 spent waiting for data. These machines are noisy: read medians and ratios. The result has ``rows`` (one
 flat dict per preset) and ``notes`` for ``python -m eval bench``.
@@ -31,8 +33,8 @@ _GRID = {"tiny": 16, "small": 16, "paper": 32}
 
 
 def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_size: int, steps: int, *,
-              lr: float = 1e-4, seed: int = 0) -> list[float]:
-    """Seconds per step of a bare diffusers DDPM loop on windows ``batch`` ((M, C, N, N), normalised)."""
+              lr: float = 1e-4, seed: int = 0) -> tuple[list[float], list[float]]:
+    """(wall, CPU) seconds per step of a bare diffusers DDPM loop on windows ``batch`` ((M, C, N, N), normalised)."""
     from diffusers import DDPMScheduler
     from diffusers.training_utils import EMAModel
 
@@ -44,9 +46,9 @@ def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_si
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-2)
     ema = EMAModel(model.parameters(), decay=0.9999, foreach=True)
     sched = DDPMScheduler(num_train_timesteps=1000)
-    times = []
+    times, cpu = [], []
     for _ in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         x0 = data[torch.randint(0, len(data), (batch_size,))]
         noise = torch.randn_like(x0)
         t = torch.randint(0, 1000, (batch_size,))
@@ -58,7 +60,8 @@ def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_si
         opt.zero_grad(set_to_none=True)
         ema.step(model.parameters())
         times.append(time.perf_counter() - t0)
-    return times
+        cpu.append(time.process_time() - c0)
+    return times, cpu
 
 
 def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, steps: int | None = None,
@@ -87,23 +90,30 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
             x = data.train.__getitems__(np.arange(len(data.train)))
             x = (x - torch.tensor(data.mean, dtype=torch.float32).view(1, -1, 1, 1)) / torch.tensor(
                 data.std, dtype=torch.float32).view(1, -1, 1, 1)
-            proj, bare, loop_rate, waits = [], [], [], []
+            proj, bare, loop_rate, waits, ratios, cpu_ratios = [], [], [], [], [], []
             for r in range(repeats):
-                bare += bare_loop(preset, grid, x, batch_size, steps)[1:]
+                wall_s, cpu_s = bare_loop(preset, grid, x, batch_size, steps)
+                bare.append(float(np.median(wall_s[1:])))
+                bare_cpu = float(np.median(cpu_s[1:]))
                 res = train(TrainConfig(data=str(path), out=str(tmp / f"{preset}_{r}"), preset=preset, steps=steps,
                                         batch_size=batch_size, checkpoint_every=steps, val_every=0, progress=False,
                                         val_windows=batch_size))
                 proj.append(res.step_seconds_median)
+                ratios.append(proj[-1] / bare[-1])
+                cpu_ratios.append(res.step_cpu_seconds_median / bare_cpu)
                 loop_rate.append(res.steps_per_s)
                 waits.append(res.data_wait_share)
             p, b = float(np.median(proj)), float(np.median(bare))
             out["presets"][preset] = {
                 "grid": grid, "project_step_s": p, "bare_step_s": b, "project_steps_per_s": 1 / p,
-                "bare_steps_per_s": 1 / b, "overhead": p / b - 1, "project_loop_steps_per_s": float(np.median(loop_rate)),
+                "bare_steps_per_s": 1 / b, "overhead": float(np.median(ratios)) - 1,
+                "overhead_per_repeat": [q - 1 for q in ratios],
+                "cpu_overhead": float(np.median(cpu_ratios)) - 1, "cpu_overhead_per_repeat": [q - 1 for q in cpu_ratios], "project_loop_steps_per_s": float(np.median(loop_rate)),
                 "data_wait_share": float(np.median(waits)),
             }
     out["rows"] = [{"preset": name, "N": r["grid"], "batch": batch_size, "project_steps_per_s": r["project_steps_per_s"],
                     "bare_steps_per_s": r["bare_steps_per_s"], "overhead_pct": 100 * r["overhead"],
+                    "cpu_overhead_pct": 100 * r["cpu_overhead"],
                     "loop_steps_per_s": r["project_loop_steps_per_s"], "data_wait_pct": 100 * r["data_wait_share"]}
                    for name, r in out["presets"].items()]
     out["notes"] = [f"{name}: overhead {100 * r['overhead']:.1f}% is above the 5% target" for name, r in
@@ -116,10 +126,10 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
 def _table(res: dict) -> str:
     rows = [f"threads {res['threads']}, batch {res['batch_size']}, {res['steps']} steps x {res['repeats']} repeats, "
             f"mode {res['mode']}",
-            "preset  N   project steps/s  bare steps/s  overhead  loop steps/s  data wait"]
+            "preset  N   project steps/s  bare steps/s  overhead  cpu overhead  loop steps/s  data wait"]
     for name, r in res["presets"].items():
         rows.append(f"{name:<7} {r['grid']:<3} {r['project_steps_per_s']:>15.2f} {r['bare_steps_per_s']:>13.2f} "
-                    f"{100 * r['overhead']:>8.1f}% {r['project_loop_steps_per_s']:>13.2f} {100 * r['data_wait_share']:>9.2f}%")
+                    f"{100 * r['overhead']:>8.1f}% {100 * r['cpu_overhead']:>12.1f}% {r['project_loop_steps_per_s']:>13.2f} {100 * r['data_wait_share']:>9.2f}%")
     return "\n".join(rows)
 
 

@@ -73,7 +73,7 @@ class TrainConfig:
     """Write checkpoint/ and the run directory every this many steps (and at the end)."""
     val_every: int = 100
     """Validation loss (EMA weights, fixed noise) every this many steps and at the end; 0: only at the end."""
-    val_windows: int = 512
+    val_windows: int = 256
     """At most this many validation windows (evenly spaced over the validation runs)."""
     log_every: int = 10
     """One metrics.jsonl line (mean train loss since the last one) every this many steps."""
@@ -112,15 +112,17 @@ class NonFiniteLoss(InputError):
 
 @dataclass(frozen=True)
 class TrainResult:
-    """What ``train`` did: final step, last losses, throughput (steps/s over the loop; median step time)."""
+    """What ``train`` did: final step, last losses (val_x0_mse: see ``_val_loss``), throughput (steps/s over the loop; median step time)."""
 
     run_dir: Path
     step: int
     start_step: int
     train_loss: float | None
     val_loss: float | None
+    val_x0_mse: float | None
     steps_per_s: float
     step_seconds_median: float
+    step_cpu_seconds_median: float
     data_wait_share: float
     seconds: float
     main_process: bool = True
@@ -192,7 +194,11 @@ def diffusion_loss(unet, x0, noise, timesteps, known, mode, scheduler, generator
 
 
 def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
-    """Fixed validation inputs: (x_in, t, noise) batches, drawn once from a generator of its own."""
+    """Fixed validation inputs, drawn once from a generator of their own.
+
+    Per batch: (x_in, t, noise) at random t as in training, and (x_top, x0) at t = T - 1, the pure-noise
+    level, where only the known channels can tell the network anything about x0.
+    """
     if data.val is None:
         return []
     n = min(cfg.val_windows, len(data.val))
@@ -202,34 +208,45 @@ def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
     noise = torch.randn(x0.shape, generator=g)
     t = torch.randint(0, cfg.num_train_timesteps, (len(x0),), generator=g)
     x_in = conditioning_input(x0, noise, t, known, cfg.mode, scheduler, g, max_ratio=cfg.noisy_target_max_ratio)
+    top = torch.full_like(t, cfg.num_train_timesteps - 1)
+    x_top = conditioning_input(x0, noise, top, known, cfg.mode, scheduler, g, max_ratio=0.0)  # as sampling does
     out = []
     for i in range(0, len(x0), cfg.batch_size):
-        out.append(tuple(v[i:i + cfg.batch_size].to(device) for v in (x_in, t, noise)))
+        out.append(tuple(v[i:i + cfg.batch_size].to(device) for v in (x_in, t, noise, x_top, top, x0)))
     return out
 
 
 @torch.no_grad()
-def _val_loss(model, batches, mask) -> float | None:
+def _val_loss(model, batches, mask, scheduler) -> tuple[float | None, float | None]:
+    """(val_loss, val_x0_mse): the training loss on the fixed batches, and the MSE (normalised units, loss
+    channels) of the one-step x0 prediction from t = T - 1, x0_hat = (x_t - sqrt(1 - abar) eps) / sqrt(abar)
+    (eq. 15 of 2006.11239): how well the known channels alone determine the unknown ones. The first is
+    dominated by easy denoising at small t; the second is what a controller sampling from noise relies on."""
     if not batches:
-        return None
-    total, count = 0.0, 0
-    for x_in, t, noise in batches:
+        return None, None
+    total, total_x0, count = 0.0, 0.0, 0
+    for x_in, t, noise, x_top, top, x0 in batches:
         total += float(_masked_mse(model(x_in, t).sample, noise, mask)) * len(x_in)
+        abar = scheduler.alphas_cumprod.to(x0.device)[top].view(-1, 1, 1, 1)
+        x0_hat = (x_top - (1 - abar).sqrt() * model(x_top, top).sample) / abar.sqrt()
+        total_x0 += float(_masked_mse(x0_hat, x0, mask)) * len(x_in)
         count += len(x_in)
-    return total / count
+    return total / count, total_x0 / count
 
 
 def _rank_seed(seed: int, rank: int) -> int:
     return int(np.random.SeedSequence([seed, rank, 0x7A]).generate_state(1)[0])
 
 
-def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int, train_loss, val_loss) -> dict:
+def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int, train_loss, val_loss,
+          val_x0_mse) -> dict:
     """run.json content (DESIGN §4 / contract run_schema 1) besides run_schema and the weights hash."""
     return {
         "mode": cfg.mode, "channels": list(data.channels), "known": list(known), "grid": data.grid,
         "preset": cfg.preset, "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
         "target": data.target, "noisy_target_max_ratio": cfg.noisy_target_max_ratio, "step_p95": data.step_p95,
         "history": cfg.history, "seed": cfg.seed, "step": step, "train_loss": train_loss, "val_loss": val_loss,
+        "val_x0_mse": val_x0_mse,
         "data": {"path": data.path, "runs": data.info.runs, "steps": data.info.steps, "grid": data.grid,
                  "train_windows": len(data.train), "val_runs": data.val_runs.tolist()},
         "config": asdict(cfg),
@@ -327,15 +344,15 @@ def train(cfg: TrainConfig) -> TrainResult:
                disable=not (cfg.progress and accelerator.is_main_process))
     metrics = open(metrics_path, "a") if accelerator.is_main_process else None
     t_start, c_start = time.perf_counter(), time.process_time()
-    step_times, waits = [], []
+    step_times, step_cpu, waits = [], [], []
     loss_sum, loss_n = torch.zeros((), device=device), 0
-    train_loss = val_loss = None
+    train_loss = val_loss = val_x0 = None
     last_good = start if cfg.resume else None
     step = start
     it = iter(loader)
     try:
         for step in range(start, cfg.steps):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             raw = next(it)
             t1 = time.perf_counter()
             x0 = (raw.to(device, non_blocking=True) - mean_d) / std_d
@@ -353,6 +370,7 @@ def train(cfg: TrainConfig) -> TrainResult:
             loss_n += 1
             done = step + 1
             step_times.append(time.perf_counter() - t0)
+            step_cpu.append(time.process_time() - c0)
             waits.append(t1 - t0)
             is_last = done == cfg.steps
             do_val = is_last or (cfg.val_every > 0 and done % cfg.val_every == 0)
@@ -369,13 +387,14 @@ def train(cfg: TrainConfig) -> TrainResult:
             train_loss = mean_loss
             if do_val and accelerator.is_main_process:
                 ema.copy_to(ema_unet.parameters())
-                val_loss = _val_loss(ema_unet, val, lmask_d)
+                val_loss, val_x0 = _val_loss(ema_unet, val, lmask_d, scheduler)
             seconds = seconds0 + time.perf_counter() - t_start
             cpu_seconds = cpu0 + time.process_time() - c_start
             lr = lr_sched.get_last_lr()[0]
             if metrics is not None:
                 row = {"step": done, "train_loss": train_loss, "val_loss": val_loss if do_val else None,
-                       "lr": lr, "seconds": round(seconds, 3), "cpu_seconds": round(cpu_seconds, 3)}
+                       "val_x0_mse": val_x0 if do_val else None, "lr": lr, "seconds": round(seconds, 3),
+                       "cpu_seconds": round(cpu_seconds, 3)}
                 metrics.write(json.dumps(row) + "\n")
                 metrics.flush()
                 if writer is not None:
@@ -383,12 +402,13 @@ def train(cfg: TrainConfig) -> TrainResult:
                     writer.add_scalar("lr", lr, done)
                     if do_val and val_loss is not None:
                         writer.add_scalar("val_loss", val_loss, done)
+                        writer.add_scalar("val_x0_mse", val_x0, done)
             bar.set_postfix(loss=f"{train_loss:.4f}", **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
             if do_ckpt:
                 save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds, cpu_seconds)
                 if accelerator.is_main_process:
                     ema.copy_to(ema_unet.parameters())
-                    save_run(out, ema_unet, scheduler, _meta(cfg, data, known, done, train_loss, val_loss))
+                    save_run(out, ema_unet, scheduler, _meta(cfg, data, known, done, train_loss, val_loss, val_x0))
                 accelerator.wait_for_everyone()
                 last_good = done
             bar.update(done - bar.n)
@@ -403,9 +423,10 @@ def train(cfg: TrainConfig) -> TrainResult:
     n = cfg.steps - start
     timed = step_times[1:] or step_times  # the first step pays for warm-up
     return TrainResult(
-        run_dir=out, step=cfg.steps, start_step=start, train_loss=train_loss, val_loss=val_loss,
+        run_dir=out, step=cfg.steps, start_step=start, train_loss=train_loss, val_loss=val_loss, val_x0_mse=val_x0,
         steps_per_s=n / loop if loop > 0 else float("nan"),
         step_seconds_median=float(np.median(timed)) if timed else float("nan"),
+        step_cpu_seconds_median=float(np.median(step_cpu[1:] or step_cpu)) if step_cpu else float("nan"),
         data_wait_share=float(np.sum(waits[1:] or waits) / max(np.sum(timed), 1e-12)) if timed else 0.0,
         seconds=seconds0 + loop, main_process=accelerator.is_main_process,
     )

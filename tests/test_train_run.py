@@ -58,12 +58,13 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, data, mode):
         for k in a[f]:
             torch.testing.assert_close(a[f][k], b[f][k], rtol=1e-6, atol=1e-7, msg=f"{f}:{k}")
     assert resumed.val_loss == pytest.approx(whole.val_loss, rel=1e-5)
+    assert resumed.val_x0_mse == pytest.approx(whole.val_x0_mse, rel=1e-5) and whole.val_x0_mse > 0
     # the EMA differs from the raw weights (it is the EMA that the run directory holds)
     raw, ema = a["checkpoint/unet.safetensors"], a["unet/diffusion_pytorch_model.safetensors"]
     assert max((raw[k] - ema[k]).abs().max().item() for k in raw) > 1e-4
     lines = [json.loads(ln) for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert [ln["step"] for ln in lines] == list(range(1, 8))
-    assert set(lines[0]) == {"step", "train_loss", "val_loss", "lr", "seconds", "cpu_seconds"}
+    assert set(lines[0]) == {"step", "train_loss", "val_loss", "val_x0_mse", "lr", "seconds", "cpu_seconds"}
     with pytest.raises(InputError, match=f"was trained with mode='{mode}', not 'full'"):
         resume_config(tmp_path / "part", {"steps": 9, "mode": "full"})
     assert resume_config(tmp_path / "part", {"known": ("s_prev", "a_prev", "s", "s_next")}).known is None
