@@ -390,8 +390,8 @@ def readme_table() -> str:
     """Markdown rows for README "Reliability" (``python tests/test_bad_input.py`` prints them)."""
     out = ["| bad input | command | what the user sees (stderr, exit code 2) |", "|---|---|---|"]
     for r in ROWS:
-        cmd = f"`{r.cli} {r.argv[0] if r.cli != 'datagen' else ''}`".replace(" `", "`").replace(" ``", "")
-        out.append(f"| {r.problem} | {cmd.strip()} | `error: …{r.expect}…` |")
+        cmd = r.cli if r.cli == "datagen" else f"{r.cli} {r.argv[0]}"
+        out.append(f"| {r.problem} | `python -m {cmd}` | `error: …{r.expect}…` |")
     return "\n".join(out)
 
 
