@@ -166,6 +166,13 @@ def _check_config(cfg: TrainConfig) -> None:
             raise InputError(f"{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     if not cfg.lr > 0:
         raise InputError(f"lr must be > 0, got {cfg.lr}")
+    for name in ("num_workers", "val_every", "lr_warmup_steps", "grad_clip", "weight_decay", "history"):
+        if getattr(cfg, name) < 0:
+            raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
+    if cfg.val_windows < 1:
+        raise InputError(f"val-windows must be >= 1, got {cfg.val_windows}")
+    if not 0 <= cfg.ema_decay <= 1:
+        raise InputError(f"ema-decay must be in [0, 1], got {cfg.ema_decay}")
     if not 0 <= cfg.noisy_target_max_ratio <= 1:
         raise InputError(f"noisy-target max ratio must be in [0, 1], got {cfg.noisy_target_max_ratio}")
     if cfg.device not in ("auto", "cpu", "cuda"):

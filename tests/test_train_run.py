@@ -129,6 +129,8 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, data, capsys):
         (["--data", str(data), "--known", "s_prev,a_prev,s,a,s_next"], "every channel is known"),
         (["--data", str(data), "--batch-size", "500"], "fewer than one batch of 500"),
         (["--data", str(data), "--history", "11"], "no window with history 11"),
+        (["--data", str(data), "--num-workers", "-1"], "num-workers must be >= 0"),
+        (["--data", str(data), "--lr", "0"], "lr must be > 0"),
     ]
     for extra, message in cases:
         code, err = _cli(capsys, "train", "--out", out, "--steps", "2", "--no-progress", *extra)
