@@ -3,7 +3,8 @@
     <run>/checkpoint/unet.safetensors     training (non-EMA) weights
     <run>/checkpoint/ema.safetensors      EMAModel shadow parameters, by parameter name
     <run>/checkpoint/optimizer.pt         AdamW state_dict (tensors and numbers: torch.load(weights_only=True))
-    <run>/checkpoint/state.pt             step, seconds, cpu_seconds, world_size, lr-scheduler and EMA scalars
+    <run>/checkpoint/state.pt             step, seconds, cpu_seconds, world_size, lr-scheduler and EMA scalars,
+                                          SHA-256 of the three files above (checked on resume)
     <run>/checkpoint/rng_rank<r>.pt       process r's noise generator and torch RNG states
 
 The data order needs nothing: it is a function of (seed, step) (``diffusion.data.StepBatchSampler``).
@@ -20,9 +21,12 @@ from safetensors.torch import load_file, save_file
 
 from datagen.schema import InputError
 
-from .run import recover_dir, replace_dir
+from .run import _sha256, recover_dir, replace_dir
 
-__all__ = ["save_checkpoint", "load_checkpoint", "write_error"]
+__all__ = ["save_checkpoint", "load_checkpoint", "write_error", "HASHED"]
+
+HASHED = ("unet.safetensors", "ema.safetensors", "optimizer.pt")
+"""Checkpoint files whose SHA-256 state.pt records and ``load_checkpoint`` checks."""
 
 
 def save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen, step, seconds, cpu_seconds) -> None:
@@ -41,8 +45,9 @@ def save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen
             save_file({n: s.detach().cpu().contiguous() for n, s in zip(names, ema.shadow_params)}, tmp / "ema.safetensors")
             torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
             ema_state = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
+            hashes = {n: _sha256(tmp / n) for n in HASHED}  # safetensors would load flipped bytes silently
             torch.save({"step": step, "seconds": seconds, "cpu_seconds": cpu_seconds, "world_size": accelerator.num_processes,
-                        "lr_scheduler": lr_sched.state_dict(), "ema": ema_state}, tmp / "state.pt")
+                        "lr_scheduler": lr_sched.state_dict(), "ema": ema_state, "sha256": hashes}, tmp / "state.pt")
     except Exception as exc:
         shutil.rmtree(tmp, ignore_errors=True)  # a partial checkpoint must not fill the disk; checkpoint/ is intact
         raise write_error(exc, ckpt, 4 * sum(p.numel() * p.element_size() for p in unet.parameters())) from None
@@ -75,6 +80,10 @@ def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen
         raise InputError(f"{ckpt}: cannot resume, missing {missing[0]}")
     try:
         state = torch.load(ckpt / "state.pt", weights_only=True)
+        for name, digest in state.get("sha256", {}).items():
+            if _sha256(ckpt / name) != digest:
+                raise InputError(f"{ckpt / name}: does not match the sha256 in state.pt (modified or truncated); "
+                                 f"cannot resume from this checkpoint")
         if state["world_size"] != accelerator.num_processes:
             raise InputError(f"{ckpt}: written by {state['world_size']} processes, resumed with "
                              f"{accelerator.num_processes}; resume with the same number")
