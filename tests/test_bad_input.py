@@ -49,6 +49,7 @@ class Base:
     data: Path  # schema-1 file, N = 8, no setpoints
     data4: Path  # the same on a 4x4 grid
     model: Path  # a run directory (random tiny weights) for N = 8, 5 channels
+    trained: Path  # a run trained for 2 steps on ``data``, with its checkpoint
 
 
 def _save_random_run(path: Path) -> Path:
@@ -69,9 +70,14 @@ def _save_random_run(path: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory) -> Base:
+    from diffusion.train import TrainConfig, train
+
     root = tmp_path_factory.mktemp("base")
-    return Base(root, write_tiny_dataset(root / "data.h5", runs=4, steps=6, grid=N),
-                write_tiny_dataset(root / "data4.h5", runs=4, steps=6, grid=4), _save_random_run(root / "model"))
+    data = write_tiny_dataset(root / "data.h5", runs=4, steps=6, grid=N)
+    train(TrainConfig(data=str(data), out=str(root / "trained"), steps=2, batch_size=4, checkpoint_every=2,
+                      progress=False, val_every=0))
+    return Base(root, data, write_tiny_dataset(root / "data4.h5", runs=4, steps=6, grid=4),
+                _save_random_run(root / "model"), root / "trained")
 
 
 # -- bad artefacts -----------------------------------------------------------------------------------------
@@ -218,6 +224,31 @@ def a_file(tmp, b):
     return {"afile": tmp / "afile"}
 
 
+def _trained_copy(tmp: Path, b: Base) -> Path:
+    shutil.copytree(b.trained, tmp / "run")
+    return tmp / "run"
+
+
+def flipped_checkpoint(tmp, b):
+    run = _trained_copy(tmp, b)
+    w = run / "checkpoint" / "unet.safetensors"
+    raw = bytearray(w.read_bytes())
+    raw[-11] ^= 0x08
+    w.write_bytes(bytes(raw))
+    return {"run": run}
+
+
+def truncated_state(tmp, b):
+    run = _trained_copy(tmp, b)
+    st = run / "checkpoint" / "state.pt"
+    st.write_bytes(st.read_bytes()[:300])
+    return {"run": run}
+
+
+def trained_run(tmp, b):
+    return {"run": _trained_copy(tmp, b)}
+
+
 def nothing(tmp, b):
     return {}
 
@@ -227,7 +258,7 @@ def nothing(tmp, b):
 class Row:
     id: str
     cli: str  # datagen | diffusion | eval
-    argv: tuple[str, ...]  # "{data}", "{model}", "{out}", "{tmp}", "{afile}" filled from setup and defaults
+    argv: tuple[str, ...]  # "{data}", "{model}", "{run}", "{out}", "{tmp}", "{afile}": from setup or defaults
     setup: Callable[[Path, Base], dict]
     expect: str  # fragment of the one stderr line
     problem: str  # what the README table calls it
@@ -268,6 +299,12 @@ ROWS = [
         "unknown preset"),
     Row("train-out-is-the-data-file", "diffusion", ("train", "--data", "{data}", "--out", "{data}", "--steps", "1"),
         nothing, "is a file; a run is a folder", "run directory path is a file"),
+    Row("resume-tampered-checkpoint", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"),
+        flipped_checkpoint, "unet.safetensors: does not match the sha256 in state.pt", "tampered checkpoint"),
+    Row("resume-truncated-checkpoint", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"),
+        truncated_state, "cannot resume from this checkpoint", "truncated checkpoint"),
+    Row("resume-other-mode", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3", "--mode", "full"),
+        trained_run, "was trained with mode='fixed-target', not 'full'", "resume with a different mode"),
     # diffusion sample: bad model directories, mismatches, choices
     Row("sample-missing-weights", "diffusion", SAMPLE, missing_weights, "missing; the run has no model weights",
         "model directory without weights"),
@@ -324,7 +361,8 @@ def _main(cli: str):
 
 
 def _argv(row: Row, tmp: Path, b: Base) -> list[str]:
-    values = {"data": b.data, "model": b.model, "out": tmp / "out.h5", "tmp": tmp, "afile": tmp / "afile"}
+    values = {"data": b.data, "model": b.model, "out": tmp / "out.h5", "tmp": tmp, "afile": tmp / "afile",
+              "run": b.trained}
     values.update(row.setup(tmp, b))
     return [a.format(**{k: str(v) for k, v in values.items()}) for a in row.argv]
 
