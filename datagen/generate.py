@@ -195,7 +195,7 @@ def _write_file(f: h5py.File, cfg: GenerateConfig, cfgd: dict, plants: list[Plan
     """Write attributes, plants and the (virtual) windows into the open file ``f``, then every shard of runs."""
     R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
     comp = {"none": {}, "lzf": {"compression": "lzf"}, "gzip": {"compression": "gzip", "compression_opts": 4}}
-    comp = comp[cfg.compression]
+    comp = {**comp[cfg.compression], "fletcher32": True}  # a checksum per chunk: HDF5 refuses a corrupted read
     tchunk = max(1, min(T + 1, (1 << 18) // (N * N)))  # about 1 MiB of float32 per chunk at most
     f.attrs.update({"schema_version": SCHEMA_VERSION, "channels": list(CHANNELS), "N": N, "T": T,
                     "dt": cfg.dt, "topology": cfg.topology, "family": cfg.family, "policy": cfg.policy,
@@ -205,8 +205,9 @@ def _write_file(f: h5py.File, cfg: GenerateConfig, cfgd: dict, plants: list[Plan
                                      chunks=(1, tchunk, N, N), **comp),
           "actions": f.create_dataset("actions", (R, T, N, N), np.float32,
                                       chunks=(1, min(tchunk, T), N, N), **comp),
-          "x0": f.create_dataset("x0", (R, n_x), np.float32),
-          "run_plant": f.create_dataset("run_plant", (R,), np.int32)}
+          "x0": f.create_dataset("x0", (R, n_x), np.float32, chunks=(min(R, max(1, (1 << 18) // n_x)), n_x),
+                                 fletcher32=True),
+          "run_plant": f.create_dataset("run_plant", (R,), np.int32, chunks=(min(R, 1 << 16),), fletcher32=True)}
     if cfg.policy == "setpoint":
         ds["setpoints"] = f.create_dataset("setpoints", (R, T + 1, N, N), np.float32,
                                            chunks=(1, tchunk, N, N), **comp)
