@@ -180,6 +180,25 @@ def test_sigkill_during_generation_then_rerun_gives_the_same_file(tmp_path, work
     assert names == sorted(["d.h5", "ref.h5", tmp_name])  # the leftover is untouched and never read
 
 
+def test_a_flipped_bit_in_a_generated_file_is_refused(tmp_path, capsys):
+    """Every array datagen writes carries a Fletcher-32 checksum per chunk: one flipped bit in ``states`` (a
+    plausible float, invisible to the NaN/shape checks) makes training refuse the file instead of using it."""
+    good = tmp_path / "good.h5"
+    assert _cli("datagen")([*GEN[:-1], "--runs", "8", "--out", str(good), "--no-progress"]) == 0
+    capsys.readouterr()
+    with h5py.File(good, "r") as f:
+        assert all(f[n].fletcher32 for n in ("states", "actions", "x0", "run_plant"))
+        offset = f["states"].id.get_chunk_info(3).byte_offset
+    raw = bytearray(good.read_bytes())
+    raw[offset + 100] ^= 0x01
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(bytes(raw))
+    code = _cli("diffusion")(["train", "--data", str(bad), "--out", str(tmp_path / "run"), "--steps", "1"])
+    line = _one_line(capsys)
+    assert code == 2 and "cannot be read, truncated or corrupt" in line, line
+    assert not (tmp_path / "run").exists()
+
+
 # -- SIGKILL during training, then --resume ----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def train_data(tmp_path_factory):
