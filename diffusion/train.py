@@ -19,6 +19,7 @@ import json
 import math
 import os
 import time
+import warnings
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -305,6 +306,11 @@ def train(cfg: TrainConfig) -> TrainResult:
     # cpu=True also when there is no accelerator: accelerate then runs torchrun-launched processes as MULTI_CPU (gloo)
     accelerator = Accelerator(cpu=cfg.device == "cpu" or not has_accelerator, mixed_precision=cfg.mixed_precision)
     device = accelerator.device
+    if (accelerator.num_processes == 1 and os.environ.get("ACCELERATE_USE_CPU", "").lower() == "true"
+            and "MASTER_ADDR" in os.environ and "WORLD_SIZE" not in os.environ):
+        # `accelerate launch --cpu --num_processes N` (N > 1) without --mpirun_hostfile starts one process
+        warnings.warn("accelerate launch --cpu started ONE process (its launcher needs --mpirun_hostfile for more); "
+                      "for N CPU processes use: accelerate launch --multi_gpu --num_processes N", stacklevel=2)
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction,
                      seed=cfg.seed, in_memory={"auto": "auto", "yes": True, "no": False}[cfg.in_memory])
     known = tuple(cfg.known) if cfg.known is not None else tuple(c for c in data.channels if c != "a")
