@@ -406,6 +406,7 @@ def test_accelerate_launch_two_cpu_processes_trains_with_the_same_cli(tmp_path, 
     cpu = tmp_path / "cpu"
     res, cpu_seconds = launch("--cpu", "train", "--data", str(train_data), "--out", str(cpu), *train)
     assert json.loads((cpu / "run.json").read_text())["step"] == 4
+    assert world(cpu) == 1 and "accelerate launch --cpu started ONE process" in res.stderr  # said, not silent
     print(f"accelerate launch --multi_gpu --num_processes 2 (CPU, gloo): 4 steps in {seconds:.1f} s, world size 2; "
           f"--cpu --num_processes 2: {cpu_seconds:.1f} s, world size {world(cpu)}")
 
