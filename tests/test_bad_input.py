@@ -346,8 +346,9 @@ ROWS = [
         "unknown benchmark stage 'gpu'", "unknown benchmark stage"),
 ]
 
-SUBPROCESS_ROWS = ("datagen-unknown-scenario", "sample-tampered-weights", "report-unknown-sampler")
-"""Rows that also run as a real ``python -m`` process (each start costs seconds)."""
+SUBPROCESS_ROWS = ("sample-tampered-weights", "report-unknown-sampler")
+"""Rows that also run as a real ``python -m`` process (each start costs seconds; datagen's real process runs are
+in tests/test_datagen_cli.py)."""
 
 
 def _main(cli: str):

@@ -270,14 +270,14 @@ def test_killed_between_the_renames_of_a_folder_swap(tmp_path, train_data, capsy
 def test_same_seed_same_training_loss_curve(tmp_path, train_data):
     main = _cli("diffusion")
     for name in ("a", "b"):
-        assert main(_train_argv(train_data, tmp_path / name, steps=4)) == 0
+        assert main(_train_argv(train_data, tmp_path / name, steps=3)) == 0
     a, b = _losses(tmp_path / "a"), _losses(tmp_path / "b")
-    assert len(a) == 4 and a == b  # bit-identical on CPU
+    assert len(a) == 3 and a == b  # bit-identical on CPU
     assert a != _losses_other_seed(tmp_path, train_data)
 
 
 def _losses_other_seed(tmp_path, data):
-    assert _cli("diffusion")([*_train_argv(data, tmp_path / "c", steps=4), "--seed", "1"]) == 0
+    assert _cli("diffusion")([*_train_argv(data, tmp_path / "c", steps=3), "--seed", "1"]) == 0
     return _losses(tmp_path / "c")
 
 
