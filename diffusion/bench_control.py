@@ -8,8 +8,9 @@ Per preset (random weights: latency does not depend on training), batch B in (1,
 one warm-up call, and, measured in the same run as the reference, the median time of the same number of
 bare ``unet(x, t)`` forward passes on the same batch: ``overhead`` = act / bare - 1 is what the sampling
 loop, the conditioning and the normalisation add. Full-schedule DDPM runs of the bigger presets would take
-minutes, so they are timed over ``ddpm_measured_steps`` steps and scaled to 1000 (``extrapolated`` = True;
-the per-step cost is the same at every step). Target: tiny, B = 1, DDIM-10 <= 100 ms. These machines are
+minutes, so except for tiny at B = 1 they are timed over ``ddpm_measured_steps`` steps (default 100 at
+B = 1, 20 at B = 64) and scaled to 1000 (``extrapolated`` = True; the per-step cost is the same at every
+step). DDIM at B = 64 uses at most 3 repeats. Target: tiny, B = 1, DDIM-10 <= 100 ms. These machines are
 noisy: read medians and ratios, and the thread count.
 """
 
@@ -78,11 +79,11 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
                 for sampler, steps, dtype in (("ddim", 10, "float32"), ("ddim", 10, "bfloat16"), ("ddpm", 1000, "float32")):
                     measured = steps
                     if sampler == "ddpm":
-                        full = preset == "tiny" and not quick
-                        measured = 1000 if full else (ddpm_measured_steps or (20 if quick else 100))
+                        full = preset == "tiny" and not quick and B == 1
+                        measured = 1000 if full else (ddpm_measured_steps or (20 if quick or B > 1 else 100))
                     ctrl = DiffusionController.from_pretrained(run, sampler=sampler, steps=measured, unet_dtype=dtype)
                     ctrl.act(*obs)  # warm-up
-                    reps = repeats if sampler == "ddim" else 1
+                    reps = 1 if sampler == "ddpm" else (repeats if B == 1 else max(1, min(repeats, 3)))
                     act_s, act_min = _time(lambda: ctrl.act(*obs), reps)
                     x = torch.randn(B, 5, GRID, GRID)
                     t = torch.tensor(500)
