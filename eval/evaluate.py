@@ -74,21 +74,23 @@ class ReportConfig:
 
 
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
-    d = ReportConfig.__dataclass_fields__
+    """The ``eval report`` options, one per ``ReportConfig`` field."""
+    d = {k: f.default for k, f in ReportConfig.__dataclass_fields__.items()}
     p.add_argument("--model", action="append", required=True, help="run directory (repeat, or comma-separate)")
-    p.add_argument("--data", required=True, help="held-out dataset (HDF5, schema 1)")
-    p.add_argument("--out", default=d["out"].default)
-    p.add_argument("--episodes", type=int, default=d["episodes"].default)
-    p.add_argument("--T", type=int, default=d["T"].default)
-    p.add_argument("--plants", type=int, default=d["plants"].default)
-    p.add_argument("--scenarios", default="zero,constant,varying")
-    p.add_argument("--sampler", default="ddim", choices=("ddim", "ddpm"))
-    p.add_argument("--steps", type=int, default=d["steps"].default)
-    p.add_argument("--samples", type=int, default=d["samples"].default)
-    p.add_argument("--governor", action="store_true")
-    p.add_argument("--offline-windows", type=int, default=d["offline_windows"].default)
-    p.add_argument("--generalisation", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", required=True, help="held-out dataset (HDF5, schema 1): offline windows; plant family")
+    p.add_argument("--out", default=d["out"], help=f"report folder (default {d['out']})")
+    p.add_argument("--episodes", type=int, default=d["episodes"], help="closed-loop episodes per plant and scenario")
+    p.add_argument("--T", type=int, default=d["T"], help="steps per closed-loop episode")
+    p.add_argument("--plants", type=int, default=d["plants"], help="fresh held-out plants in closed loop")
+    p.add_argument("--scenarios", default="zero,constant,varying", help="setpoint scenarios, comma-separated")
+    p.add_argument("--sampler", default="ddim", choices=("ddim", "ddpm"), help="sampler of the DDPM controllers")
+    p.add_argument("--steps", type=int, default=d["steps"], help="denoising steps (default 10)")
+    p.add_argument("--samples", type=int, default=d["samples"], help="samples per control step (median)")
+    p.add_argument("--governor", action="store_true", help="reference governor on the requested setpoint (DESIGN §8)")
+    p.add_argument("--offline-windows", type=int, default=d["offline_windows"],
+                   help="held-out windows for the offline methods (0: skip)")
+    p.add_argument("--generalisation", action="store_true", help="also run closed loop on every topology")
+    p.add_argument("--seed", type=int, default=0, help="seed of plants, episodes and sampling")
 
 
 def _data_info(path: str) -> dict:
