@@ -23,6 +23,7 @@ STAGES = {
     "datagen": "datagen.bench",
     "train": "diffusion.bench_train",
     "control": "diffusion.bench_control",
+    "closedloop": "eval.bench_closedloop",
 }
 """Benchmark stage name -> module with ``run_bench(quick: bool) -> dict``."""
 
