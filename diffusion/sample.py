@@ -1,6 +1,6 @@
 """Conditional sampling of windows from a trained UNet DDPM, over diffusers schedulers (DESIGN §5).
 
-We write the loop ourselves: diffusers' ``DDPMPipeline`` clamps its output to [0, 1] and knows nothing of
+We write the loop ourselves: diffusers' DDPM image pipeline clamps its output to [0, 1] and knows nothing of
 known channels. The loop works on *normalised* tensors (B, C, N, N), channels as the run's ``channels``.
 
 Samplers:
