@@ -81,12 +81,10 @@ def _known(spec: str, channels: tuple[str, ...]) -> tuple[str, ...]:
 def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
     """Generate windows as ``cfg`` says and write them to ``cfg.out``; returns a summary dict."""
     import h5py
-    import torch
-    from tqdm import tqdm
 
     from .data import load_data
     from .run import load_run
-    from .sample import SamplerConfig, make_scheduler, resolve_conditioning, sample
+    from .sample import SamplerConfig, generate_windows, make_scheduler, resolve_conditioning
 
     if cfg.batch_size < 1:
         raise InputError(f"batch size must be >= 1, got {cfg.batch_size}")
@@ -127,21 +125,10 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
     if free < need:  # before sampling, and before HDF5 meets a full disk (it may crash then, h5py issue 914)
         raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the samples need "
                          f"up to {need / 2**20:.1f} MiB")
-    mask = torch.tensor([c in known for c in channels])
-    gen = torch.Generator(cfg.device).manual_seed(cfg.seed)
-    generated = np.empty((M, C, grid, grid), np.float32)
     t0 = time.perf_counter()
-    for lo in tqdm(range(0, M, cfg.batch_size), disable=not progress, desc="sample", unit="batch"):
-        hi = min(M, lo + cfg.batch_size)
-        x0 = run.normalize(torch.from_numpy(true[lo:hi]).to(cfg.device)) if true is not None else None
-        x = sample(run.unet, run.scheduler, x0, mask, mode=run.mode, config=scfg, conditioning=conditioning,
-                   generator=gen, shape=(hi - lo, C, grid, grid))
-        generated[lo:hi] = run.denormalize(x).cpu().numpy()
-        if true is not None:  # known channels exactly as given (not through normalise/de-normalise rounding)
-            generated[lo:hi, mask.numpy()] = true[lo:hi, mask.numpy()]
+    generated = generate_windows(run, true, known, config=scfg, conditioning=conditioning, seed=cfg.seed,
+                                 count=M, batch_size=cfg.batch_size, progress=progress)
     seconds = time.perf_counter() - t0
-    actions = [i for i, c in enumerate(channels) if (c == "a" or c.startswith("a_prev")) and c not in known]
-    generated[:, actions] = np.clip(generated[:, actions], -1.0, 1.0)
 
     settings = {
         "model": str(cfg.model),

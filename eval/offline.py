@@ -41,28 +41,13 @@ def heldout_windows(data_path, history: int, windows: int, seed: int) -> np.ndar
     return ds.gather(r, t).astype(np.float32)
 
 
-def _generate(run, true: np.ndarray, known: tuple[str, ...], *, sampler: str, steps: int | None, seed: int,
-              batch_size: int = 256) -> np.ndarray:
-    """Raw generated windows (M, C, N, N) for ``true`` with ``known`` channels, actions clipped to [-1, 1]."""
-    import torch
+def _generate(run, true: np.ndarray, known: tuple[str, ...], *, sampler: str, steps: int | None, seed: int) -> np.ndarray:
+    """Raw generated windows (M, C, N, N) for ``true`` with ``known`` channels (conditioning as trained, else
+    by replacement), actions clipped to [-1, 1]."""
+    from diffusion.sample import SamplerConfig, generate_windows
 
-    from diffusion.sample import SamplerConfig, resolve_conditioning, sample
-
-    channels = run.channels
-    conditioning = resolve_conditioning("auto", run.mode, known, run.known)
-    cfg = SamplerConfig(sampler=sampler, steps=steps)
-    mask = torch.tensor([c in known for c in channels])
-    gen = torch.Generator("cpu").manual_seed(int(seed))
-    out = np.empty_like(true)
-    for lo in range(0, len(true), batch_size):
-        x0 = run.normalize(torch.from_numpy(true[lo:lo + batch_size]))
-        x = sample(run.unet, run.scheduler, x0, mask, mode=run.mode, config=cfg, conditioning=conditioning,
-                   generator=gen, shape=tuple(x0.shape))
-        out[lo:lo + batch_size] = run.denormalize(x).cpu().numpy()
-    for i, c in enumerate(channels):
-        if (c == "a" or c.startswith("a_prev")) and c not in known:
-            out[:, i] = np.clip(out[:, i], -1.0, 1.0)
-    return out
+    return generate_windows(run, true if known else None, known, config=SamplerConfig(sampler=sampler, steps=steps),
+                            seed=seed, count=len(true))
 
 
 def _action_scores(a_hat: np.ndarray, a: np.ndarray) -> dict:
