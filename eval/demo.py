@@ -46,22 +46,25 @@ class DemoConfig:
     """Setpoint scenario the data's runs track."""
     noise: float = 0.3
     """Exploration noise of the setpoint policy."""
+    target: str = "s_next"
+    """What channel ``s_next`` holds in training: the achieved next state (hindsight relabelling). In the
+    study (data/results/results.md) it beat the tracked setpoint in all three scenarios."""
     modes: tuple[str, ...] = ("full", "fixed-target", "noisy-target")
     """Training modes, one tiny model each."""
     train_steps: int | None = None
-    """Training steps per mode (None: 1500)."""
+    """Training steps per mode (None: 800)."""
     batch_size: int = 64
     """Training batch."""
     lr: float = 1e-3
     """Learning rate; higher than the paper's 1e-4 so that a few CPU minutes suffice."""
     episodes: int = 16
     """Closed-loop episodes per plant and scenario."""
-    plants: int = 2
+    plants: int = 1
     """Fresh held-out plants in closed loop."""
     T: int = 50
     """Closed-loop episode length."""
-    samples: int = 1
-    """DDIM samples per control step (median)."""
+    samples: int = 5
+    """DDIM samples per control step (median); 5 lifted the band reward by 0.06-0.14 over 1 in the study."""
     offline_windows: int = 256
     """Held-out windows for the offline methods."""
 
@@ -90,7 +93,7 @@ def run_demo(cfg: DemoConfig = DemoConfig(), progress=print) -> Path:
     runs = []
     for mode in cfg.modes:
         out = root / "runs" / mode
-        tc = TrainConfig(data=gen.out, out=str(out), mode=mode, preset="tiny", steps=cfg.train_steps or 1500,
+        tc = TrainConfig(data=gen.out, out=str(out), mode=mode, preset="tiny", steps=cfg.train_steps or 800, target=cfg.target,
                          batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, val_every=100,
                          checkpoint_every=10**9, progress=False, device="cpu")
         progress(f"[demo] training tiny/{mode} for {tc.steps} steps")
