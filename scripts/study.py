@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 # --------------------------------------------------------------------------------------------------------
 # Recipes. BASE is the best-so-far; each variant changes one thing from the one it names.
