@@ -50,12 +50,15 @@ def _random_run(path: Path, preset: str, grid: int) -> Path:
     return save_run(path, unet, DDPMScheduler(num_train_timesteps=1000), meta)
 
 
-def _time(fn, repeats: int) -> tuple[float, float]:
-    """(median, min) seconds of ``fn()`` over ``repeats`` calls."""
+def _time(fn, repeats: int, device: torch.device = torch.device("cpu")) -> tuple[float, float]:
+    """(median, min) seconds of ``fn()`` over ``repeats`` calls (CUDA work waited for)."""
+    from .bench_train import _sync
+
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
+        _sync(device)
         times.append(time.perf_counter() - t0)
     return float(np.median(times)), float(np.min(times))
 
@@ -65,7 +68,10 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
     """Time one control step per preset, batch and sampler; returns ``{"rows": [...], "notes": [...], ...}``."""
     from datagen.schema import package_versions
 
+    from .bench_train import bench_device
     from .controller import DiffusionController
+
+    device = bench_device()
 
     presets = presets or (("tiny",) if quick else ("tiny", "small", "paper"))
     repeats = repeats or (3 if quick else 7)
@@ -81,14 +87,15 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
                     if sampler == "ddpm":
                         full = preset == "tiny" and not quick and B == 1
                         measured = 1000 if full else (ddpm_measured_steps or (20 if quick or B > 1 else 100))
-                    ctrl = DiffusionController.from_pretrained(run, sampler=sampler, steps=measured, unet_dtype=dtype)
+                    ctrl = DiffusionController.from_pretrained(run, sampler=sampler, steps=measured, unet_dtype=dtype,
+                                                               device=str(device))
                     ctrl.act(*obs)  # warm-up
                     reps = 1 if sampler == "ddpm" else (repeats if B == 1 else max(1, min(repeats, 3)))
-                    act_s, act_min = _time(lambda: ctrl.act(*obs), reps)
-                    x = torch.randn(B, 5, GRID, GRID)
-                    t = torch.tensor(500)
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
-                        bare_s, _ = _time(lambda: [ctrl.unet(x, t) for _ in range(measured)], reps)
+                    act_s, act_min = _time(lambda: ctrl.act(*obs), reps, device)
+                    x = torch.randn(B, 5, GRID, GRID, device=device)
+                    t = torch.tensor(500, device=device)
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+                        bare_s, _ = _time(lambda: [ctrl.unet(x, t) for _ in range(measured)], reps, device)
                     scale = steps / measured
                     rows.append({
                         "preset": preset, "N": GRID, "B": B, "sampler": sampler, "steps": steps, "dtype": dtype,
@@ -104,7 +111,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
                          f"step (target <= {TARGET_MS:.0f} ms: {'met' if ms <= TARGET_MS else 'missed'})")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     notes.append(f"1-min load average at the end {load:.1f} on {os.cpu_count()} CPUs" if load is not None else "")
-    return {"grid": GRID, "threads": torch.get_num_threads(), "device": "cpu", "repeats": repeats,
+    return {"grid": GRID, "threads": torch.get_num_threads(), "device": str(device), "repeats": repeats,
             "load_average": load, "cpu_count": os.cpu_count(), "versions": package_versions(), "rows": rows,
             "notes": [n for n in notes if n]}
 

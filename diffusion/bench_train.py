@@ -32,17 +32,30 @@ __all__ = ["run_bench", "bare_loop"]
 _GRID = {"tiny": 16, "small": 16, "paper": 32}
 
 
+def bench_device() -> torch.device:
+    """The device accelerate picks on this machine (a GPU where there is one), for both loops alike."""
+    from accelerate import Accelerator
+
+    return Accelerator(cpu=not torch.cuda.is_available()).device
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":  # kernels run asynchronously: wait for them before reading the clock
+        torch.cuda.synchronize(device)
+
+
 def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_size: int, steps: int, *,
-              lr: float = 1e-4, seed: int = 0) -> tuple[list[float], list[float]]:
+              lr: float = 1e-4, seed: int = 0, device: torch.device | str = "cpu") -> tuple[list[float], list[float]]:
     """(wall, CPU) seconds per step of a bare diffusers DDPM loop on windows ``batch`` ((M, C, N, N), normalised)."""
     from diffusers import DDPMScheduler
     from diffusers.training_utils import EMAModel
 
     from .presets import make_unet
 
-    data = torch.as_tensor(batch)
+    device = torch.device(device)
+    data = torch.as_tensor(batch).to(device)
     torch.manual_seed(seed)
-    model = make_unet(preset, data.shape[1], grid)
+    model = make_unet(preset, data.shape[1], grid).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-2)
     ema = EMAModel(model.parameters(), decay=0.9999, foreach=True)
     sched = DDPMScheduler(num_train_timesteps=1000)
@@ -51,7 +64,7 @@ def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_si
         t0, c0 = time.perf_counter(), time.process_time()
         x0 = data[torch.randint(0, len(data), (batch_size,))]
         noise = torch.randn_like(x0)
-        t = torch.randint(0, 1000, (batch_size,))
+        t = torch.randint(0, 1000, (batch_size,), device=device)
         pred = model(sched.add_noise(x0, noise, t), t).sample
         loss = torch.nn.functional.mse_loss(pred, noise)
         loss.backward()
@@ -59,6 +72,7 @@ def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_si
         opt.step()
         opt.zero_grad(set_to_none=True)
         ema.step(model.parameters())
+        _sync(device)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     return times, cpu
@@ -76,7 +90,8 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
     presets = presets or (("tiny",) if quick else ("tiny", "small", "paper"))
     steps = steps or (8 if quick else 30)
     repeats = repeats or (1 if quick else 3)
-    out = {"threads": torch.get_num_threads(), "device": "cpu", "batch_size": batch_size, "steps": steps,
+    device = bench_device()
+    out = {"threads": torch.get_num_threads(), "device": str(device), "batch_size": batch_size, "steps": steps,
            "repeats": repeats, "mode": "fixed-target", "versions": package_versions(), "presets": {}}
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         tmp = Path(tmp)
@@ -92,7 +107,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
                 data.std, dtype=torch.float32).view(1, -1, 1, 1)
             proj, bare, loop_rate, waits, ratios, cpu_ratios = [], [], [], [], [], []
             for r in range(repeats):
-                wall_s, cpu_s = bare_loop(preset, grid, x, batch_size, steps)
+                wall_s, cpu_s = bare_loop(preset, grid, x, batch_size, steps, device=device)
                 bare.append(float(np.median(wall_s[1:])))
                 bare_cpu = float(np.median(cpu_s[1:]))
                 res = train(TrainConfig(data=str(path), out=str(tmp / f"{preset}_{r}"), preset=preset, steps=steps,
