@@ -124,21 +124,19 @@ def _loss_curve(run_dir: Path) -> dict:
     return curve
 
 
-def _model_names(models: tuple[str, ...]) -> dict[str, str]:
-    """``ddpm-<mode>`` per model, or the run folder's name where modes repeat."""
-    from diffusion.run import read_run_json
-
-    modes = {m: read_run_json(Path(m))["mode"] for m in models}
+def _model_names(runs: dict) -> dict[str, str]:
+    """``ddpm-<mode>`` per model (run dir -> loaded run), or the run folder's name where modes repeat."""
+    modes = {m: run.mode for m, run in runs.items()}
     counts = {v: list(modes.values()).count(v) for v in modes.values()}
-    return {m: f"ddpm-{modes[m]}" if counts[modes[m]] == 1 else f"ddpm-{Path(m).name}" for m in models}
+    return {m: f"ddpm-{modes[m]}" if counts[modes[m]] == 1 else f"ddpm-{Path(m).name}" for m in runs}
 
 
-def _controllers(cfg: ReportConfig, names: dict[str, str]) -> dict:
+def _controllers(cfg: ReportConfig, runs: dict, names: dict[str, str]) -> dict:
     from diffusion import DiffusionController
 
-    return {name: DiffusionController.from_pretrained(m, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
-                                                      seed=cfg.seed, governor=cfg.governor)
-            for m, name in names.items()}
+    return {names[m]: DiffusionController(run, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
+                                          seed=cfg.seed, governor=cfg.governor)
+            for m, run in runs.items()}
 
 
 def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
@@ -152,11 +150,12 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
     if cfg.plants < 1:
         raise InputError(f"plants must be >= 1, got {cfg.plants}")
     info = _data_info(cfg.data)
-    names = _model_names(cfg.models)
-    for m in cfg.models:  # a missing, tampered or mismatched model fails now, not after other models' evaluation
-        from diffusion.run import load_run
+    from diffusion.run import load_run
 
-        grid = load_run(m).config.get("grid")
+    runs = {m: load_run(m) for m in cfg.models}  # loaded once; a missing or tampered model fails now
+    names = _model_names(runs)
+    for m, run in runs.items():  # a mismatched model fails now, not after other models' evaluation
+        grid = run.config.get("grid")
         if grid is not None and int(grid) != info["N"]:
             raise InputError(f"{cfg.data} has grid {info['N']}; the model {m} was trained on {grid}x{grid}")
     figs: dict[str, bytes] = {}
@@ -171,9 +170,7 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
     }
     curves = {}
     for m, name in names.items():
-        from diffusion.run import read_run_json
-
-        rj = read_run_json(Path(m))
+        rj = runs[m].config
         metrics["models"][name] = {"run": str(m), "mode": rj["mode"], "preset": rj.get("preset"),
                                    "target": rj.get("target"), "history": rj.get("history", 0),
                                    "step": rj.get("step"), "known": rj.get("known")}
@@ -188,7 +185,7 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
         metrics["offline"] = {}
         for m, name in names.items():
             progress(f"offline: {name}")
-            res = offline_evaluation(m, cfg.data, windows=cfg.offline_windows, sampler=cfg.sampler, steps=cfg.steps,
+            res = offline_evaluation(runs[m], cfg.data, windows=cfg.offline_windows, sampler=cfg.sampler, steps=cfg.steps,
                                      seed=cfg.seed)
             channels = res.pop("channels")
             metrics["offline"][name] = {k: v for k, v in res.items() if isinstance(v, dict)}
@@ -199,7 +196,7 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
     baselines, tunings = baseline_controllers(info["family"], info["topology"], info["N"], seed=cfg.seed)
     baselines = {k: v for k, v in baselines.items() if k in cfg.baselines or k == "oracle"}
     metrics["tunings"] = tunings
-    ddpm = _controllers(cfg, names)
+    ddpm = _controllers(cfg, runs, names)
     ctls = {**ddpm, **baselines}
     cl_cfg = ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed, keep_traces=True)
     plants = heldout_plants(info["topology"], info["N"], info["family"], n=cfg.plants, seed=cfg.seed,
