@@ -32,6 +32,7 @@ class OneLineParser(argparse.ArgumentParser):
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
                  "val_fraction", "target", "history", "seed", "device", "num_workers", "lr_warmup_steps",
                  "num_train_timesteps", "beta_schedule", "ema_decay", "grad_clip", "noisy_target_max_ratio",
+                 "noisy_target_clean_share",
                  "mixed_precision", "in_memory", "log_every")
 
 
@@ -65,6 +66,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ema-decay", type=float, help="EMA maximum decay (default 0.9999)")
     p.add_argument("--grad-clip", type=float, help="gradient norm clip (default 1.0; 0 off)")
     p.add_argument("--noisy-target-max-ratio", type=float, help="noisy-target r ~ U(0, this) (default 0.5)")
+    p.add_argument("--noisy-target-clean-share", type=float,
+                   help="noisy-target: share of samples trained with clean known channels (default 0.5)")
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tensorboard")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_command)

@@ -46,6 +46,14 @@ class DiffusionController:
         toward the setpoint no larger than the training data's 95th-percentile one-step change.
     device : str
     eta, jump_length, resample, unet_dtype : see ``SamplerConfig`` (``unet_dtype="bfloat16"`` for speed).
+    grid : int, None or "trained"
+        Grid sizes ``act`` accepts. ``"trained"`` (default): only run.json's grid. ``None``: any N the UNet's
+        down-sampling allows (a multiple of ``2 ** (levels - 1)``): train small, control large (issue 12).
+        An int: exactly that N.
+    tiling : bool
+        On a grid larger than the trained one, cut it into tiles of the trained size and sample each tile as
+        its own window (a batch of tiles): exactly the model's behaviour at its own N, tile by tile, with no
+        information across tile borders. False (default): the fully convolutional UNet sees the whole grid.
     """
 
     def __init__(
@@ -63,13 +71,20 @@ class DiffusionController:
         jump_length: int = 1,
         resample: int = 1,
         unet_dtype: str = "float32",
+        grid: int | None | str = "trained",
+        tiling: bool = False,
     ):
         cfg = run.config
         self.run = run
         self.channels = tuple(cfg["channels"])
         if "a" not in self.channels or "s_next" not in self.channels:
             raise InputError(f"model channels {self.channels} lack 'a' or 's_next'; not a controller model")
-        self.grid = int(cfg["grid"])
+        self.trained_grid = int(cfg["grid"])
+        self.grid = self.trained_grid if grid == "trained" else (None if grid is None else int(grid))
+        self.tiling = bool(tiling)
+        self.factor = 2 ** (len(run.unet.config.block_out_channels) - 1)  # each down block but the last halves N
+        if self.grid is not None:
+            self._check_grid(self.grid)
         self.mode = cfg.get("mode", "full")
         self.history = int(cfg.get("history", 0))
         self.known = tuple(c for c in self.channels if c != "a")
@@ -134,14 +149,27 @@ class DiffusionController:
         self._batch = batch
 
     # -- acting ------------------------------------------------------------------------------------
+    def _check_grid(self, n: int) -> None:
+        if self.grid is not None and n != self.grid:
+            raise InputError(f"grid {n}x{n}; the model was trained on {self.trained_grid}x{self.trained_grid}"
+                             + ("" if self.grid == self.trained_grid else f" and the controller set to {self.grid}")
+                             + " (from_pretrained(..., grid=None) takes other sizes)")
+        step = self.trained_grid if self.tiling else self.factor
+        if n < 1 or n % step:
+            raise InputError(f"grid {n}x{n} is not a multiple of {step} "
+                             + ("(the trained grid, for tiling)" if self.tiling else "(the UNet's down-sampling)"))
+
     def _check(self, name: str, x) -> np.ndarray:
         arr = np.asarray(x)
         if arr.dtype.kind != "f":
             raise InputError(f"{name} must be a float array, got dtype {arr.dtype}")
         if arr.ndim != 3:
             raise InputError(f"{name} must have shape (B, N, N), got {arr.shape}")
-        if arr.shape[1:] != (self.grid, self.grid):
+        if arr.shape[1] != arr.shape[2]:
+            raise InputError(f"{name} must be square (B, N, N), got {arr.shape}")
+        if self.grid == self.trained_grid and arr.shape[1] != self.grid:
             raise InputError(f"{name} has grid {arr.shape[1]}x{arr.shape[2]}; the model was trained on {self.grid}x{self.grid}")
+        self._check_grid(arr.shape[1])
         if not np.isfinite(arr).all():
             raise InputError(f"{name} contains NaN or inf")
         return arr.astype(np.float32, copy=False)
@@ -169,7 +197,8 @@ class DiffusionController:
             idx = len(self._past) - (k - 1)
             s_k, a_k = self._past[idx] if idx >= 0 else (oldest_s, np.zeros_like(oldest_s))
             vals[f"s_prev{k}"], vals[f"a_prev{k}"] = s_k, a_k
-        out = np.zeros((B, len(self.channels), self.grid, self.grid), np.float32)
+        n = arrs["s"].shape[1]
+        out = np.zeros((B, len(self.channels), n, n), np.float32)
         for i, c in enumerate(self.channels):
             if c == "a":
                 continue
@@ -188,8 +217,14 @@ class DiffusionController:
         per-cell median of k samples.
         """
         win = self.window(s_prev, a_prev, s, setpoint)
-        B = win.shape[0]
-        x0 = self.run.normalize(torch.from_numpy(win).to(self.device))
+        B, n = win.shape[0], win.shape[-1]
+        g = self.trained_grid
+        tiled = self.tiling and n != g
+        if tiled:  # (B, C, n, n) -> (B * nt * nt, C, g, g), tile (i, j) of window b at row b * nt² + i * nt + j
+            nt = n // g
+            C = win.shape[1]
+            win = win.reshape(B, C, nt, g, nt, g).transpose(0, 2, 4, 1, 3, 5).reshape(B * nt * nt, C, g, g)
+        x0 = self.run.normalize(torch.from_numpy(np.ascontiguousarray(win)).to(self.device))
         if self.samples > 1:
             x0 = x0.repeat(self.samples, 1, 1, 1)  # sample-major: rows j*B .. (j+1)*B-1 are sample j
         gen = sample(
@@ -203,6 +238,10 @@ class DiffusionController:
             generator=self.generator,
             sampling_scheduler=self._sampling_scheduler,
         )
-        a = self.run.denormalize(gen)[:, self._a].reshape(self.samples, B, self.grid, self.grid)
+        Bw, m = win.shape[0], win.shape[-1]
+        a = self.run.denormalize(gen)[:, self._a].reshape(self.samples, Bw, m, m)
         a = a.median(dim=0).values if self.samples > 1 else a[0]
-        return a.clamp_(-1.0, 1.0).cpu().numpy().astype(np.float32)
+        a = a.clamp_(-1.0, 1.0).cpu().numpy().astype(np.float32)
+        if tiled:
+            a = a.reshape(B, nt, nt, g, g).transpose(0, 1, 3, 2, 4).reshape(B, n, n)
+        return a

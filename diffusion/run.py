@@ -96,6 +96,7 @@ def conditioning_input(
     *,
     x_t: torch.Tensor | None = None,
     max_ratio: float | None = None,
+    clean_share: float = 0.0,
 ) -> torch.Tensor:
     """Network input ``x_in`` (B, C, N, N) at noise level ``timesteps`` for ``mode``; shared by training and sampling.
 
@@ -112,6 +113,9 @@ def conditioning_input(
     x_t : sampling: (B, C, N, N) current reverse-process sample; its unknown channels are used as they are.
         Training: None, and the unknown channels are ``add_noise(x0, noise, t)``.
     max_ratio : ``noisy-target`` r ~ U(0, max_ratio). None: 0.5 in training (x_t None), 0 at sampling.
+    clean_share : ``noisy-target`` training: each sample's known channels are clean (r = 0) with this
+        probability, so the clean level that sampling uses is trained a fixed share of the time (issue 12;
+        with r ~ U(0, 0.5) alone, t_k = 0 happens only when floor(r t) = 0, ~1.5% of samples).
 
     Known channels are, by mode:
       - ``full`` / ``replace``: ``add_noise(x0, noise, t)`` like the rest (replacement at sampling time);
@@ -131,6 +135,9 @@ def conditioning_input(
         if max_ratio is None:
             max_ratio = 0.5 if x_t is None else 0.0
         t_k = known_timesteps(timesteps, max_ratio, generator)
+        if clean_share > 0 and x_t is None:
+            clean = torch.rand(timesteps.shape, generator=generator, device=timesteps.device) < clean_share
+            t_k = torch.where(clean, torch.zeros_like(t_k), t_k)
         known_part = torch.where((t_k > 0).view(-1, 1, 1, 1), scheduler.add_noise(x0, noise, t_k), x0)
     return torch.where(mask, known_part, unknown_part)
 

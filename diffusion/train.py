@@ -70,6 +70,8 @@ class TrainConfig:
     """EMAModel's maximum decay; its default warm-up (1+k)/(10+k) makes it ~0.99 after 1000 steps."""
     noisy_target_max_ratio: float = 0.5
     """``noisy-target``: known channels noised to t_k = floor(r t), r ~ U(0, this)."""
+    noisy_target_clean_share: float = 0.5
+    """``noisy-target``: share of samples whose known channels stay clean (r = 0), the level sampling uses."""
     checkpoint_every: int = 500
     """Write checkpoint/ and the run directory every this many steps (and at the end)."""
     val_every: int = 100
@@ -132,6 +134,7 @@ class TrainResult:
 def _config_from_dict(d: dict) -> TrainConfig:
     names = {f.name for f in fields(TrainConfig)}
     d = {k: v for k, v in d.items() if k in names}
+    d.setdefault("noisy_target_clean_share", 0.0)  # runs from before issue 12 trained without clean samples
     if d.get("known") is not None:
         d["known"] = tuple(d["known"])
     return TrainConfig(**d)
@@ -174,6 +177,8 @@ def _check_config(cfg: TrainConfig) -> None:
         raise InputError(f"val-windows must be >= 1, got {cfg.val_windows}")
     if not 0 <= cfg.ema_decay <= 1:
         raise InputError(f"ema-decay must be in [0, 1], got {cfg.ema_decay}")
+    if not 0 <= cfg.noisy_target_clean_share <= 1:
+        raise InputError(f"noisy-target clean share must be in [0, 1], got {cfg.noisy_target_clean_share}")
     if not 0 <= cfg.noisy_target_max_ratio <= 1:
         raise InputError(f"noisy-target max ratio must be in [0, 1], got {cfg.noisy_target_max_ratio}")
     if cfg.device not in ("auto", "cpu", "cuda"):
@@ -191,13 +196,15 @@ def _masked_mse(pred: torch.Tensor, noise: torch.Tensor, mask: torch.Tensor) -> 
     return (sq * w).sum() / (w.sum() * sq.shape[0] * sq.shape[2] * sq.shape[3])
 
 
-def diffusion_loss(unet, x0, noise, timesteps, known, mode, scheduler, generator=None, *, max_ratio=0.5):
+def diffusion_loss(unet, x0, noise, timesteps, known, mode, scheduler, generator=None, *, max_ratio=0.5,
+                   clean_share=0.0):
     """Training loss of one batch: MSE between ``unet``'s noise prediction and ``noise`` on the loss channels.
 
     x0, noise: (B, C, N, N) normalised windows and standard normal noise; timesteps (B,) long; known (C,)
     bool. The input is ``conditioning_input`` of the mode; the loss is on ``loss_mask(known, mode)``.
     """
-    x_in = conditioning_input(x0, noise, timesteps, known, mode, scheduler, generator, max_ratio=max_ratio)
+    x_in = conditioning_input(x0, noise, timesteps, known, mode, scheduler, generator, max_ratio=max_ratio,
+                              clean_share=clean_share)
     return _masked_mse(unet(x_in, timesteps).sample, noise, loss_mask(known, mode))
 
 
@@ -215,7 +222,8 @@ def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
     g = torch.Generator().manual_seed(cfg.seed + 104729)
     noise = torch.randn(x0.shape, generator=g)
     t = torch.randint(0, cfg.num_train_timesteps, (len(x0),), generator=g)
-    x_in = conditioning_input(x0, noise, t, known, cfg.mode, scheduler, g, max_ratio=cfg.noisy_target_max_ratio)
+    x_in = conditioning_input(x0, noise, t, known, cfg.mode, scheduler, g, max_ratio=cfg.noisy_target_max_ratio,
+                              clean_share=cfg.noisy_target_clean_share)
     top = torch.full_like(t, cfg.num_train_timesteps - 1)
     x_top = conditioning_input(x0, noise, top, known, cfg.mode, scheduler, g, max_ratio=0.0)  # as sampling does
     out = []
@@ -252,7 +260,8 @@ def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int,
     return {
         "mode": cfg.mode, "channels": list(data.channels), "known": list(known), "grid": data.grid,
         "preset": cfg.preset, "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
-        "target": data.target, "noisy_target_max_ratio": cfg.noisy_target_max_ratio, "step_p95": data.step_p95,
+        "target": data.target, "noisy_target_max_ratio": cfg.noisy_target_max_ratio,
+        "noisy_target_clean_share": cfg.noisy_target_clean_share, "step_p95": data.step_p95,
         "history": cfg.history, "seed": cfg.seed, "step": step, "train_loss": train_loss, "val_loss": val_loss,
         "val_x0_mse": val_x0_mse,
         "data": {"path": data.path, "runs": data.info.runs, "steps": data.info.steps, "grid": data.grid,
@@ -371,7 +380,8 @@ def train(cfg: TrainConfig) -> TrainResult:
             x0 = (raw.to(device, non_blocking=True) - mean_d) / std_d
             noise = torch.randn(x0.shape, generator=gen, device=device)
             t = torch.randint(0, cfg.num_train_timesteps, (x0.shape[0],), generator=gen, device=device)
-            loss = diffusion_loss(unet, x0, noise, t, kmask_d, cfg.mode, scheduler, gen, max_ratio=cfg.noisy_target_max_ratio)
+            loss = diffusion_loss(unet, x0, noise, t, kmask_d, cfg.mode, scheduler, gen, max_ratio=cfg.noisy_target_max_ratio,
+                                  clean_share=cfg.noisy_target_clean_share)
             accelerator.backward(loss)
             if cfg.grad_clip > 0 and accelerator.sync_gradients:
                 accelerator.clip_grad_norm_(unet.parameters(), cfg.grad_clip)

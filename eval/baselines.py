@@ -16,7 +16,8 @@ before each ``act``.
   The three gains are shared by all cells and tuned per plant family by ``eval.tuning.tune_pid``.
 - ``OracleController``: the one-step model-inverse oracle of DESIGN §6 (``datagen.policies.oracle_action``).
 - ``LQRController``: LQR tracking (python-control ``dlqr``) with steady-state feed-forward of the setpoint;
-  per cell when the grid is uncoupled, on the whole grid otherwise (small grids only).
+  per cell when the grid is uncoupled, on the whole grid otherwise up to 600 states, per cell with the coupling
+  cancelled as a measured disturbance above that (``eval.lqr_large``).
 """
 
 from __future__ import annotations
@@ -214,7 +215,8 @@ class LQRController:
 
     Uncoupled grids (W = 0: ``independent``) are solved per subsystem: cell k has its own (A_k, B_k, C_k), its
     input is the mean of the actions on its b×b patch (so the patch gets u_k), its target the mean setpoint
-    of its patch. Coupled grids use the whole (Abar, Bbar, Cbar) and are limited to ``max_states`` states.
+    of its patch. Coupled grids use the whole (Abar, Bbar, Cbar) up to ``max_states`` states; larger ones
+    get per-cell LQR with the coupling cancelled as a measured disturbance (``eval.lqr_large``).
 
     Parameters
     ----------
@@ -224,7 +226,8 @@ class LQRController:
         Design per subsystem (True), on the whole grid (False), or per subsystem exactly when the grid is
         uncoupled (None, the default). Per-cell design of a coupled grid ignores the coupling.
     max_states : int
-        Largest n_x for a whole-grid design (dense Riccati equation, O(n_x³)).
+        Largest n_x for a whole-grid design (dense Riccati equation, O(n_x³)); larger coupled grids get the
+        decoupled per-cell design of ``eval.lqr_large``.
     """
 
     name = "lqr"
@@ -257,38 +260,29 @@ class LQRController:
         uncoupled = W is None or sp.csr_matrix(W).count_nonzero() == 0
         per_cell = (uncoupled and plant.K > 1) if self.per_cell is None else (self.per_cell and plant.K > 1)
         if per_cell:
-            Bbar = sp.csc_matrix(plant.Bbar)
-            Cbar = sp.csr_matrix(plant.Cbar)
-            K_cells, n = plant.cell_A.shape[0], plant.cell_A.shape[1]
-            # which cell each action/output pixel belongs to, read off the assembled grid
-            pix_cell = np.asarray(abs(Bbar).argmax(axis=0)).ravel() // n
-            gain_x = np.zeros((K_cells, n))  # feedback on the cell's own states
-            gain_r = np.zeros(K_cells)  # feed-forward of the cell's target
-            for k in range(K_cells):
-                A = np.asarray(plant.cell_A[k], dtype=np.float64)
-                B = np.asarray(plant.cell_B[k], dtype=np.float64)
-                C = np.asarray(plant.cell_C[k], dtype=np.float64)
-                rk = reach[pix_cell == k].mean()
-                Q = C.T @ C / rk**2 + 1e-6 * np.eye(n)
-                K, _, _ = control.dlqr(A, B, Q, self.rho * np.eye(B.shape[1]))
-                Nx, Nu = _tracking_feedforward(A, B, C)
-                gain_x[k] = np.asarray(K).ravel()
-                gain_r[k] = float((Nu + K @ Nx).ravel()[0])
-            counts = np.bincount(pix_cell, minlength=K_cells)
-            return {"kind": "cell", "n": n, "pix_cell": pix_cell, "counts": counts, "Kx": gain_x, "Kr": gain_r}
+            # batched Riccati solve over the cells (eval.lqr_large): the same gains as dlqr per cell to ~1e-12
+            from .lqr_large import decoupled_design
+
+            return decoupled_design(plant, self.rho, reach, cancel_coupling=False)
         n_x = plant.Abar.shape[0]
         if n_x > self.max_states:
-            raise ValueError(
-                f"whole-grid LQR of a {plant.topology} grid with {n_x} states exceeds max_states={self.max_states}; "
-                "use a smaller grid or raise max_states"
-            )
+            # per-cell LQR with the coupling cancelled as a measured disturbance (eval.lqr_large)
+            from .lqr_large import decoupled_design
+
+            return decoupled_design(plant, self.rho, reach)
         A = np.asarray(plant.Abar.toarray(), dtype=np.float64)
         B = np.asarray(plant.Bbar.toarray(), dtype=np.float64)
         C = np.asarray(plant.Cbar.toarray(), dtype=np.float64)
-        Q = C.T @ np.diag(1.0 / reach**2) @ C + 1e-6 * np.eye(n_x)
-        K, _, _ = control.dlqr(A, B, Q, self.rho * np.eye(B.shape[1]))
-        K = np.asarray(K)
-        Nx, Nu = _tracking_feedforward(A, B, C)
+        Q = (C.T / reach**2) @ C + 1e-6 * np.eye(n_x)  # = C^T diag(1 / reach²) C
+        if B.shape[1] > n_x:  # mimo: more inputs than states; exact reductions through the SVD of B
+            from .lqr_large import dlqr_wide, feedforward_wide
+
+            K = dlqr_wide(A, B, Q, self.rho)
+            Nx, Nu = feedforward_wide(A, B, C)
+        else:
+            K, _, _ = control.dlqr(A, B, Q, self.rho * np.eye(B.shape[1]))
+            K = np.asarray(K)
+            Nx, Nu = _tracking_feedforward(A, B, C)
         return {"kind": "grid", "K": K, "Kr": Nu + K @ Nx, "N": N}
 
     # -- interface ------------------------------------------------------------------------------
@@ -308,6 +302,10 @@ class LQRController:
         if d["kind"] == "grid":
             u = r @ d["Kr"].T - self._x @ d["K"].T
             return _out(u, shape)
+        if d["kind"] == "decoupled":
+            from .lqr_large import decoupled_act
+
+            return _out(decoupled_act(d, self._x, r), shape)
         K_cells = d["Kx"].shape[0]
         # each cell's target: the mean setpoint over its pixels
         r_cell = np.zeros((B, K_cells))
