@@ -155,7 +155,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     net.eval()
     val = None

@@ -125,3 +125,21 @@ def test_sampling_inputs_of_the_shared_helper(batch):
     x_in = conditioning_input(x0, noise, t, known, "replace", sch, x_t=x_t)
     torch.testing.assert_close(x_in[:, known], sch.add_noise(x0, noise, t)[:, known])
     assert torch.equal(x_in[:, ~known], x_t[:, ~known])
+
+
+def test_noisy_target_trains_the_clean_level_a_fixed_share_of_the_time(batch):
+    """Issue 12: sampling feeds the known channels clean; with clean_share the training sees that level often."""
+    x0, noise, _, known, sch = batch
+    t = torch.full((16,), 800)
+    shares = []
+    for share in (0.0, 0.5):
+        clean = 0
+        for seed in range(40):
+            x_in = conditioning_input(x0, noise, t, known, "noisy-target", sch, torch.Generator().manual_seed(seed),
+                                      clean_share=share)
+            clean += int((x_in[:, known] == x0[:, known]).flatten(1).all(dim=1).sum())
+        shares.append(clean / (40 * 16))
+    assert shares[0] < 0.02 and shares[1] == pytest.approx(0.5, abs=0.08), shares
+    from diffusion.train import TrainConfig
+
+    assert TrainConfig().noisy_target_clean_share == 0.5
