@@ -21,7 +21,7 @@ from .cli_errors import run_cli
 from .cells import FAMILIES
 from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate
 from .policies import POLICIES
-from .setpoints import SCENARIOS
+from .setpoints import ALL_SCENARIOS
 from .topology import TOPOLOGIES
 from .schema import InputError
 
@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output HDF5 file (its folder must exist)")
     p.add_argument("--family", default=_D.family, metavar="{" + ",".join(FAMILIES) + "}", help="cell family")
     p.add_argument("--policy", default=_D.policy, metavar="{" + ",".join(POLICIES) + "}", help="excitation policy")
-    p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(SCENARIOS) + "}",
+    p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(ALL_SCENARIOS) + "}",
                    help="setpoint scenario of the setpoint policy")
     p.add_argument("--noise", type=float, default=_D.noise, help="exploration noise std of the setpoint policy")
     p.add_argument("--smooth-sigma", type=float, default=_D.smooth_sigma, help="time smoothing (steps), smooth policy")

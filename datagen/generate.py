@@ -35,7 +35,7 @@ from .cells import FAMILIES
 from .plant import Plant, check_block
 from .policies import POLICIES
 from .schema import CHANNELS, SCHEMA_VERSION, InputError, atomic_path, provenance
-from .setpoints import SCENARIOS
+from .setpoints import ALL_SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
 from .topology import BOUNDARIES, TOPOLOGIES
 
@@ -106,7 +106,7 @@ class GenerateConfig:
 
 def validate(cfg: GenerateConfig) -> None:
     """Raise ``InputError`` naming the first bad field; checks everything that needs no plant."""
-    choices = (("topology", TOPOLOGIES), ("family", FAMILIES), ("policy", POLICIES), ("scenario", SCENARIOS),
+    choices = (("topology", TOPOLOGIES), ("family", FAMILIES), ("policy", POLICIES), ("scenario", ALL_SCENARIOS),
                ("boundary", BOUNDARIES), ("compression", COMPRESSIONS), ("executor", EXECUTORS))
     for name, allowed in choices:
         if getattr(cfg, name) not in allowed:

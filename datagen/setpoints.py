@@ -10,6 +10,16 @@ Scenarios (the draft's three tests):
 - ``constant``: one random setpoint field per episode, held for the whole episode.
 - ``varying``: a random setpoint field that moves smoothly in time.
 
+Two more (DESIGN §6 "More scenarios"), harder than the draft's, with setpoints per cell:
+
+- ``per-cell``: an independent constant per cell, uniform over 5-95% of that cell's steady-state range
+  ``[-reach_k, reach_k]``, i.e. ``sp_k = reach_k * U(-0.9, 0.9)``, held for the episode.
+- ``fast``: per-cell sinusoids ``sp_k(t) = 0.9 reach_k sin(0.15 t + phi_k)``, random phase ``phi_k``,
+  over the same range.
+
+Both are drawn per subsystem (``N / plant.block`` per side) and repeated over patches. On coupled grids not
+every such field is reachable jointly, and the oracle drops as well; compare ratios.
+
 Each setpoint is the steady-state output of a constant action field ``0.9 z``: ``sp = G (0.9 z)``, with
 ``z`` a random field in [-1, 1] that is smooth in space (and, for ``varying``, in time). So
 ``|sp_k| <= 0.9 * reach_k`` cell by cell, as DESIGN §6 asks, and, more than that, the whole field is
@@ -35,9 +45,16 @@ from scipy.ndimage import gaussian_filter
 from .plant import Plant
 from .schema import InputError
 
-__all__ = ["SCENARIOS", "SETPOINT_FRACTION", "dc_gain", "reachable_range", "smooth_fields", "make_setpoints"]
+__all__ = ["SCENARIOS", "MORE_SCENARIOS", "ALL_SCENARIOS", "FAST_RAD_PER_STEP", "SETPOINT_FRACTION", "dc_gain", "reachable_range", "smooth_fields", "make_setpoints"]
 
 SCENARIOS: tuple[str, ...] = ("zero", "constant", "varying")
+"""The draft's three setpoint tests."""
+MORE_SCENARIOS: tuple[str, ...] = ("per-cell", "fast")
+"""Independent setpoints per cell: constant (``per-cell``) and sinusoidal (``fast``)."""
+ALL_SCENARIOS: tuple[str, ...] = SCENARIOS + MORE_SCENARIOS
+"""Every scenario ``make_setpoints`` accepts, in table order."""
+FAST_RAD_PER_STEP: float = 0.15
+"""Angular frequency of the ``fast`` scenario's sinusoids, radians per control step."""
 SETPOINT_FRACTION: float = 0.9
 """Setpoints lie within this fraction of the reachable range, cell by cell."""
 
@@ -107,7 +124,7 @@ def make_setpoints(
 
     Parameters
     ----------
-    scenario : {"zero", "constant", "varying"}
+    scenario : {"zero", "constant", "varying", "per-cell", "fast"}
     plant : Plant
     batch, T : int
         Episodes and steps; the schedule covers ``sp_0 … sp_T``.
@@ -120,15 +137,18 @@ def make_setpoints(
 
     Returns
     -------
-    sp : (batch, T + 1, N, N) float64 with ``|sp| <= 0.9 * reachable_range(plant)`` everywhere, each
-        ``sp[i, t]`` the steady-state output of constant actions within [-0.9, 0.9].
+    sp : (batch, T + 1, N, N) float64 with ``|sp| <= 0.9 * reachable_range(plant)`` everywhere; for the
+        draft's three scenarios each ``sp[i, t]`` is the steady-state output of constant actions within
+        [-0.9, 0.9] (jointly reachable); ``per-cell`` and ``fast`` only bound each cell.
     """
-    if scenario not in SCENARIOS:
-        raise InputError(f"unknown setpoint scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    if scenario not in ALL_SCENARIOS:
+        raise InputError(f"unknown setpoint scenario {scenario!r}; choose one of {', '.join(ALL_SCENARIOS)}")
     N, b = plant.N, plant.block
     if scenario == "zero":
         return np.zeros((batch, T + 1, N, N))
     rng = np.random.default_rng(rng)
+    if scenario in MORE_SCENARIOS:
+        return _per_cell_setpoints(scenario, plant, batch, T, rng)
     side = N // b
     sigma_space = max(side / 4.0, 0.5) if sigma_space is None else sigma_space
     sigma_time = max(2.0, T / 8.0) if sigma_time is None else sigma_time
@@ -152,3 +172,20 @@ def make_setpoints(
     i0 = np.minimum(t.astype(int), K - 2)
     w = (t - i0)[None, :, None, None]
     return (1.0 - w) * sp[:, i0] + w * sp[:, i0 + 1]
+
+
+def _per_cell_setpoints(scenario: str, plant: Plant, batch: int, T: int, rng: np.random.Generator) -> np.ndarray:
+    """``per-cell`` and ``fast`` schedules, (batch, T + 1, N, N) float64 (see the module docstring)."""
+    N, b = plant.N, plant.block
+    side = N // b
+    reach = reachable_range(plant)  # (N, N), equal over each subsystem's patch
+    if scenario == "per-cell":
+        # 5-95% of [-reach, reach]: -reach + 2 reach (0.05 + 0.9 u) = 0.9 reach (2u - 1)
+        z = rng.uniform(-1.0, 1.0, size=(batch, 1, side, side))
+    else:
+        phase = rng.uniform(0.0, 2.0 * np.pi, size=(batch, 1, side, side))
+        t = np.arange(T + 1, dtype=np.float64)[None, :, None, None]
+        z = np.sin(FAST_RAD_PER_STEP * t + phase)
+    z = np.repeat(np.repeat(z, b, axis=-2), b, axis=-1)
+    sp = SETPOINT_FRACTION * reach * z
+    return np.repeat(sp, T + 1, axis=1) if scenario == "per-cell" else sp

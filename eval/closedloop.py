@@ -26,11 +26,13 @@ from typing import Callable, Mapping
 import numpy as np
 
 from datagen.schema import InputError
+from datagen.setpoints import ALL_SCENARIOS, SCENARIOS  # one definition, in datagen
 
 from .metrics import band_reward, median_band_reward, tracking_nrmse
 
 __all__ = [
     "SCENARIOS",
+    "ALL_SCENARIOS",
     "HELDOUT_SEED_TAG",
     "TRAINING_SEED_TAG",
     "ClosedLoopConfig",
@@ -42,8 +44,8 @@ __all__ = [
     "compare",
 ]
 
-SCENARIOS: tuple[str, ...] = ("zero", "constant", "varying")
-"""The draft's three setpoint tests (DESIGN §6), in table order."""
+# SCENARIOS: the draft's three setpoint tests (DESIGN §6), in table order, the default of ``ClosedLoopConfig``;
+# ALL_SCENARIOS adds ``per-cell`` and ``fast`` (independent setpoints per cell), which every runner accepts.
 
 HELDOUT_SEED_TAG = 0x5E7E7A1
 """First word of the seed of held-out plants, so they never coincide with the plants datasets draw."""
@@ -57,7 +59,7 @@ class ClosedLoopConfig:
     """What a closed-loop comparison runs (the plants are passed separately)."""
 
     scenarios: tuple[str, ...] = SCENARIOS
-    """Setpoint scenarios to run, each of ``SCENARIOS``."""
+    """Setpoint scenarios to run, each of ``ALL_SCENARIOS`` (default: the draft's three)."""
     episodes: int = 16
     """Episodes per plant, run as one batch."""
     T: int = 50
@@ -70,9 +72,9 @@ class ClosedLoopConfig:
     """Keep s, a, setpoint trajectories (float32) in the results, for plots."""
 
     def __post_init__(self):
-        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        bad = [s for s in self.scenarios if s not in ALL_SCENARIOS]
         if bad:
-            raise InputError(f"unknown scenario {bad[0]!r}; scenarios are {','.join(SCENARIOS)}")
+            raise InputError(f"unknown scenario {bad[0]!r}; scenarios are {','.join(ALL_SCENARIOS)}")
         if self.episodes < 1:
             raise InputError(f"episodes must be >= 1, got {self.episodes}")
         if self.T < 2:
@@ -180,7 +182,7 @@ def run_closed_loop(
     plants : Plant or sequence of Plant
         Held-out plants (``heldout_plants``), all of one grid size N.
     scenario : str
-        One of ``SCENARIOS``; setpoints from ``datagen.setpoints.make_setpoints``.
+        One of ``ALL_SCENARIOS``; setpoints from ``datagen.setpoints.make_setpoints``.
     episodes, T, seed, state_block, keep_traces
         As in ``ClosedLoopConfig``.
     name : str, optional
@@ -195,7 +197,7 @@ def run_closed_loop(
     cfg = ClosedLoopConfig(scenarios=(scenario,), episodes=episodes, T=T, seed=seed, state_block=state_block,
                            keep_traces=keep_traces)
     plant_list = _as_plant_list(plants)
-    sc = SCENARIOS.index(scenario)
+    sc = ALL_SCENARIOS.index(scenario)  # the draft's three keep their index, so their episodes are unchanged
     E = cfg.episodes
     bands, errs, idx, traces = [], [], [], {"s": [], "a": [], "sp": []}
     n_clipped = n_actions = 0

@@ -1,0 +1,126 @@
+"""Results protocol: the splits, the declared sizes, the bootstrap interval and the per-cell summary; the
+``per-cell`` and ``fast`` setpoint scenarios."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from datagen import InputError, make_plant
+from datagen.setpoints import ALL_SCENARIOS, make_setpoints, reachable_range
+from eval.baselines import OracleController, ZeroController
+from eval.closedloop import ClosedLoopConfig, compare, heldout_plants, run_closed_loop
+from eval.protocol import (TEST, TUNING_SEED, VALIDATION, Protocol, bootstrap_interval, stack_results,
+                           summarise_cell)
+
+
+def test_splits_are_fixed_distinct_and_not_the_old_tuning_seed():
+    assert (VALIDATION.plant_seed, VALIDATION.episode_seed) == (1, 1)
+    assert (TEST.plant_seed, TEST.episode_seed) == (2, 2)
+    assert TUNING_SEED not in (VALIDATION.plant_seed, TEST.plant_seed)
+    with pytest.raises(Exception):
+        TEST.plant_seed = 1  # frozen
+    p = Protocol(split="validation")
+    cfg = p.closed_loop_config()
+    assert cfg.seed == 1 and cfg.episodes == 16 and cfg.T == 50 and cfg.scenarios == ALL_SCENARIOS
+    plants = Protocol(split="test", n_plants=2).plants("independent", 4, "gain")
+    ref = heldout_plants("independent", 4, "gain", n=2, seed=2)
+    assert_allclose(plants[1].Abar.toarray(), ref[1].Abar.toarray())
+
+
+def test_protocol_declares_its_shortfalls():
+    assert Protocol().publishable and Protocol().shortfalls == []
+    small = Protocol(n_plants=2, training_seeds=(0,), episodes=4, T=10)
+    assert small.shortfalls == ["2 plants < 8", "4 episodes < 16", "1 training seeds < 3", "T = 10, not 50"]
+    assert not small.publishable and not Protocol(split="validation").publishable
+    d = small.to_dict()
+    assert d["plant_seed"] == 2 and d["test"] == {"name": "test", "plant_seed": 2, "episode_seed": 2}
+    assert Protocol.from_dict(d) == small
+    with pytest.raises(InputError, match="unknown split"):
+        Protocol(split="train")
+    with pytest.raises(InputError, match="unknown scenario"):
+        Protocol(scenarios=("zero", "ramp"))
+
+
+def test_summary_is_mean_over_seeds_of_the_median_with_ratio_and_nrmse():
+    band = np.array([[[1.0, 0.5, 0.1], [0.9, 0.8, 0.7]],      # seed 0: median of 6 = 0.75
+                     [[0.2, 0.2, 0.2], [0.4, 0.4, 0.4]]])     # seed 1: median 0.3
+    nrmse = np.full_like(band, 0.2)
+    o_band, o_nrmse = np.full((2, 3), 0.9), np.full((2, 3), 0.1)
+    cell = summarise_cell(band, nrmse, o_band, o_nrmse, np.random.default_rng(0), n_boot=500)
+    assert cell["per_seed"] == pytest.approx([0.75, 0.3])
+    assert cell["median_band_reward"] == pytest.approx(0.525)
+    assert cell["ratio_to_oracle"] == pytest.approx(0.525 / 0.9)
+    assert cell["median_nrmse"] == pytest.approx(0.2) and cell["nrmse_ratio"] == pytest.approx(2.0)
+    lo, hi = cell["ci"]
+    assert 0.2 <= lo <= 0.525 <= hi <= 0.85
+    assert cell["ratio_ci"] == pytest.approx([lo / 0.9, hi / 0.9])
+    assert (cell["seeds"], cell["plants"], cell["episodes"]) == (2, 2, 3)
+    # same generator seed, same interval
+    again = summarise_cell(band, nrmse, o_band, o_nrmse, np.random.default_rng(0), n_boot=500)
+    assert again["ci"] == cell["ci"]
+
+
+def test_bootstrap_interval_narrows_with_more_plants_and_covers_the_truth():
+    rng = np.random.default_rng(1)
+    few = rng.normal(0.5, 0.1, size=(3, 4, 16)) + rng.normal(0, 0.1, size=(1, 4, 1))
+    many = rng.normal(0.5, 0.1, size=(3, 64, 16)) + rng.normal(0, 0.1, size=(1, 64, 1))
+    (lo1, hi1), _ = bootstrap_interval(few, np.random.default_rng(0))
+    (lo2, hi2), _ = bootstrap_interval(many, np.random.default_rng(0))
+    assert hi2 - lo2 < 0.5 * (hi1 - lo1)
+    assert lo2 < 0.5 < hi2
+    # a constant score has a zero-width interval
+    (lo, hi), _ = bootstrap_interval(np.full((3, 8, 16), 0.4), np.random.default_rng(0))
+    assert lo == hi == pytest.approx(0.4)
+
+
+def test_stack_results_from_closed_loop_runs_gives_the_comparison_numbers():
+    plants = heldout_plants("independent", 4, "gain", n=2, seed=VALIDATION.plant_seed)
+    cmp = compare({"zero": ZeroController()}, plants, ClosedLoopConfig(scenarios=("constant",), episodes=3, T=6,
+                                                                          seed=VALIDATION.episode_seed))
+    r, o = cmp.results["constant"]["zero"], cmp.results["constant"]["oracle"]
+    band, nrmse = stack_results([r, r])
+    assert band.shape == (2, 2, 3)
+    ob, oe = stack_results([o])
+    cell = summarise_cell(band, nrmse, ob[0], oe[0], np.random.default_rng(0), n_boot=100)
+    assert cell["median_band_reward"] == pytest.approx(cmp.median("constant", "zero"))
+    assert cell["ratio_to_oracle"] == pytest.approx(cmp.ratio("constant", "zero"))
+
+
+@pytest.mark.parametrize("topology", ["independent", "diffusion"])
+def test_per_cell_setpoints_are_independent_constants_over_5_to_95_percent_of_the_range(topology):
+    plant = make_plant(topology, 8, "gain", rng=3)
+    reach, T = reachable_range(plant), 20
+    sp = make_setpoints("per-cell", plant, 400, T, np.random.default_rng(0))
+    assert sp.shape == (400, T + 1, 8, 8)
+    assert np.all(sp == sp[:, :1])  # constant in time
+    u = sp[:, 0] / reach  # uniform over [-0.9, 0.9], i.e. 5-95% of [-reach, reach]
+    assert np.abs(u).max() <= 0.9 + 1e-12 and np.abs(u).max() > 0.89
+    assert abs(u.mean()) < 0.01 and u.std() == pytest.approx(0.9 / np.sqrt(3), rel=0.02)
+    # independent between neighbouring cells (smooth fields would correlate strongly)
+    assert abs(np.corrcoef(u[:, 0, 0], u[:, 0, 1])[0, 1]) < 0.15
+
+
+def test_fast_setpoints_are_per_cell_sinusoids_at_0_15_rad_per_step():
+    plant = make_plant("independent", 4, "gain", rng=2)
+    reach, T = reachable_range(plant), 60
+    sp = make_setpoints("fast", plant, 50, T, np.random.default_rng(0))
+    z = sp / (0.9 * reach)
+    assert np.abs(z).max() <= 1 + 1e-12
+    # z_{t+1} + z_{t-1} = 2 cos(0.15) z_t for every sinusoid of that frequency
+    assert_allclose(z[:, 2:] + z[:, :-2], 2 * np.cos(0.15) * z[:, 1:-1], atol=1e-12)
+    assert z[:, 0].min() < -0.9 and z[:, 0].max() > 0.9  # z_0 = sin(phi), random phase
+    assert abs(np.corrcoef(z[:, 0, 0, 0], z[:, 0, 0, 1])[0, 1]) < 0.35  # independent per cell
+
+
+def test_closed_loop_runs_the_new_scenarios_and_keeps_the_old_episodes():
+    plants = heldout_plants("independent", 4, "gain", n=1, seed=1)
+    cfg = ClosedLoopConfig(scenarios=("constant", "per-cell", "fast"), episodes=4, T=8, seed=1)
+    cmp = compare({"zero": ZeroController()}, plants, cfg)
+    assert cmp.scenarios == ["constant", "per-cell", "fast"]
+    for sc in ("per-cell", "fast"):
+        assert cmp.median(sc, "oracle") > cmp.median(sc, "zero")
+    # adding scenarios did not change the draft's episodes
+    old = run_closed_loop(OracleController(), plants, "constant", episodes=4, T=8, seed=1)
+    assert_allclose(old.band, cmp.results["constant"]["oracle"].band)
+    with pytest.raises(InputError, match="unknown scenario"):
+        ClosedLoopConfig(scenarios=("ramp",))
