@@ -181,12 +181,16 @@ def run_generalisation(
 
 
 def baseline_controllers(family: str, topology: str = "independent", N: int = 8, *, seed: int = 0,
-                         tune_N: int | None = None, plant_kwargs: Mapping | None = None) -> tuple[dict, dict]:
+                         tune_N: int | None = None, plant_kwargs: Mapping | None = None,
+                         learned: Mapping[str, str] | None = None) -> tuple[dict, dict]:
     """Every baseline of issue 5, PID and LQR tuned for ``family``/``topology`` on training plants.
 
     ``plant_kwargs`` (dt, block, coupling, ... of ``make_plant``) shape the training plants; pass the same
-    ones as for the held-out plants. Returns ``(controllers, tunings)``: name -> controller in table order
-    (zero, random, bang-bang, pid, lqr, oracle) and name -> ``Tuning.to_dict()`` for the tuned ones.
+    ones as for the held-out plants. ``learned`` adds the learned non-diffusion baselines of issue 12:
+    name -> run folder of ``diffusion.regression`` (e.g. ``{"regression-unet": "runs/reg"}``), loaded with
+    ``grid=None`` so a model trained on a smaller grid acts on this one. Returns ``(controllers, tunings)``:
+    name -> controller in table order (zero, random, bang-bang, pid, lqr, the learned ones, oracle) and
+    name -> ``Tuning.to_dict()`` for the tuned ones.
     """
     from .tuning import tune_lqr, tune_pid
 
@@ -199,8 +203,13 @@ def baseline_controllers(family: str, topology: str = "independent", N: int = 8,
         "bang-bang": BangBangController(),
         "pid": pid.controller(),
         "lqr": lqr.controller(),
-        "oracle": OracleController(),
     }
+    if learned:
+        from diffusion.regression import RegressionController
+
+        for name, path in learned.items():
+            controllers[name] = RegressionController.from_pretrained(path, grid=None)
+    controllers["oracle"] = OracleController()
     return controllers, {"pid": pid.to_dict(), "lqr": lqr.to_dict()}
 
 
