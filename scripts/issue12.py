@@ -65,6 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--T", type=int, default=50)
     p.add_argument("--scenarios", default="zero,constant,varying")
     p.add_argument("--baselines", default="zero,bang-bang,pid,lqr")
+    p.add_argument("--tune-N", type=int, default=None, help="grid of the PID/LQR tuning plants (default --N)")
     args = p.parse_args(argv)
     seed = SPLITS[args.split]
     t0 = time.process_time()
@@ -81,7 +82,7 @@ def main(argv=None) -> int:
             kw["grid"] = None
         ctls[label] = load_controller(path, **kw)
         models[label] = {"path": path, "options": kw, "model": _model_meta(Path(path))}
-    base, tunings = baseline_controllers(args.family, args.topology, args.N, seed=0)
+    base, tunings = baseline_controllers(args.family, args.topology, args.N, seed=0, tune_N=args.tune_N)
     for b in filter(None, args.baselines.split(",")):
         ctls[b] = base[b]
     ctls["oracle"] = base["oracle"]
