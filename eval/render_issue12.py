@@ -10,7 +10,7 @@ numbers are (split, plants x episodes, seeds) and readings computed from the dat
 
 from __future__ import annotations
 
-__all__ = ["render_issue12"]
+__all__ = ["render_issue12", "render_issue12_full_mode"]
 
 
 def _f(v) -> str:
@@ -35,8 +35,8 @@ def render_issue12(data: dict) -> str:
     for c in learned:
         for ref in ("pid", "zero"):
             if ref in ctls:
-                above = sum(res[s][c]["median_band_reward"] > res[s][ref]["median_band_reward"] for s in scen)
-                lines.append(f"- `{c}` above {ref} in {above} of {len(scen)} scenarios; "
+                above = sum(res[s][c]["median_band_reward"] >= res[s][ref]["median_band_reward"] - 0.005 for s in scen)
+                lines.append(f"- `{c}` at or above {ref} (within 0.005) in {above} of {len(scen)} scenarios; "
                              f"ratio to the oracle {min(res[s][c]['ratio_to_oracle'] for s in scen):.2f}-"
                              f"{max(res[s][c]['ratio_to_oracle'] for s in scen):.2f}.")
                 break
@@ -48,7 +48,9 @@ def _describe(m: dict) -> str:
     cfg = model.get("config", {})
     kind = model.get("arch", {}).get("network", "") + " regression" if model.get("kind") == "regression" else (
         f"DDPM {model.get('mode', '')}")
-    trained = f"trained at N = {model.get('grid')}, {cfg.get('steps')} steps"
+    trained = f"trained at N = {model.get('grid')}, {model.get('step', cfg.get('steps'))} steps"
+    if model.get("mode") == "noisy-target":
+        trained += f", clean share {model.get('noisy_target_clean_share', cfg.get('noisy_target_clean_share', 0.0))}"
     if model.get("history"):
         trained += f", history {model['history']}"
     opts = m.get("options", {})
@@ -56,3 +58,18 @@ def _describe(m: dict) -> str:
     if opts.get("samples"):
         how += f", median of {opts['samples']}"
     return f"{kind} ({trained}{how})"
+
+
+def render_issue12_full_mode(data: dict) -> str:
+    """Markdown of ``scripts/issue12_full_mode.py``'s JSON: offline recovery of ``a`` by model and resampling."""
+    lines = ["| model (training steps) | conditioning | RePaint resample | corr(â, a) | precision@5% | sign |",
+             "|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['model']} ({r['step']}) | {r['conditioning']} | {r['resample']} | {r['corr']:.3f} | "
+                     f"{r['precision5']:.3f} | {r['sign']:.3f} |")
+    snr = data["ddim_steps"]
+    low = sum(d["snr_known"] < 1 for d in snr)
+    lines += ["", f"{data['windows']} held-out windows, DDIM-10. The replaced known channels have signal-to-noise "
+                  f"ratio ᾱ/(1 − ᾱ) below 1 in {low} of the {len(snr)} DDIM steps (t = "
+                  + ", ".join(str(d["t"]) for d in snr if d["snr_known"] < 1) + ")."]
+    return "\n".join(lines)

@@ -13,5 +13,5 @@ def test_render_table_and_readings_from_the_numbers():
             "episodes_per_plant": 4, "T": 50}
     md = render_issue12(data)
     assert "| zero | 0.900 (0.95) | 0.800 (0.84) | 0.950 (1.00) |" in md
-    assert "`ddpm` above pid in 1 of 2 scenarios; ratio to the oracle 0.55-0.95." in md
+    assert "`ddpm` at or above pid (within 0.005) in 1 of 2 scenarios; ratio to the oracle 0.55-0.95." in md
     assert "trained at N = 8, 600 steps, whole grid" in md and "test split" in md
