@@ -32,7 +32,13 @@ TRAINING = {
     "ddpm": dict(mode="fixed-target", preset="tiny", steps=600, lr=1e-3, batch_size=64, target="s_next", seed=0),
     "regression": dict(steps=600, lr=1e-3, batch_size=64, target="s_next", seed=0),
 }
-"""The README's best recipe (600 steps at lr 1e-3, hindsight s_next, tiny) and the regression baselines' budget."""
+"""The README's best recipe (600 steps at lr 1e-3, hindsight s_next, tiny) and the regression baselines' budget.
+
+Variants behind the committed diagnosis JSON (each changes TRAINING as stated; all seed 0, 300 steps planned,
+the run folders used were the step-200 checkpoints, step 100 for ``full``, as each JSON's ``models`` records):
+``family="second-order"`` with ``history`` 0 and 2; ``family="first-order"``, ``history=2``;
+``topology="diffusion"`` with ``scenario`` "varying" and "per-cell"; ``mode="noisy-target"`` with
+``noisy_target_clean_share`` 0.0 and 0.5; ``mode="full"``."""
 
 
 def _model_meta(path: Path) -> dict:
