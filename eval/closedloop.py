@@ -12,7 +12,8 @@ action ``a_0 = 0`` is a probe step every controller shares; from t = 1 the contr
 ``s_0 … s_T``; it is scored on the T - 1 outputs the controller chose, ``s_2 … s_T`` against
 ``sp_2 … sp_T`` (band reward and normalised RMSE of ``eval.metrics``).
 
-Episodes of one plant run as one batch; several plants are looped. Initial states and setpoints depend only on
+Episodes of one plant run as one batch. A controller that binds to no plant (no ``for_plant``) and observes
+no state (a DDPM controller) acts on every plant's episodes at once, one call per step; others loop plants. Initial states and setpoints depend only on
 ``(seed, plant index, scenario)``, never on the controller, so every controller (the oracle included) meets
 the same episodes and ratios to the oracle compare like with like.
 """
@@ -199,49 +200,60 @@ def run_closed_loop(
     plant_list = _as_plant_list(plants)
     sc = ALL_SCENARIOS.index(scenario)  # the draft's three keep their index, so their episodes are unchanged
     E = cfg.episodes
-    bands, errs, idx, traces = [], [], [], {"s": [], "a": [], "sp": []}
-    n_clipped = n_actions = 0
-    t0 = time.perf_counter()
+    N = plant_list[0].N
+    if any(p.N != N for p in plant_list):
+        raise InputError("every plant of one closed-loop run must have the same grid size N")
+    # A controller that binds to no plant and needs no state acts once per step on every plant's episodes
+    # (one batch of P * E); one that binds (``for_plant``) or observes states runs plant by plant.
+    binds = callable(getattr(controller, "for_plant", None)) or bool(getattr(controller, "needs_state", False))
+    groups = [[p] for p in range(len(plant_list))] if binds else [list(range(len(plant_list)))]
+    x, sp, s_hist, a_hist = {}, {}, {}, {}
     for p, plant in enumerate(plant_list):
-        N = plant.N
-        ctl = _bind(controller, plant)
-        if callable(getattr(ctl, "reset", None)):
-            ctl.reset(E)
-        needs_state = bool(getattr(ctl, "needs_state", False))
         rng_x = np.random.default_rng([int(seed), p, 0])
         rng_sp = np.random.default_rng([int(seed), p, 1, sc])
-        x = plant.reset(E, rng_x, state_block=state_block)
-        sp = np.asarray(make_setpoints(scenario, plant, E, T, rng_sp), dtype=np.float64)
-        if sp.shape != (E, T + 1, N, N):
-            raise ValueError(f"make_setpoints returned shape {sp.shape}, expected {(E, T + 1, N, N)}")
-        s_hist = np.empty((E, T + 1, N, N))
-        a_hist = np.zeros((E, T, N, N))
-        s_hist[:, 0] = plant.output(x)
-        x, s_hist[:, 1] = plant.step(x, a_hist[:, 0])  # a_0 = 0: the shared probe step
-        f32 = np.float32
+        x[p] = plant.reset(E, rng_x, state_block=state_block)
+        sp[p] = np.asarray(make_setpoints(scenario, plant, E, T, rng_sp), dtype=np.float64)
+        if sp[p].shape != (E, T + 1, N, N):
+            raise ValueError(f"make_setpoints returned shape {sp[p].shape}, expected {(E, T + 1, N, N)}")
+        s_hist[p] = np.empty((E, T + 1, N, N))
+        a_hist[p] = np.zeros((E, T, N, N))
+        s_hist[p][:, 0] = plant.output(x[p])
+        x[p], s_hist[p][:, 1] = plant.step(x[p], a_hist[p][:, 0])  # a_0 = 0: the shared probe step
+    n_clipped = n_actions = 0
+    f32 = np.float32
+    t0 = time.perf_counter()
+    for group in groups:
+        ctl = _bind(controller, plant_list[group[0]]) if binds else controller
+        B = E * len(group)
+        if callable(getattr(ctl, "reset", None)):
+            ctl.reset(B)
+        needs_state = bool(getattr(ctl, "needs_state", False))
         for t in range(1, T):
             if needs_state:
-                ctl.observe(x)
-            a = ctl.act(s_hist[:, t - 1].astype(f32), a_hist[:, t - 1].astype(f32), s_hist[:, t].astype(f32),
-                        sp[:, t + 1].astype(f32))
+                ctl.observe(np.concatenate([x[p] for p in group]))
+            cat = lambda h, k: np.concatenate([h[p][:, k] for p in group]).astype(f32)  # noqa: E731
+            a = ctl.act(cat(s_hist, t - 1), cat(a_hist, t - 1), cat(s_hist, t), cat(sp, t + 1))
             a = np.asarray(a, dtype=np.float64)
-            if a.shape != (E, N, N):
-                raise ValueError(f"controller {_name(ctl)!r} returned actions of shape {a.shape}, expected {(E, N, N)}")
+            if a.shape != (B, N, N):
+                raise ValueError(f"controller {_name(ctl)!r} returned actions of shape {a.shape}, expected {(B, N, N)}")
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"controller {_name(ctl)!r} returned non-finite actions at step {t}")
-            out = np.abs(a) > 1.0 + 1e-6
-            n_clipped += int(out.sum())
+            n_clipped += int((np.abs(a) > 1.0 + 1e-6).sum())
             n_actions += a.size
-            a_hist[:, t] = np.clip(a, -1.0, 1.0)
-            x, s_hist[:, t + 1] = plant.step(x, a_hist[:, t])
+            a = np.clip(a, -1.0, 1.0)
+            for j, p in enumerate(group):
+                a_hist[p][:, t] = a[j * E:(j + 1) * E]
+                x[p], s_hist[p][:, t + 1] = plant_list[p].step(x[p], a_hist[p][:, t])
+    bands, errs, idx = [], [], []
+    for p, plant in enumerate(plant_list):
         reach = np.asarray(reachable_range(plant), dtype=np.float64)
-        bands.append(band_reward(s_hist[:, 2:], sp[:, 2:], reach))
-        errs.append(tracking_nrmse(s_hist[:, 2:], sp[:, 2:], reach))
+        bands.append(band_reward(s_hist[p][:, 2:], sp[p][:, 2:], reach))
+        errs.append(tracking_nrmse(s_hist[p][:, 2:], sp[p][:, 2:], reach))
         idx.append(np.full(E, p, dtype=np.int64))
-        if keep_traces:
-            traces["s"].append(s_hist.astype(np.float32))
-            traces["a"].append(a_hist.astype(np.float32))
-            traces["sp"].append(sp.astype(np.float32))
+    traces = None
+    if keep_traces:
+        traces = {k: np.concatenate([h[p] for p in range(len(plant_list))]).astype(np.float32)
+                  for k, h in (("s", s_hist), ("a", a_hist), ("sp", sp))}
     return ClosedLoopResult(
         controller=name or _name(controller),
         scenario=scenario,
@@ -252,7 +264,7 @@ def run_closed_loop(
         seed=int(seed),
         seconds=time.perf_counter() - t0,
         clipped=n_clipped / max(n_actions, 1),
-        traces={k: np.concatenate(v) for k, v in traces.items()} if keep_traces else None,
+        traces=traces,
     )
 
 

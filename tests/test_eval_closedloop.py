@@ -130,3 +130,33 @@ def test_a_bare_act_controller_runs_like_a_model(plants):
     zero = run_closed_loop(ZeroController(), plants, "constant", episodes=4, T=20, seed=0)
     assert res.controller == "Bare" and res.band.shape == (8,)
     assert res.median_band_reward > zero.median_band_reward
+
+
+class _Proportional:
+    """a = 0.5 (sp - s), plant-free: the runner batches every plant's episodes into one call."""
+
+    def __init__(self):
+        self.batches = []
+
+    def reset(self, batch):
+        self.batches.append(batch)
+
+    def act(self, s_prev, a_prev, s, setpoint):
+        return 0.5 * (setpoint - s)
+
+
+class _BoundProportional(_Proportional):
+    def for_plant(self, plant):
+        return self
+
+
+def test_plant_free_controller_acts_on_all_plants_at_once_with_the_same_scores():
+    plants = heldout_plants("independent", 4, "gain", n=3, seed=1)
+    batched, looped = _Proportional(), _BoundProportional()
+    rb = run_closed_loop(batched, plants, "varying", episodes=4, T=8, seed=1, keep_traces=True)
+    rl = run_closed_loop(looped, plants, "varying", episodes=4, T=8, seed=1, keep_traces=True)
+    assert batched.batches == [12] and looped.batches == [4, 4, 4]
+    assert_allclose(rb.band, rl.band)
+    assert_allclose(rb.nrmse, rl.nrmse)
+    assert_allclose(rb.traces["s"], rl.traces["s"])
+    assert list(rb.plant_index) == [0] * 4 + [1] * 4 + [2] * 4
