@@ -256,10 +256,21 @@ def _meta(cfg: TrainConfig, data: WindowData, known: tuple[str, ...], step: int,
         "history": cfg.history, "seed": cfg.seed, "step": step, "train_loss": train_loss, "val_loss": val_loss,
         "val_x0_mse": val_x0_mse,
         "data": {"path": data.path, "runs": data.info.runs, "steps": data.info.steps, "grid": data.grid,
-                 "train_windows": len(data.train), "val_runs": data.val_runs.tolist()},
+                 "train_windows": len(data.train), "val_runs": data.val_runs.tolist(),
+                 # generation seed, topology, family and plant hashes: evaluation refuses these plants
+                 **_training_plants(data.path)},
         "config": asdict(cfg),
         "versions": package_versions(), "git_commit": git_commit(),
     }
+
+
+def _training_plants(path) -> dict:
+    """``dataset_fingerprint`` of the training file, under run.json's ``data`` (held-out guard, issue 11)."""
+    from datagen.fingerprint import dataset_fingerprint
+
+    fp = dataset_fingerprint(path)
+    return {"generation_seed": fp["seed"], "topology": fp["topology"], "family": fp["family"],
+            "plant_hashes": fp["plant_hashes"]}
 
 
 def _trim_metrics(path: Path, step: int) -> None:

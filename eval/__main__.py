@@ -2,6 +2,7 @@
 
     python -m eval report --model runs/x --data data/y.h5 --out reports/x   # report.html + metrics.json
     python -m eval demo [--out reports/demo]       # generate -> train tiny -> evaluate -> report (README's main command)
+    python -m eval study --split {validation,test} [--seeds 0 1 2] [--plants 8] --out data/results/x.json
     python -m eval bench [--quick] [--only datagen,train,control,closedloop] [--out bench.json]
 """
 
@@ -31,6 +32,70 @@ def _report(args) -> int:
     page = build_report(cfg)
     print(page)
     return 0
+
+
+def _study(args) -> int:
+    from .protocol import Protocol
+    from .study import StudyConfig, run_study
+
+    split = lambda v: tuple(x for x in v.split(",") if x) if v else ()  # noqa: E731
+    proto = Protocol(split=args.split, n_plants=args.plants, episodes=args.episodes, training_seeds=tuple(args.seeds),
+                     T=args.T, scenarios=split(args.scenarios), n_boot=args.n_boot)
+    cfg = StudyConfig(out=args.out, work=args.work, name=args.name, topology=args.topology, N=args.N,
+                      family=args.family, data_runs=args.data_runs, data_plants=args.data_plants,
+                      data_steps=args.data_steps, policy=args.policy, data_scenario=args.data_scenario,
+                      noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
+                      batch_size=args.batch_size, target=args.target, history=args.history, sampler=args.sampler,
+                      sampler_steps=args.sampler_steps, samples=args.samples, governor=args.governor,
+                      models=split(args.model), baselines=split(args.baselines), protocol=proto,
+                      allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice)
+    run_study(cfg, log=lambda m: print(m, flush=True))
+    return 0
+
+
+def _add_study_arguments(s) -> None:
+    from datagen.setpoints import ALL_SCENARIOS
+
+    from .study import StudyConfig
+
+    D = StudyConfig.__dataclass_fields__
+    d = lambda k: D[k].default  # noqa: E731
+    s.add_argument("--split", required=True, choices=("validation", "test"),
+                   help="validation: choose recipes (out file must say 'validation'); test: report")
+    s.add_argument("--out", required=True, help="results JSON")
+    s.add_argument("--work", default=d("work"), help="cache of training files and runs")
+    s.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (protocol: >= 3)")
+    s.add_argument("--plants", type=int, default=8, help="held-out plants (protocol: >= 8)")
+    s.add_argument("--episodes", type=int, default=16, help="episodes per plant (protocol: 16)")
+    s.add_argument("--T", type=int, default=50, help="steps per episode (protocol: 50)")
+    s.add_argument("--scenarios", default=",".join(ALL_SCENARIOS), help="comma-separated setpoint scenarios")
+    s.add_argument("--n-boot", type=int, default=2000, help="bootstrap replicates")
+    s.add_argument("--model", default=None, help="trained run folders, comma-separated, one per seed (no training)")
+    s.add_argument("--baselines", default=",".join(d("baselines")), help="comma-separated: zero,random,bang-bang,pid,lqr")
+    s.add_argument("--name", default=d("name"), help="name of the DDPM column")
+    s.add_argument("--topology", default=d("topology"))
+    s.add_argument("--N", type=int, default=d("N"), help="grid side")
+    s.add_argument("--family", default=d("family"))
+    s.add_argument("--data-runs", type=int, default=d("data_runs"))
+    s.add_argument("--data-plants", type=int, default=d("data_plants"))
+    s.add_argument("--data-steps", type=int, default=d("data_steps"))
+    s.add_argument("--policy", default=d("policy"))
+    s.add_argument("--data-scenario", default=d("data_scenario"))
+    s.add_argument("--noise", type=float, default=d("noise"))
+    s.add_argument("--mode", default=d("mode"))
+    s.add_argument("--preset", default=d("preset"))
+    s.add_argument("--train-steps", type=int, default=d("train_steps"))
+    s.add_argument("--lr", type=float, default=d("lr"))
+    s.add_argument("--batch-size", type=int, default=d("batch_size"))
+    s.add_argument("--target", default=d("target"))
+    s.add_argument("--history", type=int, default=d("history"))
+    s.add_argument("--sampler", default=d("sampler"))
+    s.add_argument("--sampler-steps", type=int, default=d("sampler_steps"))
+    s.add_argument("--samples", type=int, default=d("samples"))
+    s.add_argument("--governor", action="store_true")
+    s.add_argument("--allow-train-data", action="store_true",
+                   help="evaluate even on plants a model trained on (recorded in the JSON)")
+    s.add_argument("--recipe-choice", default="", help="where the recipe was chosen (stored in the JSON)")
 
 
 def _demo(args) -> int:
@@ -66,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:  # evaluation module not built yet
         pass
     r.set_defaults(func=_report)
+
+    st = sub.add_parser("study", help="a study under the results protocol (train per seed, closed loop, JSON)")
+    _add_study_arguments(st)
+    st.set_defaults(func=_study)
 
     d = sub.add_parser("demo", help="the whole toolkit on the small embedded default")
     d.add_argument("--out", default="reports/demo", help="folder for data, model and report")

@@ -223,7 +223,8 @@ def bootstrap_interval(
     r = _as_spe(reference, "reference")
     if r.shape[1:] != v.shape[1:]:
         raise ValueError(f"reference has plants x episodes {r.shape[1:]}, values {v.shape[1:]}; they must match")
-    ref = _cell_stat(r[:, pi])  # (n_boot,), every reference seed on the same plant draw
+    every = np.arange(r.shape[0])[None, :, None]
+    ref = _cell_stat(r[every, pi[:, None, :]])  # (n_boot,), every reference seed on the same plant draw
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(ref > 0, boot / ref, np.nan)
     ratio_ci = tuple(float(x) for x in np.nanquantile(ratio, q)) if np.isfinite(ratio).any() else (np.nan, np.nan)

@@ -83,6 +83,8 @@ def test_stack_results_from_closed_loop_runs_gives_the_comparison_numbers():
     ob, oe = stack_results([o])
     cell = summarise_cell(band, nrmse, ob[0], oe[0], np.random.default_rng(0), n_boot=100)
     assert cell["median_band_reward"] == pytest.approx(cmp.median("constant", "zero"))
+    oracle = summarise_cell(ob, oe, ob[0], oe[0], np.random.default_rng(0), n_boot=100)
+    assert oracle["ratio_to_oracle"] == 1.0 and oracle["ratio_ci"] == [1.0, 1.0]  # paired: same plant draws
     assert cell["ratio_to_oracle"] == pytest.approx(cmp.ratio("constant", "zero"))
 
 

@@ -1,0 +1,331 @@
+"""A study under the results protocol: generate -> train (one run per training seed) -> closed loop -> JSON.
+
+    python -m eval study --split validation --out data/results/study_gain8_validation.json   # choose recipes here
+    python -m eval study --split test --out data/results/study_gain8.json                    # then report
+
+For every training seed S the study generates the training file (``datagen.generate`` with ``seed=S``) and
+trains a model on it (``diffusion.train`` with ``seed=S``); both are cached under ``work`` by a hash of their
+recipe, so a second study with another controller recipe or split reuses them (``--model`` takes trained run
+folders instead, one per seed). Then it runs every DDPM model, the baselines (PID and LQR tuned on training
+plants) and the one-step oracle closed loop on the split's held-out plants and episodes (``eval.protocol``),
+and summarises each (scenario, controller) cell with ``eval.protocol.summarise_cell``: mean over training
+seeds of the median band reward, ratio to the oracle, 95% bootstrap interval over plants x seeds, NRMSE and
+its ratio.
+
+The JSON records the declared ``protocol`` (split, seeds, sizes, shortfalls), the full ``config``,
+``provenance`` (git commit, package versions, seeds), the models (their training plants' hashes) and the held-out
+plants' hashes. Evaluation refuses held-out plants that a model trained on (exit 2) unless
+``allow_train_data``, which the JSON then records. A validation study must be written to a file whose name
+says ``validation``, so it is never read as a test result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from datagen.schema import InputError, git_commit, package_versions
+
+from .protocol import Protocol, stack_results, summarise_cell
+
+__all__ = ["StudyConfig", "BASELINES", "run_study", "check_heldout", "study_markdown", "load_study", "require_test"]
+
+BASELINES: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr")
+"""Baselines a study can include (``eval.tables.baseline_controllers``); the oracle is always run."""
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A study: the recipe of data, training and controller, the baselines and the declared protocol."""
+
+    out: str = "data/results/study.json"
+    """Results JSON (written whole, after every model, with ``complete`` false until the end)."""
+    work: str = "runs/study"
+    """Cache of generated training files and trained runs (by recipe hash)."""
+    name: str = "ddpm"
+    """Name of the DDPM controller in the tables."""
+    topology: str = "independent"
+    """Topology of the training data and of the held-out plants."""
+    N: int = 8
+    """Grid side."""
+    family: str = "gain"
+    """Cell family of the training data and of the held-out plants."""
+    data_runs: int = 512
+    """Training file: runs."""
+    data_plants: int = 16
+    """Training file: plants (drawn from the training seed)."""
+    data_steps: int = 50
+    """Training file: steps per run."""
+    policy: str = "setpoint"
+    """Training file: excitation policy."""
+    data_scenario: str = "varying"
+    """Training file: setpoint scenario of the setpoint policy."""
+    noise: float = 0.3
+    """Training file: exploration noise of the setpoint policy."""
+    mode: str = "fixed-target"
+    """Training mode."""
+    preset: str = "tiny"
+    """UNet preset."""
+    train_steps: int = 600
+    """Optimiser steps per model."""
+    lr: float = 1e-3
+    """Learning rate."""
+    batch_size: int = 64
+    """Training batch."""
+    target: str = "s_next"
+    """What channel s_next holds in training (``s_next``: hindsight, ``setpoint``, ``mix``, ``auto``)."""
+    history: int = 0
+    """Extra history steps."""
+    sampler: str = "ddim"
+    """Controller sampler."""
+    sampler_steps: int = 10
+    """Controller denoising steps."""
+    samples: int = 1
+    """Controller samples per action (per-cell median)."""
+    governor: bool = False
+    """Reference governor (DESIGN §8)."""
+    models: tuple[str, ...] = ()
+    """Trained run folders, one per training seed, used instead of generating and training."""
+    baselines: tuple[str, ...] = ("zero", "bang-bang", "pid")
+    """Baselines to run beside the DDPM controller and the oracle, each of ``BASELINES``."""
+    tune_seed: int = 0
+    """``training_plants`` seed PID and LQR are tuned on (disjoint from every held-out split)."""
+    protocol: Protocol = field(default_factory=Protocol)
+    """Split, sizes, training seeds, scenarios, bootstrap."""
+    allow_train_data: bool = False
+    """Evaluate even when held-out plants overlap a model's training plants (recorded in the JSON)."""
+    recipe_choice: str = ""
+    """Where the recipe was chosen (free text stored in the JSON), e.g. the validation study it came from."""
+
+    def __post_init__(self):
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad:
+            raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")
+        if self.models and len(self.models) != len(self.protocol.training_seeds):
+            raise InputError(f"{len(self.models)} models for {len(self.protocol.training_seeds)} training seeds; "
+                             f"give one model per seed")
+        if self.protocol.split == "validation" and "validation" not in Path(self.out).name:
+            raise InputError(f"a validation study must be written to a file named *validation*, not "
+                             f"{Path(self.out).name!r}, so it is never reported as a test result")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["protocol"] = self.protocol.to_dict()
+        d["models"] = list(self.models)
+        d["baselines"] = list(self.baselines)
+        return d
+
+
+def _hash(d: dict) -> str:
+    return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def _data_recipe(cfg: StudyConfig, seed: int) -> dict:
+    return dict(topology=cfg.topology, grid=cfg.N, family=cfg.family, runs=cfg.data_runs, plants=cfg.data_plants,
+                steps=cfg.data_steps, policy=cfg.policy, scenario=cfg.data_scenario, noise=cfg.noise, seed=seed)
+
+
+def _train_recipe(cfg: StudyConfig, seed: int) -> dict:
+    return dict(mode=cfg.mode, preset=cfg.preset, steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size,
+                target=cfg.target, history=cfg.history, seed=seed)
+
+
+def _make_model(cfg: StudyConfig, seed: int, log: Callable[[str], None]) -> Path:
+    """Generate the training file and train the model of ``seed`` (cached under ``work``)."""
+    from datagen.generate import GenerateConfig, generate
+    from diffusion.train import TrainConfig, train
+
+    work = Path(cfg.work)
+    data = _data_recipe(cfg, seed)
+    path = work / "data" / f"{_hash(data)}.h5"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        generate(GenerateConfig(out=str(path), overwrite=True, **data))
+        log(f"seed {seed}: generated {path} in {time.perf_counter() - t0:.0f} s")
+    tr = _train_recipe(cfg, seed)
+    out = work / "models" / _hash(dict(tr, data=path.name))
+    if not (out / "run.json").exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        res = train(TrainConfig(data=str(path), out=str(out), checkpoint_every=10**9, val_every=max(1, tr["steps"] // 5),
+                                progress=False, device="cpu", **tr))
+        log(f"seed {seed}: trained {out} ({res.step} steps) in {time.perf_counter() - t0:.0f} s, "
+            f"train loss {res.train_loss:.4g}")
+    return out
+
+
+def check_heldout(plants, run_json: dict, what: str) -> list[int]:
+    """Raise ``InputError`` when a held-out plant is one of the plants ``run_json``'s model trained on.
+
+    Returns the positions of the overlapping plants (empty when none); with no plant hashes in run.json
+    (older runs) nothing can be checked and the result is empty.
+    """
+    from datagen.fingerprint import overlap, plant_hash
+
+    trained = (run_json.get("data") or {}).get("plant_hashes") or []
+    return overlap([plant_hash(p) for p in plants], trained) if trained else []
+
+
+def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
+    from diffusion.run import read_run_json
+
+    rj = read_run_json(Path(run_dir))
+    hit = check_heldout(plants, rj, str(run_dir))
+    has = bool((rj.get("data") or {}).get("plant_hashes"))
+    if hit and not allow:
+        raise InputError(f"held-out plants {hit} are training plants of {run_dir}; evaluate on other plants "
+                         f"or pass --allow-train-data")
+    if hit:
+        log(f"WARNING: held-out plants {hit} are training plants of {run_dir} (--allow-train-data)")
+    return {"run_dir": str(run_dir), "training_plants_recorded": has, "overlapping_plants": hit,
+            "seed": rj.get("seed"), "data": {k: v for k, v in (rj.get("data") or {}).items() if k != "val_runs"}}
+
+
+def _write(path: Path, obj: dict) -> None:
+    from .tables import write_json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, obj)
+
+
+def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
+    """Run the study of ``cfg``, write ``cfg.out`` and return its content (see the module docstring)."""
+    from datagen.fingerprint import plant_hash
+    from diffusion import DiffusionController
+
+    from .baselines import BangBangController, OracleController, RandomController, ZeroController
+    from .closedloop import run_closed_loop
+    from .tables import baseline_controllers
+
+    proto = cfg.protocol
+    t_start, cpu_start = time.perf_counter(), time.process_time()
+    log(f"study {cfg.out}: split {proto.split} (plant seed {proto.seeds.plant_seed}, episode seed "
+        f"{proto.seeds.episode_seed}), {proto.n_plants} plants x {proto.episodes} episodes, T = {proto.T}, "
+        f"training seeds {list(proto.training_seeds)}, scenarios {','.join(proto.scenarios)}")
+    if proto.shortfalls:
+        log(f"NOTE: below the published protocol: {'; '.join(proto.shortfalls)}")
+    plants = proto.plants(cfg.topology, cfg.N, cfg.family)
+    run_dirs = [Path(m) for m in cfg.models] or [None] * len(proto.training_seeds)
+    out = Path(cfg.out)
+    doc = {
+        "kind": "study",
+        "protocol": proto.to_dict(),
+        "config": cfg.to_dict(),
+        "git_commit": git_commit(),
+        "versions": package_versions(),
+        "seeds": {"training": list(proto.training_seeds), "plant_seed": proto.seeds.plant_seed,
+                  "episode_seed": proto.seeds.episode_seed, "bootstrap_seed": proto.bootstrap_seed,
+                  "tune_seed": cfg.tune_seed},
+        "allow_train_data": cfg.allow_train_data,
+        "recipe_choice": cfg.recipe_choice,
+        "heldout_plants": [plant_hash(p) for p in plants],
+        "models": [],
+        "complete": False,
+    }
+    ccfg = proto.closed_loop_config()
+    # baselines and the oracle first: they do not depend on the training seed
+    ctls, tunings = {}, {}
+    if any(b in ("pid", "lqr") for b in cfg.baselines):
+        t0 = time.perf_counter()
+        every, tun = baseline_controllers(cfg.family, cfg.topology, cfg.N, seed=cfg.tune_seed)
+        tunings = {k: v for k, v in tun.items() if k in cfg.baselines}
+        log(f"tuned {','.join(tunings)} on training plants in {time.perf_counter() - t0:.0f} s")
+    else:
+        every = {"zero": ZeroController(), "random": RandomController(cfg.tune_seed),
+                 "bang-bang": BangBangController(), "oracle": OracleController()}
+    for b in cfg.baselines:
+        ctls[b] = every[b]
+    ctls["oracle"] = every["oracle"]
+    doc["tunings"] = tunings
+    res: dict[str, dict[str, list]] = {sc: {} for sc in proto.scenarios}
+    for sc in proto.scenarios:
+        for name, ctl in ctls.items():
+            r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=name)
+            res[sc][name] = [r]
+            log(f"{sc:9s} {name:10s} median band {r.median_band_reward:.3f} ({r.seconds:.1f} s)")
+    for i, seed in enumerate(proto.training_seeds):
+        run_dir = run_dirs[i] or _make_model(cfg, seed, log)
+        doc["models"].append(_guard(plants, run_dir, cfg.allow_train_data, log))
+        ctl = DiffusionController.from_pretrained(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps,
+                                                  samples=cfg.samples, seed=seed, governor=cfg.governor)
+        for sc in proto.scenarios:
+            r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
+            res[sc].setdefault(cfg.name, []).append(r)
+            log(f"{sc:9s} {cfg.name} seed {seed}: median band {r.median_band_reward:.3f} "
+                f"(oracle {res[sc]['oracle'][0].median_band_reward:.3f}; {r.seconds:.0f} s)")
+        doc["cells"] = _cells(res, proto)
+        doc["seconds"] = time.perf_counter() - t_start
+        doc["cpu_seconds"] = time.process_time() - cpu_start
+        _write(out, doc)
+    doc["complete"] = True
+    doc["cells"] = _cells(res, proto)
+    doc["seconds"] = time.perf_counter() - t_start
+    doc["cpu_seconds"] = time.process_time() - cpu_start
+    doc["markdown"] = study_markdown(doc)
+    _write(out, doc)
+    log(doc["markdown"])
+    log(f"wrote {out} ({doc['seconds']:.0f} s wall, {doc['cpu_seconds']:.0f} s CPU)")
+    return doc
+
+
+def _cells(res: dict, proto: Protocol) -> dict:
+    """``{scenario: {controller: summarise_cell(...)}}``, the oracle included (ratio 1)."""
+    out = {}
+    for sc, by in res.items():
+        ob, oe = stack_results(by["oracle"])
+        out[sc] = {}
+        for name, runs in by.items():
+            b, e = stack_results(runs)
+            rng = np.random.default_rng([proto.bootstrap_seed, len(out), len(out[sc])])
+            out[sc][name] = summarise_cell(b, e, ob, oe, rng, n_boot=proto.n_boot, confidence=proto.confidence)
+    return out
+
+
+def study_markdown(doc: dict) -> str:
+    """Markdown table of a study JSON: rows scenarios, columns controllers; cells value (ratio) [ci]."""
+    cells = doc["cells"]
+    proto = doc["protocol"]
+    scen = list(cells)
+    ctls = list(next(iter(cells.values())))
+    split = proto["split"]
+    label = "TEST split" if split == "test" else "VALIDATION split (not a test result)"
+    head = (f"{doc['config']['topology']} `{doc['config']['family']}`, N = {doc['config']['N']}, {label}: "
+            f"mean over {len(proto['training_seeds'])} training seeds of the median band reward (ratio to the "
+            f"oracle) [95% interval of the ratio], {proto['n_plants']} held-out plants x {proto['episodes']} "
+            f"episodes, T = {proto['T']}")
+    lines = [head, "", "| scenario | " + " | ".join(ctls) + " |", "|---" * (len(ctls) + 1) + "|"]
+    for sc in scen:
+        row = []
+        for c in ctls:
+            v = cells[sc][c]
+            lo, hi = v["ratio_ci"]
+            row.append(f"{v['median_band_reward']:.3f} ({v['ratio_to_oracle']:.2f}) [{lo:.2f}, {hi:.2f}]")
+        lines.append(f"| {sc} | " + " | ".join(row) + " |")
+    if proto.get("shortfalls"):
+        lines += ["", "Below the published protocol: " + "; ".join(proto["shortfalls"]) + "."]
+    return "\n".join(lines)
+
+
+def load_study(path) -> dict:
+    """Read a study JSON; ``InputError`` if it is not one."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such study JSON")
+    doc = json.loads(p.read_text())
+    if doc.get("kind") != "study" or "protocol" not in doc:
+        raise InputError(f"{p}: not a study JSON (no protocol)")
+    return doc
+
+
+def require_test(doc: dict, what: str = "results") -> None:
+    """Refuse to present a study as a test result unless it ran on the test split."""
+    split = doc.get("protocol", {}).get("split")
+    if split != "test":
+        raise InputError(f"{what} ran on the {split!r} split; only the test split is reported as a result")
