@@ -26,7 +26,7 @@ from datagen.schema import InputError, provenance
 from . import figures
 from .report import write_report
 
-__all__ = ["ReportConfig", "add_report_arguments", "build_report", "evaluate"]
+__all__ = ["ReportConfig", "add_report_arguments", "build_report", "evaluate", "training_overlap"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +63,8 @@ class ReportConfig:
     """Baselines beside the oracle."""
     seed: int = 0
     """Seed of plants, episodes, sampling."""
+    allow_train_data: bool = False
+    """Evaluate even when ``data`` or the closed-loop plants are a model's training plants (the report says so)."""
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "ReportConfig":
@@ -70,7 +72,8 @@ class ReportConfig:
         return cls(models=models, data=args.data, out=args.out, episodes=args.episodes, T=args.T, plants=args.plants,
                    scenarios=tuple(args.scenarios.split(",")), sampler=args.sampler, steps=args.steps,
                    samples=args.samples, governor=args.governor, offline_windows=args.offline_windows,
-                   generalisation=args.generalisation, seed=args.seed)
+                   generalisation=args.generalisation, seed=args.seed,
+                   allow_train_data=getattr(args, "allow_train_data", False))
 
 
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
@@ -91,6 +94,8 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
                    help="held-out windows for the offline methods (0: skip)")
     p.add_argument("--generalisation", action="store_true", help="also run closed loop on every topology")
     p.add_argument("--seed", type=int, default=0, help="seed of plants, episodes and sampling")
+    p.add_argument("--allow-train-data", action="store_true",
+                   help="evaluate even on a model's training plants (the report then says so)")
 
 
 def _data_info(path: str) -> dict:
@@ -110,6 +115,47 @@ def _data_info(path: str) -> dict:
         raise InputError(f"{path}: no {missing[0]!r} attribute; the report needs a dataset from `python -m datagen`")
     return {"topology": str(attrs["topology"]), "family": str(attrs["family"]), "N": int(attrs["N"]),
             "plant_kwargs": plant_kwargs, "seed": int(attrs.get("seed", -1))}
+
+
+def training_overlap(data: str, run_config: dict, plants=()) -> list[str]:
+    """What of ``data`` (a dataset file) and ``plants`` (closed-loop plants) a model trained on; [] when nothing.
+
+    Uses the plant hashes run.json records (``datagen.fingerprint``). A data file without a ``plants/`` group
+    counts as the training file when its generation seed, topology, family and grid equal the training file's.
+    """
+    from datagen.fingerprint import dataset_fingerprint, overlap, plant_hash
+
+    trained = run_config.get("data") or {}
+    hashes = trained.get("plant_hashes") or []
+    fp = dataset_fingerprint(data)
+    found = []
+    if hashes and fp["plant_hashes"]:
+        hit = overlap(fp["plant_hashes"], hashes)
+        if hit:
+            found.append(f"{data} holds {len(hit)} of its training plants")
+    elif trained.get("generation_seed") is not None and not fp["plant_hashes"]:
+        same = (fp["seed"], fp["topology"], fp["family"], fp["N"]) == (
+            trained.get("generation_seed"), trained.get("topology"), trained.get("family"), trained.get("grid"))
+        if same:
+            found.append(f"{data} has its training file's seed, topology, family and grid")
+    if hashes and plants:
+        hit = overlap([plant_hash(p) for p in plants], hashes)
+        if hit:
+            found.append(f"closed-loop plants {hit} are training plants")
+    if trained.get("path") and os.path.exists(trained["path"]) and os.path.samefile(trained["path"], data):
+        found.append(f"{data} is its training file")
+    return found
+
+
+def _held_out_check(cfg: ReportConfig, runs: dict, plants) -> dict:
+    """InputError when evaluation data or plants are a model's training plants, unless ``allow_train_data``."""
+    problems = {m: training_overlap(cfg.data, run.config, plants) for m, run in runs.items()}
+    problems = {m: p for m, p in problems.items() if p}
+    if problems and not cfg.allow_train_data:
+        m, p = next(iter(problems.items()))
+        raise InputError(f"not held out: model {m} trained on these plants ({p[0]}); evaluate on other data "
+                         f"or pass --allow-train-data")
+    return {"allow_train_data": cfg.allow_train_data, "overlap": problems}
 
 
 def _loss_curve(run_dir: Path) -> dict:
@@ -158,14 +204,21 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
         grid = run.config.get("grid")
         if grid is not None and int(grid) != info["N"]:
             raise InputError(f"{cfg.data} has grid {info['N']}; the model {m} was trained on {grid}x{grid}")
+    plants = heldout_plants(info["topology"], info["N"], info["family"], n=cfg.plants, seed=cfg.seed,
+                            **info["plant_kwargs"])
+    held_out = _held_out_check(cfg, runs, plants)  # before minutes of work
     figs: dict[str, bytes] = {}
+    warning = ("WARNING: evaluated on training data (--allow-train-data): "
+               + "; ".join(f"{m}: {', '.join(p)}" for m, p in held_out["overlap"].items()) + ". "
+               if held_out["overlap"] else "")
     metrics: dict = {
-        "summary": (f"{len(cfg.models)} model(s) on held-out {info['topology']} `{info['family']}` plants, "
+        "summary": warning + (f"{len(cfg.models)} model(s) on held-out {info['topology']} `{info['family']}` plants, "
                     f"N = {info['N']}; closed loop: {cfg.plants} fresh plants × {cfg.episodes} episodes × "
                     f"{cfg.T} steps per scenario; {cfg.sampler} {cfg.steps} steps, {cfg.samples} sample(s)"
                     f"{', governor' if cfg.governor else ''}."),
         "provenance": provenance(cfg.seed, asdict(cfg)),
         "data": info,
+        "held_out_check": held_out,
         "models": {},
     }
     curves = {}
@@ -199,8 +252,6 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
     ddpm = _controllers(cfg, runs, names)
     ctls = {**ddpm, **baselines}
     cl_cfg = ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed, keep_traces=True)
-    plants = heldout_plants(info["topology"], info["N"], info["family"], n=cfg.plants, seed=cfg.seed,
-                            **info["plant_kwargs"])
     cmp = compare(ctls, plants, cl_cfg, progress=lambda s: progress(f"closed loop: {s}"))
     set_name = f"{info['topology']}/{info['family']}"
     metrics["closed_loop"] = {set_name: cmp.to_dict()}

@@ -230,6 +230,9 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
         "complete": False,
     }
     ccfg = proto.closed_loop_config()
+    for rd in run_dirs:  # given models are checked before any work
+        if rd is not None:
+            _guard(plants, rd, cfg.allow_train_data, lambda m: None)
     # baselines and the oracle first: they do not depend on the training seed
     ctls, tunings = {}, {}
     if any(b in ("pid", "lqr") for b in cfg.baselines):

@@ -1,0 +1,83 @@
+"""``python -m eval study`` at toy size: declared protocol, provenance, cells with intervals, refusals."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from eval.protocol import Protocol
+from eval.study import StudyConfig, load_study, require_test, run_study
+
+TOY = ["--seeds", "0", "1", "--plants", "2", "--episodes", "3", "--T", "6", "--scenarios", "constant,per-cell",
+       "--data-runs", "16", "--data-plants", "2", "--data-steps", "8", "--train-steps", "3", "--batch-size", "8",
+       "--N", "4", "--sampler-steps", "2", "--n-boot", "100", "--baselines", "zero,bang-bang"]
+
+
+def _study(*args):
+    return subprocess.run([sys.executable, "-m", "eval", "study", *args], capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("study")
+    res = _study("--split", "test", *TOY, "--work", str(tmp / "work"), "--out", str(tmp / "res" / "toy.json"))
+    assert res.returncode == 0, res.stderr
+    return tmp, res.stdout, json.loads((tmp / "res" / "toy.json").read_text())
+
+
+def test_study_json_declares_protocol_provenance_and_cells(toy):
+    tmp, out, doc = toy
+    p = doc["protocol"]
+    assert (p["split"], p["plant_seed"], p["episode_seed"]) == ("test", 2, 2)
+    assert p["validation"] == {"name": "validation", "plant_seed": 1, "episode_seed": 1}
+    assert p["training_seeds"] == [0, 1] and not p["publishable"]
+    assert "2 plants < 8" in p["shortfalls"] and "2 training seeds < 3" in p["shortfalls"]
+    assert len(doc["git_commit"] or "x" * 40) == 40 and "torch" in doc["versions"] and "numpy" in doc["versions"]
+    assert doc["config"]["train_steps"] == 3 and doc["seeds"]["training"] == [0, 1]
+    assert doc["complete"] and len(doc["models"]) == 2 and len(doc["heldout_plants"]) == 2
+    assert all(m["training_plants_recorded"] and m["overlapping_plants"] == [] for m in doc["models"])
+    for sc in ("constant", "per-cell"):
+        cells = doc["cells"][sc]
+        assert list(cells) == ["zero", "bang-bang", "oracle", "ddpm"]
+        d = cells["ddpm"]
+        assert d["seeds"] == 2 and d["plants"] == 2 and d["episodes"] == 3
+        assert d["median_band_reward"] == pytest.approx(sum(d["per_seed"]) / 2)
+        assert d["ci"][0] <= d["median_band_reward"] <= d["ci"][1]
+        assert d["ratio_to_oracle"] == pytest.approx(d["median_band_reward"] / cells["oracle"]["median_band_reward"])
+        assert cells["oracle"]["ratio_ci"] == [1.0, 1.0]
+    # progress lines, and the table a user reads
+    assert "below the published protocol" in out and "seed 1: trained" in out and "| per-cell |" in out
+    assert "TEST split" in doc["markdown"]
+
+
+def test_validation_study_refuses_a_name_that_could_pass_for_test(toy, tmp_path):
+    tmp, _, _ = toy
+    res = _study("--split", "validation", *TOY, "--work", str(tmp / "work"), "--out", str(tmp_path / "final.json"))
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "named *validation*" in res.stderr
+    doc = {"protocol": Protocol(split="validation").to_dict()}
+    with pytest.raises(ValueError, match="only the test split is reported"):
+        require_test(doc)
+
+
+def test_study_refuses_models_trained_on_its_heldout_plants(toy, tmp_path):
+    tmp, _, doc = toy
+    runs = []
+    for i, m in enumerate(doc["models"]):
+        run = tmp_path / f"run{i}"
+        shutil.copytree(m["run_dir"], run)
+        rj = json.loads((run / "run.json").read_text())
+        rj["data"]["plant_hashes"].append(doc["heldout_plants"][1])  # as if it had trained on held-out plant 1
+        (run / "run.json").write_text(json.dumps(rj))
+        runs.append(str(run))
+    args = ["--split", "test", *TOY, "--model", ",".join(runs), "--out", str(tmp_path / "x.json")]
+    res = _study(*args)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("error: held-out plants [1] are training plants of")
+    assert not (tmp_path / "x.json").exists()
+    ok = _study(*args, "--allow-train-data")
+    assert ok.returncode == 0, ok.stderr
+    again = load_study(tmp_path / "x.json")
+    assert again["allow_train_data"] and again["models"][0]["overlapping_plants"] == [1]

@@ -1,0 +1,73 @@
+"""Held-out guard: run.json names the plants a model trained on, and evaluation refuses them (issue 11)."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from datagen.fingerprint import dataset_fingerprint, plant_hash
+from datagen.generate import GenerateConfig, generate
+from datagen.shards import build_plant
+from eval.closedloop import heldout_plants
+from eval.evaluate import training_overlap
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from diffusion.train import TrainConfig, train
+
+    tmp = tmp_path_factory.mktemp("guard")
+    cfg = GenerateConfig(out=str(tmp / "train.h5"), topology="independent", grid=4, family="gain", runs=8, steps=6,
+                         plants=2, seed=5)
+    generate(cfg)
+    train(TrainConfig(data=cfg.out, out=str(tmp / "run"), steps=2, batch_size=4, progress=False, device="cpu",
+                      checkpoint_every=10**9, val_every=0))
+    other = dataclasses.replace(cfg, out=str(tmp / "other.h5"), seed=6)
+    generate(other)
+    return tmp, cfg
+
+
+def test_run_json_records_the_training_plants(trained):
+    tmp, cfg = trained
+    data = json.loads((tmp / "run" / "run.json").read_text())["data"]
+    assert (data["generation_seed"], data["topology"], data["family"]) == (5, "independent", "gain")
+    expected = [plant_hash(build_plant(dataclasses.asdict(cfg), p)) for p in range(2)]
+    assert data["plant_hashes"] == expected == dataset_fingerprint(cfg.out)["plant_hashes"]
+    assert len(set(expected)) == 2
+
+
+def test_overlap_found_for_the_training_file_and_not_for_fresh_plants(trained):
+    tmp, cfg = trained
+    rj = json.loads((tmp / "run" / "run.json").read_text())
+    assert training_overlap(cfg.out, rj)  # the model's own training file
+    fresh = heldout_plants("independent", 4, "gain", n=2, seed=2)
+    assert training_overlap(str(tmp / "other.h5"), rj, fresh) == []
+    own = [build_plant(dataclasses.asdict(cfg), 1)]
+    assert training_overlap(str(tmp / "other.h5"), rj, own) == ["closed-loop plants [0] are training plants"]
+
+
+def test_eval_report_on_the_training_file_exits_2_with_one_line(trained):
+    tmp, cfg = trained
+    argv = [sys.executable, "-m", "eval", "report", "--model", str(tmp / "run"), "--data", cfg.out, "--out",
+            str(tmp / "rep"), "--episodes", "1", "--plants", "1", "--T", "3", "--offline-windows", "0",
+            "--scenarios", "zero"]
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not held out" in lines[0] and "--allow-train-data" in lines[0]
+    assert not (tmp / "rep").exists()
+
+
+def test_allow_train_data_runs_and_the_report_says_so(trained):
+    from eval.evaluate import ReportConfig, evaluate
+
+    tmp, cfg = trained
+    rc = ReportConfig(models=(str(tmp / "run"),), data=cfg.out, out=str(tmp / "rep2"), episodes=1, plants=1, T=3,
+                      offline_windows=0, scenarios=("zero",), baselines=("zero",), allow_train_data=True)
+    metrics, _ = evaluate(rc, progress=lambda s: None)
+    assert metrics["summary"].startswith("WARNING: evaluated on training data (--allow-train-data)")
+    assert metrics["held_out_check"]["allow_train_data"] is True
+    assert np.isfinite(metrics["closed_loop"]["independent/gain"]["zero"]["oracle"]["median_band_reward"])
