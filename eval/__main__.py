@@ -3,6 +3,8 @@
     python -m eval report --model runs/x --data data/y.h5 --out reports/x   # report.html + metrics.json
     python -m eval demo [--out reports/demo]       # generate -> train tiny -> evaluate -> report (README's main command)
     python -m eval study --split {validation,test} [--seeds 0 1 2] [--plants 8] --out data/results/x.json
+    python -m eval render [--check]                 # README tables from committed JSON
+    python -m eval reference --N 16 --out data/eval_reference_N16.json
     python -m eval bench [--quick] [--only datagen,train,control,closedloop] [--out bench.json]
 """
 
@@ -98,6 +100,24 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--recipe-choice", default="", help="where the recipe was chosen (stored in the JSON)")
 
 
+def _reference(args) -> int:
+    from .tables import reference, write_json
+
+    fams = tuple(f for f in args.families.split(",") if f)
+    r = reference(fams, args.topology, args.N, n_plants=args.plants, episodes=args.episodes, T=args.T, seed=args.seed,
+                  progress=lambda m: print(m, flush=True))
+    write_json(args.out, r)
+    print(r["markdown"])
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _render(args) -> int:
+    from .render import render_file
+
+    return render_file(args.readme, check=args.check)
+
+
 def _demo(args) -> int:
     from .demo import DemoConfig, run_demo
 
@@ -135,6 +155,22 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("study", help="a study under the results protocol (train per seed, closed loop, JSON)")
     _add_study_arguments(st)
     st.set_defaults(func=_study)
+
+    rf = sub.add_parser("reference", help="the baselines' tracking tables (JSON for the README's reference tables)")
+    rf.add_argument("--N", type=int, default=16, help="grid side")
+    rf.add_argument("--families", default="gain,first-order")
+    rf.add_argument("--topology", default="independent")
+    rf.add_argument("--plants", type=int, default=4, help="held-out plants")
+    rf.add_argument("--episodes", type=int, default=16)
+    rf.add_argument("--T", type=int, default=50)
+    rf.add_argument("--seed", type=int, default=0)
+    rf.add_argument("--out", required=True, help="JSON file")
+    rf.set_defaults(func=_reference)
+
+    rn = sub.add_parser("render", help="rewrite README's rendered blocks from committed JSON (--check: compare)")
+    rn.add_argument("--readme", default=None, help="README to render (default: the repository's README.md)")
+    rn.add_argument("--check", action="store_true", help="change nothing; exit 1 when README differs from its render")
+    rn.set_defaults(func=_render)
 
     d = sub.add_parser("demo", help="the whole toolkit on the small embedded default")
     d.add_argument("--out", default="reports/demo", help="folder for data, model and report")

@@ -14,8 +14,7 @@ controllers; cells: median band reward over episodes and its ratio to the oracle
 
 Reference numbers (the baselines every DDPM controller is compared with) come from::
 
-    python -c "from eval.tables import reference, write_json; r = reference(N=16); print(r['markdown']); \
-               write_json('data/eval_reference.json', r)"
+    python -m eval reference --N 16 --out data/eval_reference_N16.json   # then: python -m eval render
 """
 
 from __future__ import annotations
@@ -38,6 +37,7 @@ __all__ = [
     "baseline_comparison",
     "reference",
     "reference_tables",
+    "render_reference",
     "write_json",
 ]
 
@@ -249,6 +249,49 @@ def reference_tables(families: Sequence[str] = ("gain", "first-order"), topology
                      **kwargs) -> str:
     """Markdown of ``reference(...)``: the baseline tracking table of each family."""
     return reference(families, topology, N, **kwargs)["markdown"]
+
+
+_REF_COLUMNS = (("zero", "zero"), ("random", "random"), ("bang-bang", "bang-bang"), ("pid", "PID"), ("lqr", "LQR"),
+                ("oracle", "oracle"))
+
+
+def render_reference(data: dict) -> str:
+    """README block of a ``reference(...)`` JSON: one markdown table over families x scenarios, and readings.
+
+    Cells: median band reward (ratio to the oracle); the oracle column shows its median alone.
+    """
+    import json
+
+    cfg = json.loads(data["provenance"]["config"])
+    lines = [f"Baselines alone ({cfg['topology']} plants, N = {cfg['N']}, T = {cfg['T']}, {cfg['n_plants']} held-out "
+             f"plants × {cfg['episodes']} episodes, seed {cfg['seed']}; median band reward, ratio to the oracle in "
+             f"brackets; `python -m eval reference --N {cfg['N']} --out data/eval_reference_N{cfg['N']}.json`, "
+             f"commit `{str(data['provenance'].get('git_commit', 'unknown'))[:10]}`):", "",
+             "| family | scenario | " + " | ".join(h for _, h in _REF_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(_REF_COLUMNS)]
+    ties = []
+    for fam, t in data["tables"].items():
+        for sc in t["rows"]:
+            vals = []
+            for key, _ in _REF_COLUMNS:
+                c = t["cells"][sc].get(key)
+                if c is None:
+                    vals.append("–")
+                elif key == "oracle":
+                    vals.append(_fmt(c["median_band_reward"]))
+                else:
+                    vals.append(f"{_fmt(c['median_band_reward'])} ({c['ratio_to_oracle']:.2f})")
+            lines.append(f"| `{fam}` | {sc} | " + " | ".join(vals) + " |")
+            best = max((k for k, _ in _REF_COLUMNS if k != "oracle" and k in t["cells"][sc]),
+                       key=lambda k: t["cells"][sc][k]["ratio_to_oracle"])
+            ties.append((fam, sc, best, t["cells"][sc][best]["ratio_to_oracle"]))
+    lines.append("")
+    for fam in data["tables"]:
+        rows = [x for x in ties if x[0] == fam]
+        at_oracle = sum(1 for x in rows if x[3] >= 0.995)
+        lines.append(f"`{fam}`: the best baseline is within 0.5% of the oracle in {at_oracle} of {len(rows)} "
+                     f"scenarios (" + ", ".join(f"{sc}: {b} {r:.2f}" for _, sc, b, r in rows) + ").")
+    return "\n".join(lines)
 
 
 def write_json(path, obj) -> None:

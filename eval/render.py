@@ -1,0 +1,118 @@
+"""``python -m eval render``: the README's tables, rendered from committed JSON, never typed (issue 11).
+
+    python -m eval render            # rewrite every rendered block of README.md
+    python -m eval render --check    # exit 1 (and name the sections) when README.md differs from its render
+
+A rendered block in README.md is delimited by two HTML comments on their own lines::
+
+    <!-- BEGIN rendered:<section> -->
+    ...generated markdown...
+    <!-- END rendered:<section> -->
+
+``REGISTRY`` maps each section to ``(json paths, "module:function")``: the JSON files (relative to the
+repository root) and a pure function ``render_<section>(data) -> str`` that turns them into markdown (a table
+and one-line readings computed from the data). With one path ``data`` is that file's content; with several
+it is ``{path: content}``. Every section of the registry must appear exactly once in README.md, and every
+block in README.md must be in the registry.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import json
+import os
+import re
+import sys
+from pathlib import Path
+
+from datagen.schema import InputError
+
+__all__ = ["REGISTRY", "ROOT", "render_section", "render_text", "render_file"]
+
+ROOT = Path(__file__).resolve().parent.parent
+"""Repository root: README.md and the JSON paths of ``REGISTRY`` are relative to it."""
+
+REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
+    "results": (("data/results/study_gain8_k1.json",), "eval.study:render_results"),
+    "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
+    "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
+    "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
+}
+"""section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
+
+_BLOCK = re.compile(r"^<!-- BEGIN rendered:(?P<name>[\w.-]+) -->\n(?P<body>.*?)^<!-- END rendered:(?P=name) -->$",
+                    re.S | re.M)
+
+
+def _load(path: str, root: Path) -> dict:
+    p = root / path
+    if not p.is_file():
+        raise InputError(f"{path}: no such JSON (the README block needs it; regenerate it first)")
+    try:
+        return json.loads(p.read_text())
+    except ValueError as exc:
+        raise InputError(f"{path}: not JSON ({exc})") from None
+
+
+def render_section(section: str, registry: dict | None = None, root: Path = ROOT) -> str:
+    """Markdown of one registered section (without the delimiting comments)."""
+    reg = REGISTRY if registry is None else registry
+    if section not in reg:
+        raise InputError(f"README block {section!r} is not in eval.render.REGISTRY")
+    paths, target = reg[section]
+    mod, _, fn = target.partition(":")
+    func = getattr(importlib.import_module(mod), fn)
+    data = _load(paths[0], root) if len(paths) == 1 else {p: _load(p, root) for p in paths}
+    return func(data).rstrip("\n") + "\n"
+
+
+def render_text(text: str, registry: dict | None = None, root: Path = ROOT) -> str:
+    """``text`` (README content) with every rendered block replaced by its render."""
+    reg = REGISTRY if registry is None else registry
+    names = [m.group("name") for m in _BLOCK.finditer(text)]
+    for begin in re.findall(r"^<!-- BEGIN rendered:([\w.-]+) -->$", text, re.M):
+        if names.count(begin) != 1:
+            raise InputError(f"README block {begin!r} appears {names.count(begin)} times complete (need one "
+                             f"BEGIN and one END line)")
+    missing = [s for s in reg if s not in names]
+    if missing:
+        raise InputError(f"README has no block for registered section {missing[0]!r} "
+                         f"(add '<!-- BEGIN rendered:{missing[0]} -->' and its END line)")
+
+    def sub(m: re.Match) -> str:
+        name = m.group("name")
+        return f"<!-- BEGIN rendered:{name} -->\n{render_section(name, reg, root)}<!-- END rendered:{name} -->"
+
+    return _BLOCK.sub(sub, text)
+
+
+def render_file(readme: str | os.PathLike | None = None, *, check: bool = False, registry: dict | None = None,
+                root: Path = ROOT) -> int:
+    """Render ``readme`` (default ``ROOT/README.md``) in place, or with ``check`` compare only.
+
+    Returns the exit code: 0 when written or equal, 1 when ``check`` finds a difference (the differing
+    sections and a short diff go to stdout).
+    """
+    path = Path(readme) if readme is not None else root / "README.md"
+    if not path.is_file():
+        raise InputError(f"{path}: no such README")
+    text = path.read_text()
+    new = render_text(text, registry, root)
+    if check:
+        if new == text:
+            print(f"{path}: every rendered block equals its render")
+            return 0
+        old_blocks = {m.group("name"): m.group("body") for m in _BLOCK.finditer(text)}
+        new_blocks = {m.group("name"): m.group("body") for m in _BLOCK.finditer(new)}
+        stale = [n for n in new_blocks if old_blocks.get(n) != new_blocks[n]]
+        print(f"{path}: differs from its render in {', '.join(stale)}; run `python -m eval render`")
+        diff = difflib.unified_diff(text.splitlines(), new.splitlines(), "README.md", "render", lineterm="", n=1)
+        sys.stdout.write("\n".join(list(diff)[:40]) + "\n")
+        return 1
+    if new != text:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(new)
+        os.replace(tmp, path)
+    print(f"rendered {len(_BLOCK.findall(new))} block(s) of {path}")
+    return 0
