@@ -44,13 +44,23 @@ __all__ = ["TOPOLOGIES", "run_bench", "format_table", "main"]
 TOPOLOGIES = ("mimo", "independent", "diffusion", "random")
 
 
-def _median_time(fn, repeats: int) -> float:
+def _times(fn, repeats: int) -> list[float]:
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times
+
+
+def _median_time(fn, repeats: int) -> float:
+    return statistics.median(_times(fn, repeats))
+
+
+def _spread(values) -> list[float] | None:
+    """[min, median, max] of the repeats (what the README's performance table shows)."""
+    v = [float(x) for x in values]
+    return [min(v), statistics.median(v), max(v)] if v else None
 
 
 _CHILD = (
@@ -101,7 +111,8 @@ def run_bench(quick: bool = False) -> dict:
     rows = []
     with tempfile.TemporaryDirectory(prefix="datagen-bench-") as folder:
         for topology in TOPOLOGIES:
-            build_s = _median_time(lambda: make_plant(topology, N, rng=0), repeats)
+            build_runs = _times(lambda: make_plant(topology, N, rng=0), repeats)
+            build_s = statistics.median(build_runs)
             plant = make_plant(topology, N, rng=0)
 
             def gen(compression: str, workers: int = 1) -> float:
@@ -113,9 +124,11 @@ def run_bench(quick: bool = False) -> dict:
                 os.remove(cfg.out)
                 return wps
 
-            wps_none = statistics.median(gen("none") for _ in range(repeats))
-            wps_lzf = statistics.median(gen("lzf") for _ in range(repeats))
-            wps_2w = None if quick else statistics.median(gen("none", 2) for _ in range(repeats))
+            none_runs = [gen("none") for _ in range(repeats)]
+            lzf_runs = [gen("lzf") for _ in range(repeats)]
+            w2_runs = [] if quick else [gen("none", 2) for _ in range(repeats)]
+            wps_none, wps_lzf = statistics.median(none_runs), statistics.median(lzf_runs)
+            wps_2w = statistics.median(w2_runs) if w2_runs else None
             rng = np.random.default_rng(0)
             B = 64
             x0 = plant.reset(B, rng)
@@ -133,7 +146,10 @@ def run_bench(quick: bool = False) -> dict:
             sim_wps = B * (T - 1) / sim_s
             rows.append({"topology": topology, "n_x": plant.n_x, "build_s": build_s, "wps_none": wps_none,
                          "wps_lzf": wps_lzf, "wps_2w": wps_2w, "sim_wps": sim_wps, "ref_wps": ref_wps,
-                         "ratio": wps_none / ref_wps, "sim_ratio": sim_wps / ref_wps, "ref_max_rel_err": err})
+                         "ratio": wps_none / ref_wps, "sim_ratio": sim_wps / ref_wps, "ref_max_rel_err": err,
+                         # [min, median, max] over the repeats: a target is met only when all of it is
+                         "build_s_spread": _spread(build_runs), "wps_none_spread": _spread(none_runs),
+                         "wps_lzf_spread": _spread(lzf_runs), "wps_2w_spread": _spread(w2_runs)})
             print(f"{topology}: build {build_s:.2f} s, {wps_none:,.0f} windows/s, ratio {wps_none / ref_wps:.0f}x",
                   file=sys.stderr, flush=True)
         inter = []

@@ -50,8 +50,8 @@ def _random_run(path: Path, preset: str, grid: int) -> Path:
     return save_run(path, unet, DDPMScheduler(num_train_timesteps=1000), meta)
 
 
-def _time(fn, repeats: int, device: torch.device = torch.device("cpu")) -> tuple[float, float]:
-    """(median, min) seconds of ``fn()`` over ``repeats`` calls (CUDA work waited for)."""
+def _time(fn, repeats: int, device: torch.device = torch.device("cpu"), runs: list | None = None) -> tuple[float, float]:
+    """(median, min) seconds of ``fn()`` over ``repeats`` calls (CUDA work waited for); ``runs`` gets every one."""
     from .bench_train import _sync
 
     times = []
@@ -60,6 +60,8 @@ def _time(fn, repeats: int, device: torch.device = torch.device("cpu")) -> tuple
         fn()
         _sync(device)
         times.append(time.perf_counter() - t0)
+    if runs is not None:
+        runs.extend(times)
     return float(np.median(times)), float(np.min(times))
 
 
@@ -91,7 +93,8 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
                                                                device=str(device))
                     ctrl.act(*obs)  # warm-up
                     reps = 1 if sampler == "ddpm" else (repeats if B == 1 else max(1, min(repeats, 3)))
-                    act_s, act_min = _time(lambda: ctrl.act(*obs), reps, device)
+                    act_runs: list[float] = []
+                    act_s, act_min = _time(lambda: ctrl.act(*obs), reps, device, act_runs)
                     x = torch.randn(B, 5, GRID, GRID, device=device)
                     t = torch.tensor(500, device=device)
                     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
@@ -100,6 +103,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
                     rows.append({
                         "preset": preset, "N": GRID, "B": B, "sampler": sampler, "steps": steps, "dtype": dtype,
                         "ms_per_control_step": 1e3 * act_s * scale, "min_ms": 1e3 * act_min * scale,
+                        "max_ms": 1e3 * max(act_runs) * scale,
                         "bare_unet_ms": 1e3 * bare_s * scale, "overhead": act_s / bare_s - 1,
                         "us_per_cell": 1e6 * act_s * scale / (B * GRID * GRID), "repeats": reps,
                         "extrapolated": measured != steps,

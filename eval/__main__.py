@@ -50,7 +50,8 @@ def _study(args) -> int:
                       batch_size=args.batch_size, target=args.target, history=args.history, sampler=args.sampler,
                       sampler_steps=args.sampler_steps, samples=args.samples, governor=args.governor,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
-                      allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice)
+                      allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice,
+                      workers=args.workers)
     run_study(cfg, log=lambda m: print(m, flush=True))
     return 0
 
@@ -95,6 +96,7 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--sampler-steps", type=int, default=d("sampler_steps"))
     s.add_argument("--samples", type=int, default=d("samples"))
     s.add_argument("--governor", action="store_true")
+    s.add_argument("--workers", type=int, default=1, help="training seeds run in parallel processes")
     s.add_argument("--allow-train-data", action="store_true",
                    help="evaluate even on plants a model trained on (recorded in the JSON)")
     s.add_argument("--recipe-choice", default="", help="where the recipe was chosen (stored in the JSON)")

@@ -71,7 +71,9 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
     if unknown:
         raise InputError(f"unknown benchmark stage {unknown[0]!r}; stages are {','.join(STAGES)}")
     tmp = atomic_path(out) if out else None  # fail on a bad folder before minutes of measuring
-    result = {"quick": quick, "machine": machine_info(), "stages": {}}
+    from datagen.schema import git_commit
+
+    result = {"quick": quick, "machine": machine_info(), "git_commit": git_commit(), "stages": {}}
     for stage in stages:
         t0 = time.perf_counter()
         mod = importlib.import_module(STAGES[stage])
@@ -86,3 +88,120 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         Path(tmp).write_text(json.dumps(result, indent=1))
         os.replace(tmp, out)
     return result
+
+
+# -- README block (``python -m eval render``, section "performance") ------------------------------------------
+def _target(spread, median, ok) -> str:
+    """``met`` only when every repeat is inside the target; ``missed`` when the median is outside."""
+    if median is None:
+        return "not measured"
+    if not ok(median):
+        return "missed"
+    if spread is None:
+        return "not established (median inside; spread of the repeats not recorded)"
+    return "met" if all(ok(v) for v in spread) else "not met (the spread crosses it)"
+
+
+def _num(v, fmt="{:,.0f}") -> str:
+    return "–" if v is None else fmt.format(v)
+
+
+def _spread_text(spread, median, fmt="{:,.0f}") -> str:
+    if spread is None:
+        return _num(median, fmt)
+    return f"{fmt.format(spread[1])} ({fmt.format(spread[0])}–{fmt.format(spread[2])})"
+
+
+def render_performance(data: dict) -> str:
+    """README block of a ``python -m eval bench`` JSON: one table per stage, min/median/max where the JSON has
+    the repeats, and each target judged on the whole spread (``_target``)."""
+    m, st = data["machine"], data["stages"]
+    v = m.get("versions", {})
+    out = [f"Measured by `python -m eval bench` ({'quick' if data.get('quick') else 'full'}): {m.get('platform')}, "
+           f"{m.get('cpu_count')} CPU cores, torch {v.get('torch')}, {m.get('torch_threads')} thread(s), device "
+           f"{m.get('accelerate_device')}; commit {('`' + data['git_commit'][:10] + '`') if data.get('git_commit') else 'not recorded'}. Cells: "
+           f"median (min–max over the repeats) where the JSON records the repeats, else the median alone. "
+           f"These machines are shared: compare ratios measured in the same run."]
+    g = st.get("datagen")
+    if g:
+        out += ["", f"**Generation**, N = {g['N']}, T = {g['T']}, {g['runs']:,} runs per timing, {g['repeats']} "
+                f"repeats (end to end: plant build, simulation, HDF5 writing; reference: python-control "
+                f"`forced_response` one run at a time):", "",
+                "| topology | build s | windows/s none | lzf | 2 workers | simulator only | python-control | ratio "
+                "| simulator ratio |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in g["rows"]:
+            out.append(f"| {r['topology']} | {_spread_text(r.get('build_s_spread'), r['build_s'], '{:.2f}')} | "
+                       f"{_spread_text(r.get('wps_none_spread'), r['wps_none'])} | "
+                       f"{_spread_text(r.get('wps_lzf_spread'), r['wps_lzf'])} | "
+                       f"{_spread_text(r.get('wps_2w_spread'), r.get('wps_2w'))} | {_num(r['sim_wps'])} | "
+                       f"{_num(r['ref_wps'])} | {r['ratio']:.0f}× | {r['sim_ratio']:.0f}× |")
+        rows = g["rows"]
+        worst_build = max(rows, key=lambda r: r["build_s"])
+        worst_wps = min(rows, key=lambda r: r["wps_none"])
+        worst_sim = min(rows, key=lambda r: r["sim_ratio"])
+        out += ["", "Targets: build ≤ 1 s: " + _target(worst_build.get("build_s_spread"), worst_build["build_s"],
+                                                      lambda x: x <= 1.0)
+                + f"; ≥ 10,000 windows/s uncompressed: " + _target(worst_wps.get("wps_none_spread"),
+                                                                   worst_wps["wps_none"], lambda x: x >= 1e4)
+                + f"; ≥ 100× python-control end to end: missed in "
+                f"{sum(r['ratio'] < 100 for r in rows)} of {len(rows)} topologies, by the simulator alone: missed in "
+                f"{sum(r['sim_ratio'] < 100 for r in rows)} of {len(rows)} (lowest {worst_sim['topology']}, "
+                f"{worst_sim['sim_ratio']:.0f}×)."]
+        ic = g.get("interconnect") or []
+        if ic:
+            out.append("python-control's `interconnect` on the same grid: " + ", ".join(
+                f"{r['interconnect_s']:.3g} s at N = {r['N']}" for r in ic) + " (one timing each).")
+        mem = g.get("memory")
+        if mem:
+            out.append(f"Streaming (`{mem['command']}`): {mem['file_gib']:.1f} GiB, {mem['runs'] * (mem['T'] - 1):,} "
+                       f"windows in {mem['seconds']:.1f} s, peak resident memory {mem['peak_rss_mib']:.0f} MiB.")
+    t = st.get("train")
+    if t:
+        out += ["", f"**Training**, batch {t['batch_size']}, {t['mode']}, {t['steps']} steps × {t['repeats']} repeats; "
+                f"the project loop against a bare diffusers loop (same model, batch, optimiser):", "",
+                "| preset | N | project steps/s | bare steps/s | wall overhead | CPU-time overhead | data wait |",
+                "|---|---|---|---|---|---|---|"]
+        verdicts = []
+        for name, p in t["presets"].items():
+            wall = [100 * x for x in p.get("overhead_per_repeat", [])]
+            cpu = [100 * x for x in p.get("cpu_overhead_per_repeat", [])]
+            ws = [min(wall), sorted(wall)[len(wall) // 2], max(wall)] if wall else None
+            cs = [min(cpu), sorted(cpu)[len(cpu) // 2], max(cpu)] if cpu else None
+            out.append(f"| {name} | {p['grid']} | {p['project_steps_per_s']:.2f} | {p['bare_steps_per_s']:.2f} | "
+                       f"{_spread_text(ws, 100 * p['overhead'], '{:+.1f}%')} | "
+                       f"{_spread_text(cs, 100 * p['cpu_overhead'], '{:+.1f}%')} | {100 * p['data_wait_share']:.2f}% |")
+            verdicts.append(f"{name} {_target(ws, 100 * p['overhead'], lambda x: x <= 5.0)}")
+        out += ["", "Target ≤ 5% wall overhead per repeat: " + "; ".join(verdicts) + "."]
+    c = st.get("control")
+    if c:
+        rows = c["rows"]
+        out += ["", f"**Control**, one control step at N = {c['grid']} (ms; median, min–max over the repeats where "
+                f"recorded; `~`: extrapolated from fewer denoising steps), and the sampling loop's overhead over the "
+                f"bare UNet calls measured in the same run:", "",
+                "| preset | B | sampler | dtype | ms per control step | repeats | overhead over bare UNet |",
+                "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            ms = r["ms_per_control_step"]
+            spread = [r["min_ms"], ms, r["max_ms"]] if "max_ms" in r else None
+            cell = (f"~{ms:,.0f}" if r["extrapolated"] else _spread_text(spread, ms, "{:,.0f}")
+                    if spread else f"{ms:,.0f} (min {r['min_ms']:,.0f})" if r["repeats"] > 1 else f"{ms:,.0f}")
+            out.append(f"| {r['preset']} | {r['B']} | {r['sampler'].upper()}-{r['steps']} | {r['dtype']} | {cell} | "
+                       f"{r['repeats']} | {100 * r['overhead']:+.0f}% |")
+        tiny = next((r for r in rows if r["preset"] == "tiny" and r["B"] == 1 and r["sampler"] == "ddim"
+                     and r["dtype"] == "float32"), None)
+        if tiny:
+            spread = [tiny["min_ms"], tiny["ms_per_control_step"], tiny["max_ms"]] if "max_ms" in tiny else None
+            verdict = _target(spread, tiny["ms_per_control_step"], lambda x: x <= 100.0)
+            out += ["", f"Target ≤ 100 ms for tiny at B = 1 (DDIM-10, float32): {verdict} (median "
+                    f"{tiny['ms_per_control_step']:.0f} ms, min {tiny['min_ms']:.0f} ms)."]
+        measured = [r for r in rows if not r["extrapolated"] and r["sampler"] == "ddim"]
+        if measured:
+            ov = [100 * r["overhead"] for r in measured]
+            out.append(f"Sampling-loop overhead over bare UNet calls (measured DDIM rows): {min(ov):+.0f}% to "
+                       f"{max(ov):+.0f}%.")
+    cl = st.get("closedloop")
+    if cl:
+        r0 = cl["rows"][0]
+        out += ["", f"**Closed loop** (N = {r0['N']}, B = {r0['B']}, plant included): " + ", ".join(
+            f"{r['controller']} {r['control_steps_per_s']:,.1f} control steps/s" for r in cl["rows"]) + "."]
+    return "\n".join(out)

@@ -34,7 +34,8 @@ from datagen.schema import InputError, git_commit, package_versions
 
 from .protocol import Protocol, stack_results, summarise_cell
 
-__all__ = ["StudyConfig", "BASELINES", "run_study", "check_heldout", "study_markdown", "load_study", "require_test"]
+__all__ = ["StudyConfig", "BASELINES", "run_study", "check_heldout", "study_markdown", "load_study", "require_test",
+           "render_results"]
 
 BASELINES: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr")
 """Baselines a study can include (``eval.tables.baseline_controllers``); the oracle is always run."""
@@ -98,6 +99,8 @@ class StudyConfig:
     """``training_plants`` seed PID and LQR are tuned on (disjoint from every held-out split)."""
     protocol: Protocol = field(default_factory=Protocol)
     """Split, sizes, training seeds, scenarios, bootstrap."""
+    workers: int = 1
+    """Training seeds trained and evaluated in parallel processes (1: one after the other)."""
     allow_train_data: bool = False
     """Evaluate even when held-out plants overlap a model's training plants (recorded in the JSON)."""
     recipe_choice: str = ""
@@ -198,7 +201,6 @@ def _write(path: Path, obj: dict) -> None:
 def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
     """Run the study of ``cfg``, write ``cfg.out`` and return its content (see the module docstring)."""
     from datagen.fingerprint import plant_hash
-    from diffusion import DiffusionController
 
     from .baselines import BangBangController, OracleController, RandomController, ZeroController
     from .closedloop import run_closed_loop
@@ -253,29 +255,66 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
             r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=name)
             res[sc][name] = [r]
             log(f"{sc:9s} {name:10s} median band {r.median_band_reward:.3f} ({r.seconds:.1f} s)")
-    for i, seed in enumerate(proto.training_seeds):
-        run_dir = run_dirs[i] or _make_model(cfg, seed, log)
-        doc["models"].append(_guard(plants, run_dir, cfg.allow_train_data, log))
-        ctl = DiffusionController.from_pretrained(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps,
-                                                  samples=cfg.samples, seed=seed, governor=cfg.governor)
-        for sc in proto.scenarios:
-            r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
+    jobs = [(cfg, seed, None if rd is None else str(rd)) for seed, rd in zip(proto.training_seeds, run_dirs)]
+    child_cpu = 0.0
+
+    def collect(model, by_sc, cpu):
+        nonlocal child_cpu
+        doc["models"].append(model)
+        for sc, r in by_sc.items():
             res[sc].setdefault(cfg.name, []).append(r)
-            log(f"{sc:9s} {cfg.name} seed {seed}: median band {r.median_band_reward:.3f} "
-                f"(oracle {res[sc]['oracle'][0].median_band_reward:.3f}; {r.seconds:.0f} s)")
+        child_cpu += cpu
         doc["cells"] = _cells(res, proto)
         doc["seconds"] = time.perf_counter() - t_start
-        doc["cpu_seconds"] = time.process_time() - cpu_start
+        doc["cpu_seconds"] = time.process_time() - cpu_start + child_cpu
         _write(out, doc)
+
+    if cfg.workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(cfg.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            for fut in [pool.submit(_seed_job, *j) for j in jobs]:  # in seed order
+                collect(*fut.result())
+    else:
+        for j in jobs:
+            collect(*_seed_job(*j, log=log))
     doc["complete"] = True
     doc["cells"] = _cells(res, proto)
     doc["seconds"] = time.perf_counter() - t_start
-    doc["cpu_seconds"] = time.process_time() - cpu_start
+    doc["cpu_seconds"] = time.process_time() - cpu_start + child_cpu
     doc["markdown"] = study_markdown(doc)
     _write(out, doc)
     log(doc["markdown"])
     log(f"wrote {out} ({doc['seconds']:.0f} s wall, {doc['cpu_seconds']:.0f} s CPU)")
     return doc
+
+
+def _seed_job(cfg: StudyConfig, seed: int, run_dir: str | None, log: Callable[[str], None] | None = None):
+    """Train (unless ``run_dir``) and evaluate the model of one training seed on every scenario.
+
+    Returns ``(model record, {scenario: ClosedLoopResult}, CPU seconds)``; runs in a worker process when
+    ``cfg.workers > 1`` (then it logs to its own stdout).
+    """
+    from diffusion import DiffusionController
+
+    from .closedloop import run_closed_loop
+
+    log = log or (lambda m: print(m, flush=True))
+    cpu0 = time.process_time()
+    proto = cfg.protocol
+    plants = proto.plants(cfg.topology, cfg.N, cfg.family)
+    rd = Path(run_dir) if run_dir else _make_model(cfg, seed, log)
+    model = _guard(plants, rd, cfg.allow_train_data, log)
+    ctl = DiffusionController.from_pretrained(str(rd), sampler=cfg.sampler, steps=cfg.sampler_steps,
+                                              samples=cfg.samples, seed=seed, governor=cfg.governor)
+    ccfg = proto.closed_loop_config()
+    by_sc = {}
+    for sc in proto.scenarios:
+        r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
+        by_sc[sc] = r
+        log(f"{sc:9s} {cfg.name} seed {seed}: median band {r.median_band_reward:.3f} ({r.seconds:.0f} s)")
+    return model, by_sc, time.process_time() - cpu0
 
 
 def _cells(res: dict, proto: Protocol) -> dict:
@@ -332,3 +371,71 @@ def require_test(doc: dict, what: str = "results") -> None:
     split = doc.get("protocol", {}).get("split")
     if split != "test":
         raise InputError(f"{what} ran on the {split!r} split; only the test split is reported as a result")
+
+
+def _cell_text(v: dict) -> str:
+    lo, hi = v["ratio_ci"]
+    return f"{v['median_band_reward']:.3f} ({v['ratio_to_oracle']:.2f}; {lo:.2f}–{hi:.2f})"
+
+
+def render_results(doc: dict) -> str:
+    """README block of a test-split study JSON: band-reward and NRMSE tables, with readings from the data.
+
+    Refuses (``InputError``) a study that did not run on the test split.
+    """
+    require_test(doc, "the README's Results study")
+    cfg, proto, cells = doc["config"], doc["protocol"], doc["cells"]
+    scen = list(cells)
+    ctls = list(next(iter(cells.values())))
+    name = cfg["name"]
+    order = [name] + [c for c in ctls if c not in (name, "oracle")] + ["oracle"]
+    seeds = proto["training_seeds"]
+    lines = [
+        f"**{cfg['topology']} `{cfg['family']}`, N = {cfg['N']}, test split** (held-out plant seed "
+        f"{proto['plant_seed']}, episode seed {proto['episode_seed']}): {proto['n_plants']} plants × "
+        f"{proto['episodes']} episodes × T = {proto['T']} per scenario, {len(seeds)} training seeds "
+        f"({', '.join(map(str, seeds))}). Cells: mean over training seeds of the median band reward "
+        f"(ratio to the oracle; {proto['confidence']:.0%} bootstrap interval of the ratio over plants × seeds). "
+        f"Baselines and the oracle do not depend on a training seed.",
+        "",
+        "| scenario | " + " | ".join(order) + " |",
+        "|---|" + "---|" * len(order),
+    ]
+    for sc in scen:
+        lines.append(f"| {sc} | " + " | ".join(_cell_text(cells[sc][c]) for c in order) + " |")
+    lines += ["", "Normalised tracking RMSE (|s − sp| / setpoint range; median over episodes, mean over seeds; "
+              "in brackets the ratio to the oracle's, > 1 is worse):", "",
+              "| scenario | " + " | ".join(order) + " |", "|---|" + "---|" * len(order)]
+    for sc in scen:
+        lines.append(f"| {sc} | " + " | ".join(f"{cells[sc][c]['median_nrmse']:.3f} ({cells[sc][c]['nrmse_ratio']:.2f})"
+                                               for c in order) + " |")
+    lines.append("")
+    d = {sc: cells[sc][name] for sc in scen}
+    ratios = [d[sc]["ratio_to_oracle"] for sc in scen]
+    worst = min(scen, key=lambda sc: d[sc]["ratio_to_oracle"])
+    lines.append(f"Reading: `{name}` reaches {min(ratios):.2f}–{max(ratios):.2f} of the oracle (lowest: {worst}, "
+                 f"interval {d[worst]['ratio_ci'][0]:.2f}–{d[worst]['ratio_ci'][1]:.2f}).")
+    for b in [c for c in order if c not in (name, "oracle")]:
+        above = [sc for sc in scen if d[sc]["median_band_reward"] > cells[sc][b]["median_band_reward"]]
+        clear = [sc for sc in above if d[sc]["ci"][0] > cells[sc][b]["median_band_reward"]]
+        lines.append(f"- above {b} in {len(above)} of {len(scen)} scenarios"
+                     + (f" ({', '.join(above)})" if above and len(above) < len(scen) else "")
+                     + f"; with its whole interval above in {len(clear)}.")
+    beyond = [sc for sc in scen for c in order if c != "oracle" and cells[sc][c]["ratio_to_oracle"] > 1.0]
+    if beyond:
+        lines.append(f"- ratios above 1 ({', '.join(sorted(set(beyond)))}): the one-step oracle is greedy, not "
+                     f"optimal, when the setpoint moves every step.")
+    lines.append("")
+    lines.append(f"Recipe: `{cfg['policy']}` policy data ({cfg['data_scenario']} setpoints, noise {cfg['noise']}, "
+                 f"{cfg['data_runs']} runs × {cfg['data_steps']} steps on {cfg['data_plants']} plants per training "
+                 f"seed), `{cfg['mode']}` `{cfg['preset']}`, channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
+                 f"steps at lr {cfg['lr']:g}, batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
+                 f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){', governor' if cfg['governor'] else ''}. "
+                 f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")
+    status = "complete" if doc.get("complete") else "INCOMPLETE (a run was cut short)"
+    short = proto.get("shortfalls") or []
+    lines.append(f"Run: {status}; {doc.get('seconds', 0) / 60:.0f} min wall, {doc.get('cpu_seconds', 0) / 60:.0f} "
+                 f"CPU-min; commit `{str(doc.get('git_commit'))[:10]}`"
+                 + (f"; below the published protocol: {'; '.join(short)}" if short else "; meets the protocol")
+                 + (" ; evaluated with --allow-train-data" if doc.get("allow_train_data") else "") + ".")
+    return "\n".join(lines)
