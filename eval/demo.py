@@ -48,7 +48,7 @@ class DemoConfig:
     """Exploration noise of the setpoint policy."""
     target: str = "s_next"
     """What channel ``s_next`` holds in training: the achieved next state (hindsight relabelling). In the
-    study (data/results/results.md) it beat the tracked setpoint in all three scenarios."""
+    pre-protocol study (data/pre_protocol/results.md) it beat the tracked setpoint in all three scenarios."""
     modes: tuple[str, ...] = ("full", "fixed-target", "noisy-target")
     """Training modes, one tiny model each."""
     train_steps: int | None = None

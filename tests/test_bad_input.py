@@ -475,3 +475,9 @@ def test_controller_setpoint_beyond_one_step_is_governed_and_actions_stay_bounde
 
 if __name__ == "__main__":
     print(readme_table())
+
+
+def test_readme_bad_input_table_is_this_table():
+    """README "Reliability" shows exactly ``readme_table()`` (regenerate: ``python tests/test_bad_input.py``)."""
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    assert readme_table() in readme and "Traceback" not in readme
