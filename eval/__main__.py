@@ -96,7 +96,7 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--sampler-steps", type=int, default=d("sampler_steps"))
     s.add_argument("--samples", type=int, default=d("samples"))
     s.add_argument("--governor", action="store_true")
-    s.add_argument("--workers", type=int, default=1, help="training seeds run in parallel processes")
+    s.add_argument("--workers", type=int, default=1, help="worker processes (train per seed, then one job per seed and scenario)")
     s.add_argument("--allow-train-data", action="store_true",
                    help="evaluate even on plants a model trained on (recorded in the JSON)")
     s.add_argument("--recipe-choice", default="", help="where the recipe was chosen (stored in the JSON)")

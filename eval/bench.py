@@ -116,10 +116,11 @@ def render_performance(data: dict) -> str:
     """README block of a ``python -m eval bench`` JSON: one table per stage, min/median/max where the JSON has
     the repeats, and each target judged on the whole spread (``_target``)."""
     m, st = data["machine"], data["stages"]
+    commit = f"`{data['git_commit'][:10]}`" if data.get("git_commit") else "not recorded"
     v = m.get("versions", {})
     out = [f"Measured by `python -m eval bench` ({'quick' if data.get('quick') else 'full'}): {m.get('platform')}, "
            f"{m.get('cpu_count')} CPU cores, torch {v.get('torch')}, {m.get('torch_threads')} thread(s), device "
-           f"{m.get('accelerate_device')}; commit {('`' + data['git_commit'][:10] + '`') if data.get('git_commit') else 'not recorded'}. Cells: "
+           f"{m.get('accelerate_device')}; commit {commit}. Cells: "
            f"median (min–max over the repeats) where the JSON records the repeats, else the median alone. "
            f"These machines are shared: compare ratios measured in the same run."]
     g = st.get("datagen")

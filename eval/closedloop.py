@@ -13,8 +13,9 @@ action ``a_0 = 0`` is a probe step every controller shares; from t = 1 the contr
 ``sp_2 … sp_T`` (band reward and normalised RMSE of ``eval.metrics``).
 
 Episodes of one plant run as one batch. A controller that binds to no plant (no ``for_plant``) and observes
-no state (a DDPM controller) acts on every plant's episodes at once, one call per step; others loop plants. Initial states and setpoints depend only on
-``(seed, plant index, scenario)``, never on the controller, so every controller (the oracle included) meets
+no state (a DDPM controller) acts on every plant's episodes at once, one call per step; others loop plants.
+Initial states and setpoints depend only on ``(seed, plant index, scenario)``, never on the controller, so
+every controller (the oracle included) meets
 the same episodes and ratios to the oracle compare like with like.
 """
 

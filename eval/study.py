@@ -100,7 +100,7 @@ class StudyConfig:
     protocol: Protocol = field(default_factory=Protocol)
     """Split, sizes, training seeds, scenarios, bootstrap."""
     workers: int = 1
-    """Training seeds trained and evaluated in parallel processes (1: one after the other)."""
+    """Worker processes: models train one per seed, then every (seed, scenario) evaluates as its own job."""
     allow_train_data: bool = False
     """Evaluate even when held-out plants overlap a model's training plants (recorded in the JSON)."""
     recipe_choice: str = ""
@@ -157,7 +157,8 @@ def _make_model(cfg: StudyConfig, seed: int, log: Callable[[str], None]) -> Path
     if not (out / "run.json").exists():
         out.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        res = train(TrainConfig(data=str(path), out=str(out), checkpoint_every=10**9, val_every=max(1, tr["steps"] // 5),
+        res = train(TrainConfig(data=str(path), out=str(out), checkpoint_every=10**9,
+                                val_every=max(1, tr["steps"] // 5),
                                 progress=False, device="cpu", **tr))
         log(f"seed {seed}: trained {out} ({res.step} steps) in {time.perf_counter() - t0:.0f} s, "
             f"train loss {res.train_loss:.4g}")
@@ -229,6 +230,7 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
         "recipe_choice": cfg.recipe_choice,
         "heldout_plants": [plant_hash(p) for p in plants],
         "models": [],
+        "seeds_done": [],
         "complete": False,
     }
     ccfg = proto.closed_loop_config()
@@ -255,30 +257,60 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
             r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=name)
             res[sc][name] = [r]
             log(f"{sc:9s} {name:10s} median band {r.median_band_reward:.3f} ({r.seconds:.1f} s)")
-    jobs = [(cfg, seed, None if rd is None else str(rd)) for seed, rd in zip(proto.training_seeds, run_dirs)]
     child_cpu = 0.0
+    results: dict[int, dict] = {}  # seed -> {scenario: ClosedLoopResult}
 
-    def collect(model, by_sc, cpu):
+    def record(seed, by_sc, cpu):
+        """Store one seed's results; the JSON is rewritten whenever a seed is complete."""
         nonlocal child_cpu
-        doc["models"].append(model)
-        for sc, r in by_sc.items():
-            res[sc].setdefault(cfg.name, []).append(r)
         child_cpu += cpu
-        doc["cells"] = _cells(res, proto)
-        doc["seconds"] = time.perf_counter() - t_start
-        doc["cpu_seconds"] = time.process_time() - cpu_start + child_cpu
-        _write(out, doc)
+        results.setdefault(seed, {}).update(by_sc)
+        if len(results[seed]) == len(proto.scenarios):
+            done = [s for s in proto.training_seeds if len(results.get(s, {})) == len(proto.scenarios)]
+            for sc in proto.scenarios:
+                res[sc][cfg.name] = [results[s][sc] for s in done]
+            doc["cells"] = _cells(res, proto)
+            doc["seeds_done"] = done
+            doc["seconds"] = time.perf_counter() - t_start
+            doc["cpu_seconds"] = time.process_time() - cpu_start + child_cpu
+            _write(out, doc)
 
-    if cfg.workers > 1 and len(jobs) > 1:
+    models: dict[int, dict] = {}
+    if cfg.workers > 1:
+        # every (seed, scenario) is one job: models are trained first (one job per seed), then evaluated
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-        with ProcessPoolExecutor(min(cfg.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-            for fut in [pool.submit(_seed_job, *j) for j in jobs]:  # in seed order
-                collect(*fut.result())
+        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+            pending = {pool.submit(_train_job, cfg, seed, None if rd is None else str(rd)): ("train", seed)
+                       for seed, rd in zip(proto.training_seeds, run_dirs)}
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    kind, seed = pending.pop(fut)
+                    if kind == "train":
+                        rd, cpu = fut.result()
+                        child_cpu += cpu
+                        models[seed] = _guard(plants, rd, cfg.allow_train_data, log)
+                        for sc in proto.scenarios:
+                            pending[pool.submit(_eval_job, cfg, seed, rd, sc)] = ("eval", seed)
+                    else:
+                        r, cpu = fut.result()
+                        log(f"{r.scenario:9s} {cfg.name} seed {seed}: median band {r.median_band_reward:.3f} "
+                            f"(oracle {res[r.scenario]['oracle'][0].median_band_reward:.3f}; {r.seconds:.0f} s)")
+                        record(seed, {r.scenario: r}, cpu)
     else:
-        for j in jobs:
-            collect(*_seed_job(*j, log=log))
+        for seed, rd in zip(proto.training_seeds, run_dirs):
+            rd, cpu = _train_job(cfg, seed, None if rd is None else str(rd), log)
+            child_cpu += cpu
+            models[seed] = _guard(plants, rd, cfg.allow_train_data, log)
+            for sc in proto.scenarios:
+                r, _ = _eval_job(cfg, seed, rd, sc)
+                log(f"{sc:9s} {cfg.name} seed {seed}: median band {r.median_band_reward:.3f} "
+                    f"(oracle {res[sc]['oracle'][0].median_band_reward:.3f}; {r.seconds:.0f} s)")
+                record(seed, {sc: r}, 0.0)
+        child_cpu = 0.0  # all in this process
+    doc["models"] = [models[s] for s in proto.training_seeds]
     doc["complete"] = True
     doc["cells"] = _cells(res, proto)
     doc["seconds"] = time.perf_counter() - t_start
@@ -290,31 +322,30 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
     return doc
 
 
-def _seed_job(cfg: StudyConfig, seed: int, run_dir: str | None, log: Callable[[str], None] | None = None):
-    """Train (unless ``run_dir``) and evaluate the model of one training seed on every scenario.
+def _train_job(cfg: StudyConfig, seed: int, run_dir: str | None, log: Callable[[str], None] | None = None):
+    """The model of one training seed: ``run_dir`` when given, else generated and trained (cached).
 
-    Returns ``(model record, {scenario: ClosedLoopResult}, CPU seconds)``; runs in a worker process when
-    ``cfg.workers > 1`` (then it logs to its own stdout).
+    Returns ``(run folder, CPU seconds)``; runs in a worker process when ``cfg.workers > 1``.
     """
+    cpu0 = time.process_time()
+    rd = Path(run_dir) if run_dir else _make_model(cfg, seed, log or (lambda m: print(m, flush=True)))
+    return rd, time.process_time() - cpu0
+
+
+def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
+    """The DDPM controller of one seed on the split's plants in one scenario: ``(ClosedLoopResult, CPU s)``."""
     from diffusion import DiffusionController
 
     from .closedloop import run_closed_loop
 
-    log = log or (lambda m: print(m, flush=True))
     cpu0 = time.process_time()
     proto = cfg.protocol
     plants = proto.plants(cfg.topology, cfg.N, cfg.family)
-    rd = Path(run_dir) if run_dir else _make_model(cfg, seed, log)
-    model = _guard(plants, rd, cfg.allow_train_data, log)
-    ctl = DiffusionController.from_pretrained(str(rd), sampler=cfg.sampler, steps=cfg.sampler_steps,
+    ctl = DiffusionController.from_pretrained(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps,
                                               samples=cfg.samples, seed=seed, governor=cfg.governor)
     ccfg = proto.closed_loop_config()
-    by_sc = {}
-    for sc in proto.scenarios:
-        r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
-        by_sc[sc] = r
-        log(f"{sc:9s} {cfg.name} seed {seed}: median band {r.median_band_reward:.3f} ({r.seconds:.0f} s)")
-    return model, by_sc, time.process_time() - cpu0
+    r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
+    return r, time.process_time() - cpu0
 
 
 def _cells(res: dict, proto: Protocol) -> dict:
