@@ -237,26 +237,29 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
     for rd in run_dirs:  # given models are checked before any work
         if rd is not None:
             _guard(plants, rd, cfg.allow_train_data, lambda m: None)
-    # baselines and the oracle first: they do not depend on the training seed
-    ctls, tunings = {}, {}
-    if any(b in ("pid", "lqr") for b in cfg.baselines):
-        t0 = time.perf_counter()
-        every, tun = baseline_controllers(cfg.family, cfg.topology, cfg.N, seed=cfg.tune_seed)
-        tunings = {k: v for k, v in tun.items() if k in cfg.baselines}
-        log(f"tuned {','.join(tunings)} on training plants in {time.perf_counter() - t0:.0f} s")
-    else:
-        every = {"zero": ZeroController(), "random": RandomController(cfg.tune_seed),
-                 "bang-bang": BangBangController(), "oracle": OracleController()}
-    for b in cfg.baselines:
-        ctls[b] = every[b]
-    ctls["oracle"] = every["oracle"]
-    doc["tunings"] = tunings
     res: dict[str, dict[str, list]] = {sc: {} for sc in proto.scenarios}
-    for sc in proto.scenarios:
-        for name, ctl in ctls.items():
-            r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=name)
-            res[sc][name] = [r]
-            log(f"{sc:9s} {name:10s} median band {r.median_band_reward:.3f} ({r.seconds:.1f} s)")
+
+    def run_baselines():
+        """Baselines and the oracle (independent of the training seed) into ``res``."""
+        ctls, tunings = {}, {}
+        if any(b in ("pid", "lqr") for b in cfg.baselines):
+            t0 = time.perf_counter()
+            every, tun = baseline_controllers(cfg.family, cfg.topology, cfg.N, seed=cfg.tune_seed)
+            tunings = {k: v for k, v in tun.items() if k in cfg.baselines}
+            log(f"tuned {','.join(tunings)} on training plants in {time.perf_counter() - t0:.0f} s")
+        else:
+            every = {"zero": ZeroController(), "random": RandomController(cfg.tune_seed),
+                     "bang-bang": BangBangController(), "oracle": OracleController()}
+        for b in cfg.baselines:
+            ctls[b] = every[b]
+        ctls["oracle"] = every["oracle"]
+        doc["tunings"] = tunings
+        for sc in proto.scenarios:
+            for name, ctl in ctls.items():
+                r = run_closed_loop(ctl, plants, sc, ccfg.episodes, ccfg.T, ccfg.seed, name=name)
+                res[sc][name] = [r]
+                log(f"{sc:9s} {name:10s} median band {r.median_band_reward:.3f} ({r.seconds:.1f} s)")
+
     child_cpu = 0.0
     results: dict[int, dict] = {}  # seed -> {scenario: ClosedLoopResult}
 
@@ -284,6 +287,7 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
         with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
             pending = {pool.submit(_train_job, cfg, seed, None if rd is None else str(rd)): ("train", seed)
                        for seed, rd in zip(proto.training_seeds, run_dirs)}
+            run_baselines()  # here, while the workers train
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
@@ -300,6 +304,7 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
                             f"(oracle {res[r.scenario]['oracle'][0].median_band_reward:.3f}; {r.seconds:.0f} s)")
                         record(seed, {r.scenario: r}, cpu)
     else:
+        run_baselines()
         for seed, rd in zip(proto.training_seeds, run_dirs):
             rd, cpu = _train_job(cfg, seed, None if rd is None else str(rd), log)
             child_cpu += cpu
