@@ -456,8 +456,8 @@ def render_results(doc: dict) -> str:
         clear = [sc for sc in above if d[sc]["ci"][0] > cells[sc][b]["median_band_reward"]]
         lines.append(f"- above {b} in {len(above)} of {len(scen)} scenarios"
                      + (f" ({', '.join(above)})" if above and len(above) < len(scen) else "")
-                     + f"; with its whole interval above in {len(clear)}.")
-    beyond = [sc for sc in scen for c in order if c != "oracle" and cells[sc][c]["ratio_to_oracle"] > 1.0]
+                     + f"; with the lower end of its interval above {b}'s value in {len(clear)}.")
+    beyond = [sc for sc in scen for c in order if c != "oracle" and cells[sc][c]["ratio_to_oracle"] > 1.005]
     if beyond:
         lines.append(f"- ratios above 1 ({', '.join(sorted(set(beyond)))}): the one-step oracle is greedy, not "
                      f"optimal, when the setpoint moves every step.")
