@@ -7,7 +7,11 @@ Examples::
     python -m datagen --topology independent --family gain --grid 16 --runs 512 --steps 50 --plants 1 \\
         --seed 1 --out data/sp16.h5 --policy setpoint --scenario constant --workers 2
     python -m datagen ... --executor dask                      # LocalCluster of --workers workers
-    python -m datagen ... --executor dask --scheduler tcp://host:8786
+    python -m datagen ... --executor dask --scheduler tcp://host:8786   # workers see --out's folder (shared disk)
+    python -m datagen ... --single-file                        # one self-contained file (schema 1)
+
+Writes ``--out`` (the root) and ``--out``.shards/ (the runs, one file per shard; schema 2, see
+``datagen.layout``); keep or move them together. Rerunning a killed command keeps its complete shards.
 
 Exit codes: 0 ok, 2 bad input (one line on stderr, nothing written), 1 anything unexpected.
 """
@@ -69,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where shards run (dask: the dask extra)")
     p.add_argument("--scheduler", default=None, help="dask scheduler address (default: a LocalCluster)")
     p.add_argument("--dask-threads", action="store_true", help="LocalCluster workers as threads, not processes")
+    p.add_argument("--single-file", action="store_true",
+                   help="one self-contained file (schema 1) instead of a root over OUT.shards/ (schema 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -83,14 +89,16 @@ def config_from_args(args: argparse.Namespace) -> GenerateConfig:
         boundary=args.boundary, rescale_coupling=args.rescale_coupling, subsystem_block=args.subsystem_block,
         input_block=args.input_block, state_block=args.state_block, compression=args.compression,
         shard_runs=args.shard_runs, workers=args.workers, executor=args.executor, scheduler=args.scheduler,
-        dask_processes=not args.dask_threads, overwrite=args.overwrite,
+        dask_processes=not args.dask_threads, overwrite=args.overwrite, single_file=args.single_file,
     )
 
 
 def _summary(s: dict) -> str:
     shapes = ", ".join(f"{k} {tuple(v)}" for k, v in s["shapes"].items())
     c = s["config"]
-    return (f"Wrote {s['path']} ({s['bytes'] / 2**20:.1f} MiB): {c['runs']} runs of {c['steps']} steps on "
+    layout = ("one file" if s["schema_version"] == 1 else
+              f"root + {s['shards']} shards in {s['path']}.shards/, {s['kept']} kept from an earlier run")
+    return (f"Wrote {s['path']} ({layout}; {s['bytes'] / 2**20:.1f} MiB): {c['runs']} runs of {c['steps']} steps on "
             f"{c['plants']} {c['topology']}/{c['family']} plant(s) of {c['grid']}x{c['grid']} cells, "
             f"policy {c['policy']}; {shapes}; {s['windows']} windows written in {s['seconds']:.2f} s "
             f"({s['windows_per_s']:,.0f} windows/s); plant 0 {s['plants'][0]}.")

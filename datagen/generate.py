@@ -1,19 +1,30 @@
-"""Generate a dataset file: P plants, R runs of T steps, written as the HDF5 layout of DESIGN §3.
+"""Generate a dataset: P plants, R runs of T steps, written as the HDF5 layout of DESIGN §3 (schema 2).
 
 ``generate(GenerateConfig(...))`` checks the whole config first (``InputError`` before anything is
-written), builds the plants, simulates shards of runs (``datagen.shards``: in process, in worker
-processes, or on dask) and streams each shard into a temporary file next to ``out``, which is renamed onto
-``out`` only when whole. So a file under the final name is always complete, and memory stays bounded by a
-few shards whatever R is.
+written), builds the plants, then has every shard of runs simulated and written where it is computed
+(``datagen.shards.make_shard``: in this process, in pool workers or on dask workers) as
+``<out>.shards/shard-<k>.h5``, each under a temporary name renamed when whole. No array passes through the
+main process. When every shard exists it writes the root ``<out>``: attributes, plants, and virtual
+``states``, ``actions``, ``setpoints``, ``x0``, ``run_plant`` and ``windows`` over the shards, named
+relative to the root's folder, renamed into place last. The root appearing is the commit: a root under
+the final name always reads whole, and the pair may be moved together. ``datagen.layout`` documents both
+schemas.
 
-``windows`` is an HDF5 virtual dataset of shape (R·(T-1), 5, N, N) over ``states`` and ``actions`` in the
-same file: five regular-hyperslab mappings, one per channel (``windows[r·(T-1) + t-1, c]`` is
-``states[r, t-1]``, ``actions[r, t-1]``, ``states[r, t]``, ``actions[r, t]``, ``states[r, t+1]`` for
-c = 0…4), so it costs no space and cannot disagree with the arrays it is defined from.
+Resume: rerunning the same command after a kill keeps every complete shard (same key, range and valid
+Fletcher-32 checksums, ``layout.shard_is_complete``) and computes only the others. Shard boundaries depend
+on the config alone (``shard_size``), so a rerun with another worker count or executor gives the same
+arrays. ``single_file=True`` (``--single-file``) copies the shards, chunk by chunk as stored, into one
+self-contained schema-1 file instead and removes them.
+
+``windows`` is a virtual dataset of shape (R·(T-1), 5, N, N) over ``states`` and ``actions``: five
+regular-hyperslab mappings per shard (``windows[r·(T-1) + t-1, c]`` is ``states[r, t-1]``,
+``actions[r, t-1]``, ``states[r, t]``, ``actions[r, t]``, ``states[r, t+1]`` for c = 0…4), so it costs no
+space and cannot disagree with the arrays it is defined from.
 
 Example::
 
     summary = generate(GenerateConfig(topology="diffusion", grid=16, runs=256, steps=50, out="data/d.h5"))
+    # data/d.h5 (root) and data/d.h5.shards/shard-00000.h5 ... (runs)
 """
 
 from __future__ import annotations
@@ -29,12 +40,13 @@ from pathlib import Path
 from typing import Callable
 
 import h5py
-import numpy as np
 
 from .cells import FAMILIES
+from .layout import (array_shapes, remove_stale, shard_folder, shard_name, shard_target, write_plant, write_root,
+                     write_single_file)
 from .plant import Plant, check_block
 from .policies import POLICIES
-from .schema import CHANNELS, SCHEMA_VERSION, InputError, atomic_path, provenance
+from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA, InputError, atomic_path
 from .setpoints import SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
 from .topology import BOUNDARIES, TOPOLOGIES
@@ -102,6 +114,8 @@ class GenerateConfig:
     """LocalCluster workers as processes (True) or threads in this process (False)."""
     overwrite: bool = False
     """Replace an existing output file."""
+    single_file: bool = False
+    """Write one self-contained file (schema 1) by copying the shards in, instead of a root over shards (schema 2)."""
 
 
 def validate(cfg: GenerateConfig) -> None:
@@ -134,6 +148,8 @@ def validate(cfg: GenerateConfig) -> None:
     atomic_path(out)  # raises when the folder is missing or not writable
     if out.exists() and not cfg.overwrite:
         raise InputError(f"output {cfg.out!r} exists; pass --overwrite to replace it")
+    if shard_folder(out).exists() and not shard_folder(out).is_dir():
+        raise InputError(f"{str(shard_folder(out))!r} is not a folder; the shards of {cfg.out!r} go there")
 
 
 def shard_size(cfg: GenerateConfig) -> int:
@@ -141,19 +157,6 @@ def shard_size(cfg: GenerateConfig) -> int:
     if cfg.shard_runs:
         return int(cfg.shard_runs)
     return int(max(1, min(512, (32 << 20) // (8 * (cfg.steps + 1) * cfg.grid * cfg.grid))))
-
-
-def write_plant(group: h5py.Group, plant: Plant) -> None:
-    """Store one plant as DESIGN §3: cell matrices, coupling in COO (``u[W_row] += W_val · y[W_col]``), attrs."""
-    for name in ("cell_A", "cell_B", "cell_C", "cell_D"):
-        group.create_dataset(name, data=getattr(plant, name))
-    W = plant.W.tocoo()
-    group.create_dataset("W_row", data=W.row.astype(np.int32))
-    group.create_dataset("W_col", data=W.col.astype(np.int32))
-    group.create_dataset("W_val", data=W.data.astype(np.float64))
-    group.attrs.update({"topology": plant.topology, "family": plant.family, "dt": plant.dt, "block": plant.block,
-                        "N": plant.N, "coupling": plant.coupling, "boundary": plant.boundary,
-                        "spectral_radius": plant.radius, "stability": plant.stability})
 
 
 def estimated_bytes(cfg: GenerateConfig, plants: list[Plant]) -> int:
@@ -166,73 +169,6 @@ def estimated_bytes(cfg: GenerateConfig, plants: list[Plant]) -> int:
     return int(1.02 * arrays) + plant_bytes + (1 << 20)
 
 
-def _abandon(f: h5py.File, tmp: Path) -> None:
-    """Close a file whose writing failed. HDF5 segfaults when a file's close fails, e.g. on a full disk
-    (h5py issue 914), so first truncate the temporary file to 0 bytes (freeing its space), then close it."""
-    try:
-        os.truncate(tmp, 0)
-    except OSError:
-        pass
-    try:
-        f.close()
-    except Exception:  # the file is being thrown away; the original error is the one to report
-        pass
-
-
-def _windows_layout(R: int, T: int, N: int) -> h5py.VirtualLayout:
-    """Virtual (R·(T-1), 5, N, N) layout over ``states`` (R, T+1, N, N) and ``actions`` (R, T, N, N)."""
-    layout = h5py.VirtualLayout(shape=(R * (T - 1), len(CHANNELS), N, N), dtype=np.float32)
-    s = h5py.VirtualSource(".", "states", shape=(R, T + 1, N, N))
-    a = h5py.VirtualSource(".", "actions", shape=(R, T, N, N))
-    # each mapping pairs R blocks of T-1 consecutive steps with R·(T-1) consecutive windows (row-major order)
-    for c, src in enumerate((s[:, 0:T - 1], a[:, 0:T - 1], s[:, 1:T], a[:, 1:T], s[:, 2:T + 1])):
-        layout[:, c] = src
-    return layout
-
-
-def _write_file(f: h5py.File, cfg: GenerateConfig, cfgd: dict, plants: list[Plant], runner: ShardRunner,
-                progress: Callable[[int], None] | None) -> None:
-    """Write attributes, plants and the (virtual) windows into the open file ``f``, then every shard of runs."""
-    R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
-    comp = {"none": {}, "lzf": {"compression": "lzf"}, "gzip": {"compression": "gzip", "compression_opts": 4}}
-    comp = {**comp[cfg.compression], "fletcher32": True}  # a checksum per chunk: HDF5 refuses a corrupted read
-    tchunk = max(1, min(T + 1, (1 << 18) // (N * N)))  # about 1 MiB of float32 per chunk at most
-    f.attrs.update({"schema_version": SCHEMA_VERSION, "channels": list(CHANNELS), "N": N, "T": T,
-                    "dt": cfg.dt, "topology": cfg.topology, "family": cfg.family, "policy": cfg.policy,
-                    "n_x": n_x, "plants": cfg.plants})
-    f.attrs.update(provenance(cfg.seed, cfgd))
-    ds = {"states": f.create_dataset("states", (R, T + 1, N, N), np.float32,
-                                     chunks=(1, tchunk, N, N), **comp),
-          "actions": f.create_dataset("actions", (R, T, N, N), np.float32,
-                                      chunks=(1, min(tchunk, T), N, N), **comp),
-          "x0": f.create_dataset("x0", (R, n_x), np.float32, chunks=(min(R, max(1, (1 << 18) // n_x)), n_x),
-                                 fletcher32=True),
-          "run_plant": f.create_dataset("run_plant", (R,), np.int32, chunks=(min(R, 1 << 16),), fletcher32=True)}
-    if cfg.policy == "setpoint":
-        ds["setpoints"] = f.create_dataset("setpoints", (R, T + 1, N, N), np.float32,
-                                           chunks=(1, tchunk, N, N), **comp)
-    for p, plant in enumerate(plants):
-        write_plant(f.create_group(f"plants/{p}"), plant)
-    f.create_virtual_dataset("windows", _windows_layout(R, T, N))
-    done = 0
-
-    def handle(shard: dict) -> None:
-        nonlocal done
-        start = shard["start"]
-        n = shard["run_plant"].shape[0]
-        for name, dset in ds.items():
-            dset[start:start + n] = shard[name]
-        done += n
-        if progress is not None:
-            progress(n)
-
-    ranges = list(shard_ranges(R, shard_size(cfg)))
-    if progress is not None:
-        progress(0)  # every input error is behind us: a progress bar may appear now
-    runner.run(ranges, handle)
-    assert done == R, f"{done} of {R} runs written"
-
-
 def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None) -> dict:
     """Write the dataset of ``cfg`` and return a summary.
 
@@ -240,13 +176,14 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
     ----------
     cfg : GenerateConfig
     progress : callable, optional
-        Called with the number of runs finished, after each shard is written.
+        Called with the number of runs finished, after each shard is written (or kept).
 
     Returns
     -------
     summary : dict
         ``path``, ``shapes`` (name -> shape), ``windows`` (count), ``seconds``, ``windows_per_s``,
-        ``plants`` (one stability note per plant), ``bytes`` (file size).
+        ``plants`` (one stability note per plant), ``bytes`` (root file plus shards), ``schema_version``,
+        ``shards`` (count), ``computed`` and ``kept`` (shards simulated now / kept from an earlier run).
 
     Raises
     ------
@@ -259,40 +196,79 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
     plants = [build_plant(cfgd, p) for p in range(cfg.plants)]  # an unstable grid fails here, before any file
     R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
     out = Path(cfg.out)
+    folder = shard_folder(out)
     tmp = atomic_path(out)
-    need, free = estimated_bytes(cfg, plants), shutil.disk_usage(tmp.parent).free
+    need = estimated_bytes(cfg, plants) * (2 if cfg.single_file else 1)  # shards, and the copy of --single-file
+    free = shutil.disk_usage(tmp.parent).free
     if free < need:  # refuse up front: HDF5 may crash when the disk fills while it writes (h5py issue 914)
         raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the dataset needs "
                          f"about {need / 2**20:.1f} MiB")
+    ranges = list(shard_ranges(R, shard_size(cfg)))
+    target = shard_target(cfgd, out, shard_size(cfg), n_x)
     runner = ShardRunner(cfgd, workers=cfg.workers, executor=cfg.executor, scheduler=cfg.scheduler,
                          dask_processes=cfg.dask_processes)
+    results: list[dict] = []
+
+    def handle(res: dict) -> None:
+        results.append(res)
+        if progress is not None:
+            progress(res["stop"] - res["start"])
+
     try:
-        with runner:  # workers start before the file is opened
-            f = h5py.File(tmp, "w")
-            try:
-                _write_file(f, cfg, cfgd, plants, runner, progress)
-                f.flush()  # a full disk fails here, while the file is still open (see _abandon)
-            except BaseException:
-                _abandon(f, tmp)
-                raise
-            f.close()
-        os.replace(tmp, out)
+        with runner:  # workers start (and fork) before any file is opened
+            if out.exists() and (not cfg.single_file or _is_sharded(out)):
+                out.unlink()  # --overwrite (validated): no root may read shards while they are replaced
+            folder.mkdir(exist_ok=True)
+            if progress is not None:
+                progress(0)  # every input error is behind us: a progress bar may appear now
+            tasks = [(k, a, b, target) for k, (a, b) in enumerate(ranges)]
+            runner.run(tasks, handle)
+        assert sorted(r["k"] for r in results) == list(range(len(ranges))), "a shard is missing"
+        if cfg.single_file:
+            write_single_file(out, cfgd, plants, ranges)
+            for k in range(len(ranges)):
+                (folder / shard_name(k)).unlink()
+            remove_stale(folder, 0)
+            if not any(folder.iterdir()):
+                folder.rmdir()
+        else:
+            write_root(out, cfgd, plants, ranges, target.key)  # the commit: the root appears whole, last
+            remove_stale(folder, len(ranges))
     except (OSError, RuntimeError) as exc:  # h5py reports a failed flush as RuntimeError, with errno in the text
-        tmp.unlink(missing_ok=True)
+        _drop_if_empty(folder)
         code = getattr(exc, "errno", None) or next((e for e in (errno.ENOSPC, errno.EDQUOT)
                                                     if f"errno = {e}," in str(exc)), None)
         if code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
-            raise OSError(code, f"{os.strerror(code)}; no file was written", str(out)) from None
+            raise OSError(code, f"{os.strerror(code)}; no file was written (complete shards are kept for a "
+                                f"rerun)", str(out)) from None
         raise
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _drop_if_empty(folder)
         raise
     seconds = time.perf_counter() - t0
     windows = R * (T - 1)
-    shapes = {"states": (R, T + 1, N, N), "actions": (R, T, N, N), "windows": (windows, len(CHANNELS), N, N),
-              "x0": (R, n_x), "run_plant": (R,)}
-    if cfg.policy == "setpoint":
-        shapes["setpoints"] = (R, T + 1, N, N)
+    shapes = {name: shape for name, (shape, _) in array_shapes(cfgd, n_x, R).items()}
+    shapes["windows"] = (windows, len(CHANNELS), N, N)
+    computed = sum(r["computed"] for r in results)
+    nbytes = out.stat().st_size + (0 if cfg.single_file else sum(r["bytes"] for r in results))
     return {"path": str(out), "shapes": shapes, "windows": windows, "seconds": seconds,
-            "windows_per_s": windows / seconds, "plants": [p.stability for p in plants],
-            "bytes": out.stat().st_size, "config": json.loads(json.dumps(cfgd))}
+            "windows_per_s": windows / seconds, "plants": [p.stability for p in plants], "bytes": nbytes,
+            "schema_version": SINGLE_FILE_SCHEMA if cfg.single_file else SCHEMA_VERSION, "shards": len(ranges),
+            "computed": computed, "kept": len(ranges) - computed, "config": json.loads(json.dumps(cfgd))}
+
+
+def _drop_if_empty(folder: Path) -> None:
+    """Remove a shard folder that holds nothing (a run that failed before its first shard)."""
+    try:
+        folder.rmdir()
+    except OSError:  # absent, or holds complete shards for a rerun
+        pass
+
+
+def _is_sharded(path: Path) -> bool:
+    """Whether ``path`` is a schema-2 root (whose shards a new generation would replace under it)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return isinstance(f.get("states"), h5py.Dataset) and f["states"].is_virtual
+    except OSError:
+        return False

@@ -3,7 +3,8 @@
 DESIGN §2-§3. Each convention is defined here once; other modules import it.
 
 - ``CHANNELS``: the five window channels, in order, ``s_{t-1}, a_{t-1}, s_t, a_t, s_{t+1}``.
-- ``SCHEMA_VERSION``: the HDF5 dataset schema this code reads and writes.
+- ``SCHEMA_VERSION``: the HDF5 dataset schema this code writes by default (2: a root over shard files);
+  ``SINGLE_FILE_SCHEMA`` (1) is the one-file layout of ``--single-file``; readers accept ``SCHEMA_VERSIONS``.
 - ``InputError``: a ``ValueError`` that the command lines turn into one line on stderr and exit code 2.
 """
 
@@ -19,6 +20,8 @@ __all__ = [
     "CHANNELS",
     "CHANNEL_INDEX",
     "SCHEMA_VERSION",
+    "SINGLE_FILE_SCHEMA",
+    "SCHEMA_VERSIONS",
     "InputError",
     "parse_channels",
     "package_versions",
@@ -32,8 +35,14 @@ CHANNELS: tuple[str, ...] = ("s_prev", "a_prev", "s", "a", "s_next")
 
 CHANNEL_INDEX: dict[str, int] = {name: i for i, name in enumerate(CHANNELS)}
 
-SCHEMA_VERSION: int = 1
-"""Version of the HDF5 dataset layout of DESIGN §3."""
+SCHEMA_VERSION: int = 2
+"""Version of the HDF5 dataset layout written by default: a root over shard files (DESIGN §3, datagen.layout)."""
+
+SINGLE_FILE_SCHEMA: int = 1
+"""Version of the one-file layout of DESIGN §3 (``python -m datagen --single-file``)."""
+
+SCHEMA_VERSIONS: tuple[int, ...] = (SINGLE_FILE_SCHEMA, SCHEMA_VERSION)
+"""Schema versions the readers accept."""
 
 
 class InputError(ValueError):

@@ -1,13 +1,16 @@
-"""Simulate shards of runs, in this process, in worker processes, or on a dask.distributed cluster.
+"""Simulate and write shards of runs, in this process, in worker processes, or on a dask.distributed cluster.
 
-A shard is a contiguous range of runs ``[start, stop)``. Everything random about run r comes from its own
+A shard is a contiguous range of runs ``[start, stop)``; shard k is written by whoever computes it
+(``make_shard``: this process, a pool worker or a dask worker) as ``<out>.shards/shard-<k>.h5``, so no
+array travels back to the main process (``datagen.layout`` describes the files). Everything random about run r comes from its own
 seed, ``SeedSequence(seed, spawn_key=(1, r))`` (the r-th child of the root's second child, as
 ``SeedSequence(seed).spawn(2)[1].spawn(R)[r]``), and plant p from ``SeedSequence(seed, spawn_key=(0, p))``.
 Shard boundaries are fixed by the config, never by the worker count, so the arrays are identical with any
 number of workers and with either executor.
 
-``ShardRunner.run`` keeps at most ``2 × workers`` shards in flight and hands each finished shard to a callback,
-so memory stays bounded however many runs there are.
+So the shards of a killed run are the shards of a rerun with any other worker count or executor, and
+``make_shard`` keeps a complete one instead of computing it again. A worker holds one shard in memory at
+a time (its float64 simulation and the float32 arrays it writes), whatever R is.
 """
 
 from __future__ import annotations
@@ -21,11 +24,12 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from .layout import ShardTarget, shard_is_complete, shard_name, write_shard
 from .plant import Plant, make_plant
 from .policies import draw_episode, rollout
 from .schema import InputError
 
-__all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "ShardRunner"]
+__all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "make_shard", "ShardRunner"]
 
 
 def plant_seed(seed: int, p: int) -> np.random.SeedSequence:
@@ -105,6 +109,27 @@ def simulate_shard(cfg: dict, start: int, stop: int) -> dict[str, np.ndarray | i
     return out
 
 
+def make_shard(cfg: dict, k: int, start: int, stop: int, target: ShardTarget) -> dict:
+    """Task of one worker: make shard k in ``target.folder`` hold runs ``start … stop-1`` of ``cfg``.
+
+    A shard already there is kept when ``layout.shard_is_complete`` (same key and range, every checksum
+    valid); otherwise the runs are simulated (``simulate_shard``) and written (``layout.write_shard``,
+    write-then-rename). ``target.folder`` is absolute: on a cluster it must be on a filesystem every worker
+    sees at the same path.
+
+    Returns
+    -------
+    result : dict
+        ``k``, ``start``, ``stop``, ``bytes`` (file size), ``computed`` (False when an existing shard was kept);
+        no arrays.
+    """
+    path = os.path.join(target.folder, shard_name(k))
+    if shard_is_complete(path, cfg, target.key, start, stop, target.n_x):
+        return {"k": k, "start": start, "stop": stop, "bytes": os.path.getsize(path), "computed": False}
+    nbytes = write_shard(target, k, simulate_shard(cfg, start, stop), cfg)
+    return {"k": k, "start": start, "stop": stop, "bytes": nbytes, "computed": True}
+
+
 def _noop() -> None:
     return None
 
@@ -135,14 +160,15 @@ class ShardRunner:
         the pool forks (no re-import, plants already built are inherited) and every worker is started on
         entering the context, so a file opened afterwards is never shared with a child.
     executor : {"process", "dask"}
-        ``dask`` submits the same ``simulate_shard`` to a dask.distributed cluster: the one at
-        ``scheduler`` if given, else a ``LocalCluster`` of ``workers`` single-threaded workers
-        (processes, or threads in this process when ``dask_processes`` is False).
+        ``dask`` submits the same ``make_shard`` to a dask.distributed cluster: the one at ``scheduler``
+        if given (its workers must see the shard folder at the same path: a shared filesystem), else a
+        ``LocalCluster`` of ``workers`` single-threaded workers (processes, or threads in this process
+        when ``dask_processes`` is False).
 
     Example::
 
         with ShardRunner(cfg, workers=2) as runner:
-            runner.run(list(shard_ranges(R, 64)), handle)
+            runner.run([(k, a, b, target) for k, (a, b) in enumerate(shard_ranges(R, 64))], handle)
     """
 
     def __init__(self, cfg: dict, *, workers: int = 1, executor: str = "process", scheduler: str | None = None,
@@ -181,29 +207,28 @@ class ShardRunner:
         if self._cluster is not None:
             self._cluster.close()
 
-    def run(self, ranges: list[tuple[int, int]], handle: Callable[[dict], None]) -> None:
-        """Simulate every shard and call ``handle(shard)`` for each, in completion order (shards carry
-        ``start``); at most ``2 × workers`` shards are in flight, so memory stays bounded."""
-        todo, in_flight = list(ranges), max(2, 2 * self.workers)
+    def run(self, tasks: list[tuple], handle: Callable[[dict], None], fn: Callable[..., dict] | None = None) -> None:
+        """Call ``fn(cfg, *task)`` (default ``make_shard``) for every task and ``handle(result)`` for each result,
+        in completion order. Results are small (shards are written by the workers themselves); the pool keeps
+        ``2 × workers`` tasks in flight, a dask cluster gets them all and schedules them itself."""
+        fn = fn or make_shard
+        todo = list(tasks)
         if self._client is not None:
-            from dask.distributed import wait as dask_wait
+            from dask.distributed import as_completed
 
-            pending: set = set()
-            while todo or pending:
-                while todo and len(pending) < in_flight:
-                    pending.add(self._client.submit(simulate_shard, self.cfg, *todo.pop(0), pure=False))
-                for fut in dask_wait(pending, return_when="FIRST_COMPLETED").done:
-                    pending.discard(fut)
-                    handle(fut.result())
-                    fut.release()
+            futures = [self._client.submit(fn, self.cfg, *task, pure=False) for task in todo]
+            for fut in as_completed(futures):
+                handle(fut.result())
+                fut.release()
         elif self._pool is not None:
-            pending = set()
+            pending: set = set()
+            in_flight = 2 * self.workers
             while todo or pending:
                 while todo and len(pending) < in_flight:
-                    pending.add(self._pool.submit(simulate_shard, self.cfg, *todo.pop(0)))
+                    pending.add(self._pool.submit(fn, self.cfg, *todo.pop(0)))
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     handle(fut.result())
         else:
-            for start, stop in todo:
-                handle(simulate_shard(self.cfg, start, stop))
+            for task in todo:
+                handle(fn(self.cfg, *task))

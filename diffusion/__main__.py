@@ -39,7 +39,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     """Register ``train``: options default to None so that ``--resume`` can tell what was given."""
     p = subparsers.add_parser("train", help="train a UNet DDPM on a dataset's windows",
                               description="Train a UNet DDPM on a dataset's windows (DESIGN §5); writes a run directory.")
-    p.add_argument("--data", help="dataset file (HDF5 schema 1)")
+    p.add_argument("--data", help="dataset file (HDF5 schema 1 or 2)")
     p.add_argument("--out", required=True, help="run directory to write (e.g. runs/x)")
     p.add_argument("--mode", choices=MODES, help="training mode (default fixed-target)")
     p.add_argument("--preset", choices=tuple(PRESETS), help="UNet preset (default tiny)")

@@ -1,4 +1,7 @@
-"""Training windows from a schema-1 dataset file (DESIGN §3, §8): validation, split by run, normalisation.
+"""Training windows from a dataset file (DESIGN §3, §8): validation, split by run, normalisation.
+
+Both layouts of ``datagen.layout`` read alike: schema 1 (one file) and schema 2 (a root whose virtual
+datasets read the runs from ``<root>.shards/``; ``check_file`` refuses a root whose shard files are missing).
 
     from diffusion.data import load_data
     data = load_data("data/x.h5", history=0, target="auto", val_fraction=0.1, seed=0)
@@ -22,7 +25,8 @@ import h5py
 import numpy as np
 import torch
 
-from datagen.schema import CHANNELS, SCHEMA_VERSION, InputError
+from datagen.layout import missing_shards
+from datagen.schema import CHANNELS, SCHEMA_VERSIONS, InputError
 
 __all__ = ["TARGETS", "WindowDataset", "WindowData", "StepBatchSampler", "channel_names", "load_data", "check_file",
            "stack_batch"]
@@ -59,7 +63,8 @@ class FileInfo:
 
 
 def check_file(path: str | os.PathLike) -> FileInfo:
-    """Check that ``path`` is a whole schema-1 dataset with finite float32 data; raise ``InputError`` if not."""
+    """Check that ``path`` is a whole dataset (schema 1, or a schema-2 root with all its shards) with finite
+    float32 data; raise ``InputError`` if not."""
     path = str(path)
     if not os.path.exists(path):
         raise _fail(path, "no such file")
@@ -77,12 +82,17 @@ def _check_open(path: str, f: h5py.File) -> FileInfo:
     version = f.attrs.get("schema_version")
     if version is None:
         raise _fail(path, "no schema_version attribute; not a dataset from `python -m datagen`")
-    if int(version) != SCHEMA_VERSION:
-        raise _fail(path, f"schema_version {int(version)}, this code reads {SCHEMA_VERSION}")
+    if int(version) not in SCHEMA_VERSIONS:
+        raise _fail(path, f"schema_version {int(version)}, this code reads "
+                          f"{' and '.join(str(v) for v in SCHEMA_VERSIONS)}")
     for name in ("states", "actions", "windows"):
         if name not in f or not isinstance(f[name], h5py.Dataset):
             raise _fail(path, f"no '{name}' dataset (DESIGN §3)")
     names = ["states", "actions", "windows"] + (["setpoints"] if "setpoints" in f else [])
+    missing = missing_shards(f, path)
+    if missing:
+        raise _fail(path, f"{len(missing)} shard file(s) missing, e.g. {missing[0]!r}; a schema-2 root reads its "
+                          f"runs from the .shards folder next to it (move or copy the two together)")
     for name in names:
         if f[name].dtype != np.float32:
             raise _fail(path, f"'{name}' is {f[name].dtype}, expected float32")

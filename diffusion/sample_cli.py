@@ -182,7 +182,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def _arguments(p: argparse.ArgumentParser) -> None:
     d = SampleFileConfig(model="", out="")
     p.add_argument("--model", required=True, help="run directory written by `diffusion train`")
-    p.add_argument("--data", default=None, help="schema-1 dataset whose windows to condition on")
+    p.add_argument("--data", default=None, help="dataset (schema 1 or 2) whose windows to condition on")
     p.add_argument("--known", default=d.known,
                    help="comma-separated known channels, 'none' (unconditional) or 'auto' (all but a; default)")
     p.add_argument("--sampler", choices=SAMPLERS, default=d.sampler)

@@ -41,7 +41,7 @@ class TrainConfig:
     """Everything a training run depends on; stored in run.json["config"]."""
 
     data: str = ""
-    """Dataset file (HDF5 schema 1, DESIGN §3)."""
+    """Dataset file (HDF5 schema 1 or 2, DESIGN §3)."""
     out: str = "runs/x"
     """Run directory to write (DESIGN §4 layout); must not hold a run unless ``resume``."""
     mode: str = "fixed-target"

@@ -36,7 +36,7 @@ class ReportConfig:
     models: tuple[str, ...]
     """Run directories (``python -m diffusion train --out``)."""
     data: str
-    """Held-out schema-1 dataset: its windows for offline scores; its topology, family, dt for the plants."""
+    """Held-out dataset (schema 1 or 2): its windows for offline scores; its topology, family, dt for the plants."""
     out: str = "reports/x"
     """Folder for report.html and metrics.json."""
     episodes: int = 16
@@ -77,7 +77,7 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
     """The ``eval report`` options, one per ``ReportConfig`` field."""
     d = {k: f.default for k, f in ReportConfig.__dataclass_fields__.items()}
     p.add_argument("--model", action="append", required=True, help="run directory (repeat, or comma-separate)")
-    p.add_argument("--data", required=True, help="held-out dataset (HDF5, schema 1): offline windows; plant family")
+    p.add_argument("--data", required=True, help="held-out dataset (HDF5, schema 1 or 2): offline windows; plant family")
     p.add_argument("--out", default=d["out"], help=f"report folder (default {d['out']})")
     p.add_argument("--episodes", type=int, default=d["episodes"], help="closed-loop episodes per plant and scenario")
     p.add_argument("--T", type=int, default=d["T"], help="steps per closed-loop episode")

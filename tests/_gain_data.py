@@ -15,7 +15,7 @@ import numpy as np
 
 from datagen import make_plant
 from datagen.policies import random_actions, rollout
-from datagen.schema import CHANNELS, SCHEMA_VERSION
+from datagen.schema import CHANNELS, SINGLE_FILE_SCHEMA
 
 __all__ = ["write_gain_dataset"]
 
@@ -43,7 +43,7 @@ def write_gain_dataset(path, *, plants: int, runs: int, steps: int, grid: int, s
         f["run_plant"] = np.array(RP, np.int32)
         f["x0"] = np.concatenate(X0).astype(np.float32)
         f.attrs.update({
-            "schema_version": SCHEMA_VERSION, "channels": list(CHANNELS), "N": grid, "T": steps, "dt": 0.1,
+            "schema_version": SINGLE_FILE_SCHEMA, "channels": list(CHANNELS), "N": grid, "T": steps, "dt": 0.1,
             "topology": "independent", "family": "gain", "seed": seed,
             "config": json.dumps({"plants": plants, "runs": runs, "steps": steps, "grid": grid}),
             "versions": json.dumps({}),

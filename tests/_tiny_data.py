@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from datagen.schema import CHANNELS, SCHEMA_VERSION
+from datagen.schema import CHANNELS, SINGLE_FILE_SCHEMA
 
 __all__ = ["write_tiny_dataset", "simulate"]
 
@@ -65,7 +65,7 @@ def write_tiny_dataset(path: str | Path, *, runs: int = 8, steps: int = 12, grid
         f.create_dataset("run_plant", data=np.zeros(runs, np.int32))
         f.create_dataset("x0", data=arr["states"][:, 0].reshape(runs, -1))
         f.attrs.update({
-            "schema_version": SCHEMA_VERSION, "channels": list(CHANNELS), "N": grid, "T": steps, "dt": dt,
+            "schema_version": SINGLE_FILE_SCHEMA, "channels": list(CHANNELS), "N": grid, "T": steps, "dt": dt,
             "topology": "independent", "family": "gain", "seed": seed,
             "config": json.dumps({"tiny": True, "runs": runs, "steps": steps, "grid": grid}),
             "versions": json.dumps({}),

@@ -107,8 +107,8 @@ def not_hdf5(tmp, b):
     return {"data": tmp / "bad.h5"}
 
 
-def schema_v2(tmp, b):
-    return {"data": _data_copy(tmp, b, lambda f: f.attrs.__setitem__("schema_version", 2))}
+def schema_v3(tmp, b):
+    return {"data": _data_copy(tmp, b, lambda f: f.attrs.__setitem__("schema_version", 3))}
 
 
 def float64_states(tmp, b):
@@ -287,7 +287,7 @@ ROWS = [
         "does not exist", "a file where the output folder should be"),
     # diffusion train: bad dataset files
     Row("train-truncated", "diffusion", TRAIN, truncated, "truncated or corrupt", "truncated HDF5 file"),
-    Row("train-schema-v2", "diffusion", TRAIN, schema_v2, "schema_version 2, this code reads 1",
+    Row("train-schema-v3", "diffusion", TRAIN, schema_v3, "schema_version 3, this code reads 1 and 2",
         "dataset of another schema version"),
     Row("train-float64", "diffusion", TRAIN, float64_states, "'states' is float64, expected float32", "wrong dtype"),
     Row("train-short-actions", "diffusion", TRAIN, short_actions,
@@ -332,7 +332,7 @@ ROWS = [
         "unknown sampler"),
     Row("report-unknown-scenario", "eval", (*REPORT[:-1], "zero,ramp"), nothing,
         "unknown scenario 'ramp'; scenarios are zero,constant,varying", "unknown scenario"),
-    Row("report-schema-v2", "eval", REPORT, schema_v2, "schema_version 2, this code reads 1",
+    Row("report-schema-v3", "eval", REPORT, schema_v3, "schema_version 3, this code reads 1 and 2",
         "dataset of another schema version"),
     Row("report-inf", "eval", REPORT, inf_actions, "'actions' holds NaN or Inf (run 1)", "Inf in the data"),
     Row("report-truncated-weights", "eval", REPORT, truncated_weights, "does not match the weights_sha256",

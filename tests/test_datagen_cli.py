@@ -1,6 +1,7 @@
 """``python -m datagen`` as a user runs it: summary, exit codes, one-line errors, SIGKILL safety."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -73,17 +74,18 @@ def test_sigkill_leaves_no_final_file(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "datagen", "--topology", "diffusion", "--grid", "16",
                              "--runs", "200000", "--steps", "50", "--out", str(out), "--shard-runs", "64",
                              "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    folder = tmp_path / "big.h5.shards"
     deadline = time.time() + 60
-    while time.time() < deadline:  # wait until runs are being written to the temporary file
-        tmps = [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
-        if tmps and tmps[0].stat().st_size > 1 << 20:
+    while time.time() < deadline:  # wait until the first shard is complete
+        if folder.is_dir() and any(p.name.startswith("shard-") for p in folder.iterdir()):
             break
         time.sleep(0.05)
     else:
         proc.kill()
-        pytest.fail("generation never started writing")
+        pytest.fail("generation never wrote a shard")
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    assert not out.exists()
-    assert all(p.name.startswith(".big.h5.") and p.name.endswith(".tmp") for p in tmp_path.iterdir())
+    assert not out.exists()  # no root: nothing under the final name
+    assert [p.name for p in tmp_path.iterdir()] == ["big.h5.shards"]
+    assert all(re.fullmatch(r"shard-\d{5}\.h5|\.shard-\d{5}\.h5\.\d+\.tmp", p.name) for p in folder.iterdir())

@@ -122,8 +122,8 @@ def test_compression_keeps_arrays(tmp_path, compression):
     plain = _arrays(generate(_cfg(tmp_path, "n.h5", runs=6))["path"])
     cfg = _cfg(tmp_path, "c.h5", runs=6, compression=compression)
     generate(cfg)
-    with h5py.File(cfg.out, "r") as f:
-        assert f["states"].compression == compression
+    with h5py.File(tmp_path / "c.h5.shards" / "shard-00000.h5", "r") as f:  # the root's states are virtual
+        assert f["states"].compression == compression and f["states"].fletcher32
     packed = _arrays(cfg.out)
     for k in plain:
         assert np.array_equal(plain[k], packed[k]), k
@@ -139,7 +139,8 @@ def test_bad_config_writes_nothing(tmp_path):
     with pytest.raises(InputError, match="exists; pass --overwrite"):
         generate(_cfg(tmp_path))
     generate(_cfg(tmp_path, overwrite=True, seed=9))
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5"]  # no temporary left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5", "d.h5.shards"]  # no temporary left behind
+    assert sorted(p.name for p in (tmp_path / "d.h5.shards").iterdir()) == ["shard-00000.h5"]
 
 
 def test_dask_scheduler_address(tmp_path):

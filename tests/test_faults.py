@@ -2,8 +2,9 @@
 
 What a user would notice, each asserted:
 - a generation killed with SIGKILL (1 or 2 workers) leaves no file under the final name, its workers exit by
-  themselves, and a rerun next to the dead run's temporary file writes the same arrays and attributes as an
-  uninterrupted run (``git_commit`` aside: other commits may land in between);
+  themselves, and a rerun of the same command with another worker count keeps the complete shards untouched,
+  computes the rest and writes the same arrays and attributes as an uninterrupted run (``git_commit``
+  aside: other commits may land in between; ``config`` aside its ``workers``);
 - a training killed with SIGKILL after its first checkpoint, then ``--resume``d, ends with the weights and
   the loss curve of an uninterrupted run;
 - a full disk or a read-only folder gives one clear stderr line and leaves no partial file;
@@ -148,43 +149,61 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_sigkill_during_generation_then_rerun_gives_the_same_file(tmp_path, workers):
+@pytest.mark.parametrize("workers, rerun", [(1, 2), (2, 1)])
+def test_sigkill_during_generation_then_rerun_keeps_complete_shards(tmp_path, workers, rerun, capsys):
+    """Kill a generation, rerun the same command with another worker count: the complete shards are kept (the
+    same files, untouched), only the others are computed, and the dataset equals an uninterrupted run."""
     out = tmp_path / "d.h5"
     argv = ["--topology", "diffusion", "--grid", "8", "--runs", "40", "--steps", "10", "--plants", "2", "--seed", "5",
-            "--policy", "setpoint", "--shard-runs", "2", "--workers", str(workers), "--no-progress", "--out", str(out)]
+            "--policy", "setpoint", "--shard-runs", "2", "--no-progress", "--out", str(out)]
     main = _cli("datagen")
-    assert main(argv) == 0  # the uninterrupted run, at the same path (the config attribute holds it)
-    ref = tmp_path / "ref.h5"
-    os.replace(out, ref)
+    assert main([*argv, "--workers", str(workers)]) == 0  # the uninterrupted run, at the same path
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    for name in ("d.h5", "d.h5.shards"):  # moved together: the root still reads its shards
+        os.replace(tmp_path / name, ref / name)
 
     marks = tmp_path / "marks"
     marks.mkdir()
-    proc = subprocess.Popen([sys.executable, "-c", SLOW_DATAGEN, str(marks), *argv], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    tmp_name = f".d.h5.{proc.pid}.tmp"
-    _wait_for(lambda: len(list(marks.iterdir())) >= 3 * workers and (tmp_path / tmp_name).exists(), 60,
+    folder = tmp_path / "d.h5.shards"
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_DATAGEN, str(marks), *argv, "--workers", str(workers)],
+                            cwd=ROOT, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for(lambda: len(list(marks.iterdir())) >= 3 * workers and len(list(folder.glob("shard-*.h5"))) >= 2, 60,
               "three shards per worker", proc)
     workers_pids = _children(proc.pid)
     assert len(workers_pids) >= (workers if workers > 1 else 0)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    assert not out.exists()  # nothing under the final name
-    assert (tmp_path / tmp_name).stat().st_size > 0  # the dead run's partial file, under its hidden name
+    assert not out.exists()  # no root: nothing under the final name
     _wait_for(lambda: not any(_alive(p) for p in workers_pids), 20, "orphaned workers to exit")
+    complete = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.glob("shard-*.h5")}
+    assert 2 <= len(complete) < 20
 
-    assert main(argv) == 0  # rerun with the dead run's temporary file lying next to it: ignored
-    _assert_same_file(out, ref)
-    names = sorted(p.name for p in tmp_path.iterdir() if p.is_file())
-    assert names == sorted(["d.h5", "ref.h5", tmp_name])  # the leftover is untouched and never read
+    capsys.readouterr()
+    assert main([*argv, "--workers", str(rerun)]) == 0  # the same command, another worker count
+    summary = capsys.readouterr().out
+    assert f"root + 20 shards in {folder}/, {len(complete)} kept from an earlier run" in summary, summary
+    for name, stamp in complete.items():  # kept, not rewritten
+        p = folder / name
+        assert (p.stat().st_ino, p.stat().st_mtime_ns) == stamp, name
+    (xa, aa), (xb, ab) = _file_contents(out), _file_contents(ref / "d.h5")
+    assert sorted(xa) == sorted(xb) and {"states", "actions", "setpoints", "x0", "run_plant", "windows"} <= set(xa)
+    for k in xa:
+        assert xa[k].dtype == xb[k].dtype and np.array_equal(xa[k], xb[k]), k
+    ca, cb = json.loads(aa.pop("@config")), json.loads(ab.pop("@config"))
+    assert {**ca, "workers": 0} == {**cb, "workers": 0} and sorted(aa) == sorted(ab)
+    for k in aa:
+        assert np.array_equal(np.asarray(aa[k]), np.asarray(ab[k])), k
+    assert sorted(p.name for p in folder.iterdir()) == [f"shard-{k:05d}.h5" for k in range(20)]  # no temporaries
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5", "d.h5.shards", "marks", "ref"]
 
 
 def test_a_flipped_bit_in_a_generated_file_is_refused(tmp_path, capsys):
     """Every array datagen writes carries a Fletcher-32 checksum per chunk: one flipped bit in ``states`` (a
     plausible float, invisible to the NaN/shape checks) makes training refuse the file instead of using it."""
     good = tmp_path / "good.h5"
-    assert _cli("datagen")([*GEN[:-1], "--runs", "8", "--out", str(good), "--no-progress"]) == 0
+    assert _cli("datagen")([*GEN[:-1], "--runs", "8", "--out", str(good), "--no-progress", "--single-file"]) == 0
     capsys.readouterr()
     with h5py.File(good, "r") as f:
         assert all(f[n].fletcher32 for n in ("states", "actions", "x0", "run_plant"))
@@ -192,7 +211,7 @@ def test_a_flipped_bit_in_a_generated_file_is_refused(tmp_path, capsys):
     raw = bytearray(good.read_bytes())
     raw[offset + 100] ^= 0x01
     bad = tmp_path / "bad.h5"
-    bad.write_bytes(bytes(raw))
+    bad.write_bytes(bytes(raw))  # (a flipped bit in a shard of a schema-2 root: tests/test_datagen_shards.py)
     code = _cli("diffusion")(["train", "--data", str(bad), "--out", str(tmp_path / "run"), "--steps", "1"])
     line = _one_line(capsys)
     assert code == 2 and "cannot be read, truncated or corrupt" in line, line

@@ -70,7 +70,7 @@ def _bad_file(tmp_path, kind):
     p = write_tiny_dataset(tmp_path / f"{kind}.h5", runs=3, steps=5, grid=4)
     with h5py.File(p, "a") as f:
         if kind == "schema":
-            f.attrs["schema_version"] = 2
+            f.attrs["schema_version"] = 3
         elif kind == "dtype":
             s = f["states"][...]
             del f["states"]
@@ -86,7 +86,7 @@ def _bad_file(tmp_path, kind):
 
 
 @pytest.mark.parametrize("kind, message", [
-    ("schema", "schema_version 2, this code reads 1"),
+    ("schema", "schema_version 3, this code reads 1 and 2"),
     ("dtype", "'states' is float64, expected float32"),
     ("shape", "'actions' has shape (3, 4, 4, 4), expected (3, 5, 4, 4)"),
     ("nan", "'states' holds NaN or Inf (run 1)"),
