@@ -1,25 +1,32 @@
-"""Benchmark of stage 1 (DESIGN §7, issue 2): plant build, windows/s to HDF5, ratio to python-control.
+"""Benchmark of stage 1 (DESIGN §7, issues 2 and 15): plant build, windows/s end to end, scale-out, ratio to
+python-control.
 
 Run::
 
-    python -m datagen.bench            # full: N = 32, T = 100, R = 1,000 per timing, 10,000-run memory check
-    python -m datagen.bench --quick    # under 40 s: fewer runs and repeats
-    python -m datagen.bench --out bench.json
+    python -m datagen.bench --out data/bench/datagen_scale.json   # full: N = 32, T = 100, R = 600 per timing
+    python -m datagen.bench --quick                               # fewer runs, one repeat, no dask
+    python -m eval render                                         # README table: render_datagen_scale
 
-Per topology (``first-order`` cells, N = 32, T = 100) it measures, in this one process:
+Per topology (``first-order`` cells, N = 32, T = 100) it measures, in this one process run:
 
 - ``build_s``: seconds of ``make_plant`` (python-control imported beforehand; the import is timed once).
-- ``wps_none`` / ``wps_lzf``: windows/s of ``generate`` (simulation + HDF5 writing, plant build included)
-  into an uncompressed / lzf file, one worker; ``wps_2w``: two worker processes (full mode only).
+- ``scale`` rows: windows/s of ``generate`` end to end (plant build, simulation, shard files and the root
+  of schema 2) for one worker (in process), a process pool of two, and a running two-worker dask
+  ``LocalCluster`` (``--scheduler``; full mode only), each uncompressed and lzf; the CPU seconds of every
+  process involved (``cpu_s``); the variants interleaved, so a change of load hits all alike. Every
+  variant's arrays are hashed: ``same_arrays`` says they are identical.
 - ``sim_wps``: windows/s of the batched simulator alone (one shard, no file).
 - ``ref_wps``: windows/s of python-control's ``forced_response`` on the same plant, one run of T steps at a
   time. Built with ``interconnect`` (``Plant.to_control``) this plant takes minutes at N = 32, so the
   reference system is ``control.ss`` of the same dense ``Abar, Bbar, Cbar`` (the same matrices: its
   outputs are checked against ours, ``ref_max_rel_err``); ``interconnect`` itself is timed at smaller N.
-- ``ratio`` = ``wps_none / ref_wps`` (end to end, file included) and ``sim_ratio`` = ``sim_wps / ref_wps``.
+- ``ratio`` = ``wps_none / ref_wps`` (one worker, end to end), ``ratio_2w``, ``ratio_dask``, and
+  ``sim_ratio`` = ``sim_wps / ref_wps``; ``speedup_2w`` = two workers / one worker.
 
-Then the peak resident memory of a streaming generation run in a subprocess (R = 10,000 at N = 32 in full
-mode). Every timing is the median of its repeats. The machine is shared: compare ratios, not seconds.
+Then peak resident memory: of a one-process generation of 2,000 runs (``memory``), and of the main process
+and the largest pool worker of two-worker generations of two sizes (``worker_memory``: a worker holds one
+shard, so its peak does not grow with R). Every timing is the median of its repeats. The machine is
+shared: compare ratios measured in the same run, not seconds, and read the load average.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -37,9 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .schema import atomic_path
+from .schema import atomic_path, git_commit
 
-__all__ = ["TOPOLOGIES", "run_bench", "format_table", "main"]
+__all__ = ["TOPOLOGIES", "SCALE", "run_bench", "format_table", "render_datagen_scale", "main"]
 
 TOPOLOGIES = ("mimo", "independent", "diffusion", "random")
 
@@ -69,88 +77,214 @@ def _peak_memory(folder: str, runs: int, N: int, T: int) -> dict:
     """Peak RSS (MiB) of a ``python -m datagen`` generation streaming ``runs`` runs, measured in the child."""
     out = os.path.join(folder, "mem.h5")
     args = ["--topology", "diffusion", "--grid", str(N), "--runs", str(runs), "--steps", str(T), "--seed", "0",
-            "--out", out, "--no-progress"]
+            "--out", out, "--no-progress", "--overwrite"]
     t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-c", _CHILD, *args], capture_output=True, text=True)
     seconds = time.perf_counter() - t0
     kib = [int(line.split()[1]) for line in res.stdout.splitlines() if line.startswith("VMHWM_KIB")]
     if not kib or kib[0] < 0:  # not Linux: fall back to getrusage of children (an upper bound)
         kib = [resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss]
-    size = os.path.getsize(out) if os.path.exists(out) else 0
+    size = sum(p.stat().st_size for p in Path(out + ".shards").glob("*.h5")) if os.path.exists(out) else 0
+    shutil.rmtree(out + ".shards", ignore_errors=True)
     if os.path.exists(out):
+        size += os.path.getsize(out)
         os.remove(out)
     return {"runs": runs, "N": N, "T": T, "returncode": res.returncode, "peak_rss_mib": kib[0] / 1024,
             "seconds": seconds, "file_gib": size / 2**30, "windows_per_s": runs * (T - 1) / seconds,
             "command": "python -m datagen " + " ".join(args).replace(out, "<tmp>/mem.h5")}
 
 
-def run_bench(quick: bool = False) -> dict:
-    """Run the benchmark; returns ``{"rows": [...], "interconnect": [...], "memory": {...}, "notes": [...]}``."""
+SCALE = (("process", 1), ("process", 2), ("dask", 2))
+"""(executor, workers) of the scale-out timings; ``dask`` is a running 2-worker LocalCluster (``--scheduler``)."""
+
+
+def _array_digest(path: str) -> str:
+    """sha256 over the per-run arrays of a dataset (root or single file)."""
+    import hashlib
+
+    import h5py
+
+    h = hashlib.sha256()
+    with h5py.File(path, "r") as f:
+        for name in ("states", "actions", "setpoints", "x0", "run_plant"):
+            if name in f:
+                ds = f[name]
+                for i in range(0, ds.shape[0], 64):
+                    h.update(np.ascontiguousarray(ds[i:i + 64]).tobytes())
+    return h.hexdigest()
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _worker_cpu(client) -> float:
+    return sum(client.run(time.process_time).values()) if client is not None else 0.0
+
+
+def _scale_timing(topology: str, N: int, T: int, runs: int, folder: str, executor: str, workers: int,
+                  compression: str, client) -> dict:
+    """One end-to-end generation (plant build, simulation, shard and root writing): windows/s, CPU seconds
+    of every process involved, and the digest of its arrays."""
     from .generate import GenerateConfig, generate
-    from .plant import make_plant
-    from .policies import random_actions, rollout
     from .shards import _cached_plant
 
+    out = os.path.join(folder, f"{topology}.h5")
+    shutil.rmtree(out + ".shards", ignore_errors=True)  # every timing computes every shard
+    _cached_plant.cache_clear()  # every timing builds its plant again, here and on the dask workers
+    if client is not None:
+        client.run(_cached_plant.cache_clear)
+    cfg = GenerateConfig(topology=topology, grid=N, runs=runs, steps=T, seed=0, workers=workers, out=out,
+                         compression=compression, executor=executor, overwrite=True,
+                         scheduler=client.scheduler.address if client is not None else None)
+    c0, k0, w0 = time.process_time(), _children_cpu(), _worker_cpu(client)
+    summary = generate(cfg)
+    main = time.process_time() - c0
+    workers_cpu = _children_cpu() - k0 + _worker_cpu(client) - w0
+    return {"wps": summary["windows_per_s"], "seconds": summary["seconds"], "cpu_s": main + workers_cpu,
+            "cpu_main_s": main, "cpu_workers_s": workers_cpu, "shards": summary["shards"],
+            "digest": _array_digest(out), "load": os.getloadavg()[0]}
+
+
+def _worker_memory(folder: str, N: int, T: int, sizes: tuple[int, ...]) -> list[dict]:
+    """Peak resident memory of the main process and of the largest pool worker of a 2-worker generation,
+    for several R: bounded by one shard, it does not grow with R."""
+    child = (
+        "import resource, sys\n"
+        "from datagen.__main__ import main\n"
+        "rc = main(sys.argv[1:])\n"
+        "hwm = [l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')]\n"
+        "print('MAIN_KIB', hwm[0] if hwm else -1)\n"
+        "print('WORKER_KIB', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
+        "sys.exit(rc)\n")
+    rows = []
+    for runs in sizes:
+        out = os.path.join(folder, "mem.h5")
+        args = ["--topology", "diffusion", "--grid", str(N), "--runs", str(runs), "--steps", str(T), "--seed", "0",
+                "--workers", "2", "--out", out, "--no-progress", "--overwrite"]
+        res = subprocess.run([sys.executable, "-c", child, *args], capture_output=True, text=True)
+        vals = {line.split()[0]: int(line.split()[1]) for line in res.stdout.splitlines()
+                if line.startswith(("MAIN_KIB", "WORKER_KIB"))}
+        shutil.rmtree(out + ".shards", ignore_errors=True)
+        if os.path.exists(out):
+            os.remove(out)
+        from .generate import GenerateConfig, shard_size
+
+        rows.append({"runs": runs, "workers": 2, "shard_runs": shard_size(GenerateConfig(grid=N, steps=T)),
+                     "returncode": res.returncode, "main_peak_mib": vals.get("MAIN_KIB", -1) / 1024,
+                     "worker_peak_mib": vals.get("WORKER_KIB", -1) / 1024})
+    return rows
+
+
+def run_bench(quick: bool = False) -> dict:
+    """Run the benchmark; returns ``{"rows": [...], "scale": [...], "interconnect": [...], "memory": {...},
+    "worker_memory": [...], "notes": [...]}``."""
+    from .plant import make_plant
+    from .policies import random_actions, rollout
+
     N, T = 32, 100
-    runs = 40 if quick else 1000
-    repeats = 1 if quick else 3
+    runs = 40 if quick else 600
+    repeats = 1 if quick else 2
     t0 = time.perf_counter()
     import control  # timed once: it is a one-off cost of every process that builds plants
 
     import_s = time.perf_counter() - t0
-    rows = []
-    with tempfile.TemporaryDirectory(prefix="datagen-bench-") as folder:
-        for topology in TOPOLOGIES:
-            build_s = _median_time(lambda: make_plant(topology, N, rng=0), repeats)
-            plant = make_plant(topology, N, rng=0)
+    rows, scale = [], []
+    client = cluster = None
+    if not quick:  # a running cluster, as on a real one: its start is not part of a generation
+        from dask.distributed import Client, LocalCluster
 
-            def gen(compression: str, workers: int = 1) -> float:
-                _cached_plant.cache_clear()  # every timing builds its plant again
-                cfg = GenerateConfig(topology=topology, grid=N, runs=runs, steps=T, seed=0, workers=workers,
-                                     out=os.path.join(folder, f"{topology}.h5"), compression=compression,
-                                     overwrite=True)
-                wps = generate(cfg)["windows_per_s"]
-                os.remove(cfg.out)
-                return wps
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+        client.run(lambda: __import__("datagen.generate"))  # workers import the package once, before any timing
+    try:
+        with tempfile.TemporaryDirectory(prefix="datagen-bench-") as folder:
+            for topology in TOPOLOGIES:
+                build_s = _median_time(lambda: make_plant(topology, N, rng=0), repeats)
+                plant = make_plant(topology, N, rng=0)
+                timings: dict[tuple, list[dict]] = {}
+                for _ in range(repeats):  # interleaved, so a change of load hits every variant alike
+                    for compression in ("none", "lzf"):
+                        for executor, workers in SCALE:
+                            if executor == "dask" and client is None:
+                                continue
+                            t = _scale_timing(topology, N, T, runs, folder, executor, workers, compression,
+                                              client if executor == "dask" else None)
+                            timings.setdefault((executor, workers, compression), []).append(t)
+                digests = {t["digest"] for ts in timings.values() for t in ts}
+                for (executor, workers, compression), ts in timings.items():
+                    scale.append({"topology": topology, "executor": executor, "workers": workers,
+                                  "compression": compression, "runs": runs,
+                                  "wps": statistics.median(t["wps"] for t in ts),
+                                  "cpu_s": statistics.median(t["cpu_s"] for t in ts),
+                                  "cpu_main_s": statistics.median(t["cpu_main_s"] for t in ts),
+                                  "cpu_workers_s": statistics.median(t["cpu_workers_s"] for t in ts),
+                                  "shards": ts[0]["shards"],
+                                  "load": statistics.median(t["load"] for t in ts)})
 
-            wps_none = statistics.median(gen("none") for _ in range(repeats))
-            wps_lzf = statistics.median(gen("lzf") for _ in range(repeats))
-            wps_2w = None if quick else statistics.median(gen("none", 2) for _ in range(repeats))
-            rng = np.random.default_rng(0)
-            B = 64
-            x0 = plant.reset(B, rng)
-            acts = np.stack([random_actions(rng, T, N) for _ in range(B)])
-            sim_s = _median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), repeats + 1)
-            ref = control.ss(plant.Abar.toarray(), plant.Bbar.toarray(), plant.Cbar.toarray(),
-                             np.zeros((N * N, N * N)), plant.dt)
-            timepts = np.arange(T + 1) * plant.dt
-            u = np.concatenate([acts[0].reshape(T, -1), np.zeros((1, N * N))]).T.astype(float)
-            ref_s = _median_time(lambda: control.forced_response(ref, timepts, u, x0[0]), repeats + 1)
-            ref_out = control.forced_response(ref, timepts, u, x0[0]).outputs.T
-            ours, _ = rollout(plant, x0[:1], T, actions=acts[:1])
-            err = float(np.abs(ours.reshape(T + 1, -1) - ref_out).max() / np.abs(ref_out).max())
-            ref_wps = (T - 1) / ref_s
-            sim_wps = B * (T - 1) / sim_s
-            rows.append({"topology": topology, "n_x": plant.n_x, "build_s": build_s, "wps_none": wps_none,
-                         "wps_lzf": wps_lzf, "wps_2w": wps_2w, "sim_wps": sim_wps, "ref_wps": ref_wps,
-                         "ratio": wps_none / ref_wps, "sim_ratio": sim_wps / ref_wps, "ref_max_rel_err": err})
-            print(f"{topology}: build {build_s:.2f} s, {wps_none:,.0f} windows/s, ratio {wps_none / ref_wps:.0f}x",
-                  file=sys.stderr, flush=True)
-        inter = []
-        for n_ic in ((8,) if quick else (8, 16)):
-            p = make_plant("diffusion", n_ic, rng=0)
-            inter.append({"N": n_ic, "subsystems": p.K, "interconnect_s": _median_time(p.to_control, 1)})
-        memory = _peak_memory(folder, 100 if quick else 10_000, N, T)
+                def wps(executor, workers, compression):
+                    ts = timings.get((executor, workers, compression))
+                    return statistics.median(t["wps"] for t in ts) if ts else None
+
+                rng = np.random.default_rng(0)
+                B = 64
+                x0 = plant.reset(B, rng)
+                acts = np.stack([random_actions(rng, T, N) for _ in range(B)])
+                sim_s = _median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), repeats + 1)
+                ref = control.ss(plant.Abar.toarray(), plant.Bbar.toarray(), plant.Cbar.toarray(),
+                                 np.zeros((N * N, N * N)), plant.dt)
+                timepts = np.arange(T + 1) * plant.dt
+                u = np.concatenate([acts[0].reshape(T, -1), np.zeros((1, N * N))]).T.astype(float)
+                ref_s = _median_time(lambda: control.forced_response(ref, timepts, u, x0[0]), repeats + 1)
+                ref_out = control.forced_response(ref, timepts, u, x0[0]).outputs.T
+                ours, _ = rollout(plant, x0[:1], T, actions=acts[:1])
+                err = float(np.abs(ours.reshape(T + 1, -1) - ref_out).max() / np.abs(ref_out).max())
+                ref_wps = (T - 1) / ref_s
+                sim_wps = B * (T - 1) / sim_s
+                w1, w2, wd = wps("process", 1, "none"), wps("process", 2, "none"), wps("dask", 2, "none")
+                # on an idle 2-core machine the wall time of two workers is about the main process's CPU time plus
+                # that of the busier worker (ceil(S/2) of S shards); here other sessions take most of the cores
+                t1, t2 = timings[("process", 1, "none")], timings[("process", 2, "none")]
+                S = t2[0]["shards"]
+                busy = statistics.median(t["cpu_main_s"] + t["cpu_workers_s"] * ((S + 1) // 2) / S for t in t2)
+                projected = statistics.median(t["cpu_s"] for t in t1) / busy
+                rows.append({"topology": topology, "n_x": plant.n_x, "build_s": build_s, "wps_none": w1,
+                             "wps_lzf": wps("process", 1, "lzf"), "wps_2w": w2, "wps_2w_lzf": wps("process", 2, "lzf"),
+                             "wps_dask": wd, "wps_dask_lzf": wps("dask", 2, "lzf"), "speedup_2w": w2 / w1,
+                             "projected_speedup_2w": projected,
+                             "sim_wps": sim_wps, "ref_wps": ref_wps, "ratio": w1 / ref_wps, "ratio_2w": w2 / ref_wps,
+                             "ratio_dask": None if wd is None else wd / ref_wps, "sim_ratio": sim_wps / ref_wps,
+                             "same_arrays": len(digests) == 1, "ref_max_rel_err": err})
+                print(f"{topology}: build {build_s:.2f} s, {w1:,.0f} windows/s (1 worker), {w2:,.0f} (2 workers), "
+                      f"ratio {w1 / ref_wps:.0f}x / {w2 / ref_wps:.0f}x, same arrays {len(digests) == 1}",
+                      file=sys.stderr, flush=True)
+            inter = []
+            for n_ic in ((8,) if quick else (8, 16)):
+                p = make_plant("diffusion", n_ic, rng=0)
+                inter.append({"N": n_ic, "subsystems": p.K, "interconnect_s": _median_time(p.to_control, 1)})
+            memory = _peak_memory(folder, 100 if quick else 2000, N, T)
+            worker_memory = [] if quick else _worker_memory(folder, N, T, (200, 1200))
+    finally:
+        if client is not None:
+            client.close()
+            cluster.close()
     notes = [
         f"python-control import: {import_s:.2f} s (once per process; not in build_s).",
         "ref: control.forced_response on control.ss(dense Abar, Bbar, Cbar) of the same plant, one run at a "
         "time; Plant.to_control() (interconnect) takes too long at N=32, see 'interconnect'.",
-        f"wps_*: generate() with {runs} runs x {T} steps, plant build and HDF5 writing included; "
-        f"median of {repeats}.",
+        f"wps_*: generate() with {runs} runs x {T} steps end to end (plant build, simulation, shard files, root); "
+        f"median of {repeats}, variants interleaved; 2w: a process pool of 2; dask: a running 2-worker "
+        "LocalCluster (--scheduler; its start is not timed, each timing rebuilds the plants on the workers).",
+        "cpu_s: CPU seconds of every process of a timing (main, pool workers, dask workers).",
         f"load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores.",
     ]
-    return {"N": N, "T": T, "runs": runs, "repeats": repeats, "rows": rows, "interconnect": inter,
-            "memory": memory, "notes": notes}
+    return {"N": N, "T": T, "runs": runs, "repeats": repeats, "seed": 0, "cpu_count": os.cpu_count(),
+            "config": {"topologies": list(TOPOLOGIES), "family": "first-order", "policy": "random", "N": N, "T": T,
+                       "runs": runs, "repeats": repeats, "scale": [list(v) for v in SCALE],
+                       "compressions": ["none", "lzf"]},
+            "rows": rows, "scale": scale, "interconnect": inter, "memory": memory, "worker_memory": worker_memory,
+            "notes": notes}
 
 
 def format_table(rows: list[dict]) -> str:
@@ -170,19 +304,89 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines + ["  ".join(v.ljust(w) for v, w in zip(row, width)) for row in cells])
 
 
+def render_datagen_scale(data: dict) -> str:
+    """README block ``datagen_scale`` from the JSON of ``python -m datagen.bench`` (or the ``datagen`` stage of
+    ``python -m eval bench``): windows/s end to end per topology and variant, ratios, and readings."""
+    data = data.get("stages", {}).get("datagen", data)
+    rows, runs, N, T = data["rows"], data["runs"], data["N"], data["T"]
+
+    def f(v, fmt="{:,.0f}"):
+        return "–" if v is None else fmt.format(v)
+
+    lines = [f"N = {N}, T = {T}, {runs} runs per timing, median of {data['repeats']}, end to end (plant build, "
+             "simulation, shard files, root):", "",
+             "| topology | build s | 1 worker | 2 workers | dask (2) | 1 worker lzf | 2 workers lzf | dask lzf | "
+             "simulator only | python-control | ratio 1 / 2 workers / dask | 2 workers ÷ 1 | same arrays |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ratios = " / ".join(f(r.get(k), "{:.0f}×") for k in ("ratio", "ratio_2w", "ratio_dask"))
+        lines.append(f"| {r['topology']} | {r['build_s']:.2f} | {f(r['wps_none'])} | {f(r['wps_2w'])} | "
+                     f"{f(r.get('wps_dask'))} | {f(r['wps_lzf'])} | {f(r.get('wps_2w_lzf'))} | "
+                     f"{f(r.get('wps_dask_lzf'))} | {f(r['sim_wps'])} | {f(r['ref_wps'])} | {ratios} | "
+                     f"{f(r['speedup_2w'], '{:.2f}×')} | {'yes' if r.get('same_arrays') else 'NO'} |")
+    speed_ok = [r["topology"] for r in rows if r["speedup_2w"] >= 1.5]
+    best = {r["topology"]: max(v for v in (r["ratio"], r["ratio_2w"], r.get("ratio_dask")) if v is not None)
+            for r in rows}
+    diff = next((r for r in rows if r["topology"] == "diffusion"), None)
+    cpu = {(s["topology"], s["executor"], s["workers"], s["compression"]): s for s in data.get("scale", [])}
+    lines.append("")
+    if diff is not None:
+        c1, c2 = cpu.get(("diffusion", "process", 1, "none")), cpu.get(("diffusion", "process", 2, "none"))
+        cpu_note = (f" (CPU seconds of all processes: {c1['cpu_s']:.2f} with one worker, {c2['cpu_s']:.2f} with two)"
+                    if c1 and c2 else "")
+        lines.append(f"- Two workers ÷ one at diffusion, wall clock: {diff['speedup_2w']:.2f}× (target ≥ 1.5×)"
+                     f"{cpu_note}; ≥ 1.5× in {len(speed_ok)} of {len(rows)} topologies.")
+        if diff.get("projected_speedup_2w") is not None:
+            proj = [r["topology"] for r in rows if (r.get("projected_speedup_2w") or 0) >= 1.5]
+            lines.append(f"- Projected for an idle 2-core machine from those CPU seconds (main process + the busier "
+                         f"worker; not a wall-clock measurement): {diff['projected_speedup_2w']:.2f}× at diffusion, "
+                         f"≥ 1.5× in {len(proj)} of {len(rows)} topologies ("
+                         + ", ".join(f"{r['topology']} {r['projected_speedup_2w']:.2f}×" for r in rows) + ").")
+    lines.append(f"- End to end ≥ 100× python-control with one worker in {sum(r['ratio'] >= 100 for r in rows)} of "
+                 f"{len(rows)} topologies, with the best variant in {sum(v >= 100 for v in best.values())} of "
+                 f"{len(rows)} (" + ", ".join(f"{t} {v:.0f}×" for t, v in best.items()) + ").")
+    lines.append(f"- Identical arrays for every worker count and executor in "
+                 f"{sum(bool(r.get('same_arrays')) for r in rows)} of {len(rows)} topologies.")
+    wm = data.get("worker_memory") or []
+    if wm:
+        lines.append("- Peak memory of the largest pool worker (2 workers, diffusion): " + ", ".join(
+            f"{m['worker_peak_mib']:.0f} MiB at R = {m['runs']:,}" for m in wm)
+            + f" (one shard = {wm[0]['shard_runs']} runs); main process "
+            + ", ".join(f"{m['main_peak_mib']:.0f} MiB" for m in wm) + ".")
+    mem = data.get("memory")
+    if mem:
+        lines.append(f"- One process, R = {mem['runs']:,}: peak resident memory {mem['peak_rss_mib']:.0f} MiB, "
+                     f"{mem['file_gib']:.2f} GiB written.")
+    inter = data.get("interconnect") or []
+    if inter:
+        lines.append("- python-control's own `interconnect` of the grid takes " + ", ".join(
+            f"{i['interconnect_s']:.2f} s at N = {i['N']}" for i in inter) + " (the reference uses `control.ss` "
+            "of the same dense matrices).")
+    loads = [s["load"] for s in data.get("scale", [])]
+    if loads:
+        lines.append(f"- Load average during the timings: {min(loads):.1f}–{max(loads):.1f} on "
+                     f"{data.get('cpu_count', '?')} cores (other jobs share the machine).")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m datagen.bench [--quick] [--out JSON]``."""
     ap = argparse.ArgumentParser(prog="python -m datagen.bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="fewer runs and repeats (under 40 s)")
+    ap.add_argument("--quick", action="store_true", help="fewer runs, one repeat, no dask")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
     tmp = atomic_path(args.out) if args.out else None  # a bad folder fails before minutes of measuring
     t0 = time.perf_counter()
     res = run_bench(quick=args.quick)
     res["wall_seconds"] = time.perf_counter() - t0
+    from .schema import package_versions
+
+    res.update(versions=package_versions(), git_commit=git_commit(),
+               command="python -m datagen.bench" + (" --quick" if args.quick else ""))
     print("\n" + format_table(res["rows"]))
     print("\n" + format_table(res["interconnect"]))
     print("\n" + format_table([res["memory"]]))
+    print("\n" + format_table(res["worker_memory"]))
     for note in res["notes"]:
         print("- " + note)
     print(f"({res['wall_seconds']:.1f} s)")

@@ -25,6 +25,13 @@ def test_bench_quick_writes_json_with_positive_ratios(tmp_path, capsys):
     assert all(isinstance(v, float) and math.isfinite(v) and v > 0 for v in ratios)
     printed = capsys.readouterr().out
     assert "== datagen" in printed and "== closedloop" in printed
+    # issue 15: one worker and a pool of two give identical arrays; the README block renders from this JSON
+    assert all(r["same_arrays"] is True and r["speedup_2w"] > 0 for r in dg)
+    from datagen.bench import render_datagen_scale
+
+    table = render_datagen_scale(res)
+    assert table.count("| yes |") == 4 and "| diffusion |" in table
+    assert "Identical arrays for every worker count and executor in 4 of 4 topologies" in table
 
 
 @pytest.mark.slow
