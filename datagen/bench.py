@@ -23,7 +23,7 @@ Per topology (``first-order`` cells, N = 32, T = 100) it measures, in this one p
 - ``ratio`` = ``wps_none / ref_wps`` (one worker, end to end), ``ratio_2w``, ``ratio_dask``, and
   ``sim_ratio`` = ``sim_wps / ref_wps``; ``speedup_2w`` = two workers / one worker.
 
-Then peak resident memory: of a one-process generation of 2,000 runs (``memory``), and of the main process
+Then peak resident memory: of a one-process generation of 1,000 runs (``memory``), and of the main process
 and the largest pool worker of two-worker generations of two sizes (``worker_memory``: a worker holds one
 shard, so its peak does not grow with R). Every timing is the median of its repeats. The machine is
 shared: compare ratios measured in the same run, not seconds, and read the load average.
@@ -177,7 +177,7 @@ def _worker_memory(folder: str, N: int, T: int, sizes: tuple[int, ...]) -> list[
     return rows
 
 
-def run_bench(quick: bool = False) -> dict:
+def run_bench(quick: bool = False, repeats: int | None = None) -> dict:
     """Run the benchmark; returns ``{"rows": [...], "scale": [...], "interconnect": [...], "memory": {...},
     "worker_memory": [...], "notes": [...]}``."""
     from .plant import make_plant
@@ -185,7 +185,7 @@ def run_bench(quick: bool = False) -> dict:
 
     N, T = 32, 100
     runs = 40 if quick else 600
-    repeats = 1 if quick else 2
+    repeats = repeats or (1 if quick else 2)
     t0 = time.perf_counter()
     import control  # timed once: it is a one-off cost of every process that builds plants
 
@@ -263,8 +263,8 @@ def run_bench(quick: bool = False) -> dict:
             for n_ic in ((8,) if quick else (8, 16)):
                 p = make_plant("diffusion", n_ic, rng=0)
                 inter.append({"N": n_ic, "subsystems": p.K, "interconnect_s": _median_time(p.to_control, 1)})
-            memory = _peak_memory(folder, 100 if quick else 2000, N, T)
-            worker_memory = [] if quick else _worker_memory(folder, N, T, (200, 1200))
+            memory = _peak_memory(folder, 100 if quick else 1000, N, T)
+            worker_memory = [] if quick else _worker_memory(folder, N, T, (200, 800))
     finally:
         if client is not None:
             client.close()
@@ -373,16 +373,18 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m datagen.bench [--quick] [--out JSON]``."""
     ap = argparse.ArgumentParser(prog="python -m datagen.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer runs, one repeat, no dask")
+    ap.add_argument("--repeats", type=int, default=None, help="timings per variant (default 2; 1 with --quick)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
     args = ap.parse_args(argv)
     tmp = atomic_path(args.out) if args.out else None  # a bad folder fails before minutes of measuring
     t0 = time.perf_counter()
-    res = run_bench(quick=args.quick)
+    res = run_bench(quick=args.quick, repeats=args.repeats)
     res["wall_seconds"] = time.perf_counter() - t0
     from .schema import package_versions
 
     res.update(versions=package_versions(), git_commit=git_commit(),
-               command="python -m datagen.bench" + (" --quick" if args.quick else ""))
+               command="python -m datagen.bench" + (" --quick" if args.quick else "")
+               + (f" --repeats {args.repeats}" if args.repeats else ""))
     print("\n" + format_table(res["rows"]))
     print("\n" + format_table(res["interconnect"]))
     print("\n" + format_table([res["memory"]]))

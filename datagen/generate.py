@@ -216,7 +216,7 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
 
     try:
         with runner:  # workers start (and fork) before any file is opened
-            if out.exists() and (not cfg.single_file or _is_sharded(out)):
+            if out.exists() and _is_sharded(out):
                 out.unlink()  # --overwrite (validated): no root may read shards while they are replaced
             folder.mkdir(exist_ok=True)
             if progress is not None:
