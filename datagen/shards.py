@@ -2,8 +2,8 @@
 
 A shard is a contiguous range of runs ``[start, stop)``; shard k is written by whoever computes it
 (``make_shard``: this process, a pool worker or a dask worker) as ``<out>.shards/shard-<k>.h5``, so no
-array travels back to the main process (``datagen.layout`` describes the files). Everything random about run r comes from its own
-seed, ``SeedSequence(seed, spawn_key=(1, r))`` (the r-th child of the root's second child, as
+array travels back to the main process (``datagen.layout`` describes the files). Everything random about
+run r comes from its own seed, ``SeedSequence(seed, spawn_key=(1, r))`` (the r-th child of the root's second child, as
 ``SeedSequence(seed).spawn(2)[1].spawn(R)[r]``), and plant p from ``SeedSequence(seed, spawn_key=(0, p))``.
 Shard boundaries are fixed by the config, never by the worker count, so the arrays are identical with any
 number of workers and with either executor.
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import signal
+from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from functools import lru_cache
 from multiprocessing import get_all_start_methods, get_context
@@ -42,11 +43,27 @@ def run_seed(seed: int, r: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed, spawn_key=(1, r))
 
 
+@contextmanager
+def _one_blas_thread() -> Iterator[None]:
+    """One BLAS thread in the block. OpenBLAS's dense products round an edge column differently with another
+    thread count, and dask workers run with one thread (its nanny sets OMP_NUM_THREADS=1) while a plain
+    process uses every core: plants and shards are computed with one thread everywhere, so the arrays are
+    the same whoever computes them."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # a dependency of scikit-learn; without it, thread counts are left alone
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 @lru_cache(maxsize=8)
 def _cached_plant(spec: tuple, p: int) -> Plant:
     (topology, N, family, block, dt, coupling, boundary, rescale, seed) = spec
-    return make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
-                      rescale_coupling=rescale, rng=np.random.default_rng(plant_seed(seed, p)))
+    with _one_blas_thread():
+        return make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
+                          rescale_coupling=rescale, rng=np.random.default_rng(plant_seed(seed, p)))
 
 
 def build_plant(cfg: dict, p: int) -> Plant:
@@ -113,8 +130,8 @@ def make_shard(cfg: dict, k: int, start: int, stop: int, target: ShardTarget) ->
     """Task of one worker: make shard k in ``target.folder`` hold runs ``start … stop-1`` of ``cfg``.
 
     A shard already there is kept when ``layout.shard_is_complete`` (same key and range, every checksum
-    valid); otherwise the runs are simulated (``simulate_shard``) and written (``layout.write_shard``,
-    write-then-rename). ``target.folder`` is absolute: on a cluster it must be on a filesystem every worker
+    valid); otherwise the runs are simulated (``simulate_shard``, one BLAS thread) and written
+    (``layout.write_shard``, write-then-rename). ``target.folder`` is absolute: on a cluster it must be on a filesystem every worker
     sees at the same path.
 
     Returns
@@ -126,7 +143,9 @@ def make_shard(cfg: dict, k: int, start: int, stop: int, target: ShardTarget) ->
     path = os.path.join(target.folder, shard_name(k))
     if shard_is_complete(path, cfg, target.key, start, stop, target.n_x):
         return {"k": k, "start": start, "stop": stop, "bytes": os.path.getsize(path), "computed": False}
-    nbytes = write_shard(target, k, simulate_shard(cfg, start, stop), cfg)
+    with _one_blas_thread():
+        shard = simulate_shard(cfg, start, stop)
+    nbytes = write_shard(target, k, shard, cfg)
     return {"k": k, "start": start, "stop": stop, "bytes": nbytes, "computed": True}
 
 

@@ -129,6 +129,20 @@ def test_corrupt_shard_is_refused_and_recomputed_alone(tmp_path):
     _assert_same(_arrays(out), _arrays(tmp_path / "x.h5"))
 
 
+@pytest.mark.slow  # about 10 CPU-seconds: a LocalCluster of two worker processes
+def test_dask_worker_processes_give_the_arrays_of_a_plain_process_mimo(tmp_path):
+    """Dask worker processes run one BLAS thread (their nanny sets OMP_NUM_THREADS=1), a plain process one
+    per core. Before shards ran with one BLAS thread everywhere, run 420 of this dense mimo config came out
+    5e-10 apart; the arrays must not depend on where a shard ran."""
+    from dask.distributed import LocalCluster
+
+    kw = dict(topology="mimo", grid=32, runs=600, steps=5, plants=1, seed=0, shard_runs=40, policy="random")
+    plain = generate(_cfg(tmp_path / "plain.h5", **kw))
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        dk = generate(_cfg(tmp_path / "dask.h5", executor="dask", scheduler=cluster.scheduler_address, **kw))
+    _assert_same(_arrays(plain["path"]), _arrays(dk["path"]))
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
