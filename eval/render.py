@@ -38,6 +38,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
+    "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 
