@@ -49,6 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=_D.seed, help="root seed")
     p.add_argument("--out", required=True, help="output HDF5 file (its folder must exist)")
     p.add_argument("--family", default=_D.family, metavar="{" + ",".join(FAMILIES) + "}", help="cell family")
+    p.add_argument("--max-order", type=int, default=_D.max_order, help="random family: largest cell order")
+    p.add_argument("--gain-range", type=float, nargs=2, default=_D.gain_range, metavar=("LOW", "HIGH"),
+                   help="random family: |DC gain| range, log-uniform")
+    p.add_argument("--sign", default=_D.sign, metavar="{positive,mixed}", help="random family: gain sign")
+    p.add_argument("--feedthrough", type=float, default=_D.feedthrough, metavar="P",
+                   help="random family: share of cells with feedthrough D != 0")
     p.add_argument("--policy", default=_D.policy, metavar="{" + ",".join(POLICIES) + "}", help="excitation policy")
     p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(SCENARIOS) + "}",
                    help="setpoint scenario of the setpoint policy")
@@ -78,7 +84,8 @@ def config_from_args(args: argparse.Namespace) -> GenerateConfig:
     """The ``GenerateConfig`` of parsed arguments."""
     return GenerateConfig(
         topology=args.topology, grid=args.grid, runs=args.runs, steps=args.steps, plants=args.plants,
-        seed=args.seed, out=args.out, family=args.family, policy=args.policy, scenario=args.scenario,
+        seed=args.seed, out=args.out, family=args.family, max_order=args.max_order,
+        gain_range=tuple(args.gain_range), sign=args.sign, feedthrough=args.feedthrough, policy=args.policy, scenario=args.scenario,
         noise=args.noise, smooth_sigma=args.smooth_sigma, dt=args.dt, coupling=args.coupling,
         boundary=args.boundary, rescale_coupling=args.rescale_coupling, subsystem_block=args.subsystem_block,
         input_block=args.input_block, state_block=args.state_block, compression=args.compression,

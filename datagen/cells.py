@@ -13,7 +13,11 @@ Families (continuous-time transfer functions, DC gain ``g``):
 - ``second-order``: ``g w^2 / (s^2 + 2 z w s + w^2)``, damping ``z ~ U(0.3, 1.2)``, natural frequency
   ``w ~ U(1, 5)`` rad/s, ``g ~ U(0.5, 2)``.
 
-Gains are positive by design, so a cell's sign is the same everywhere; the DESIGN §8 remark that a start
+- ``random``: random stable SISO systems of order 1-3 with real and complex poles, DC gain of either sign
+  over a wide log-uniform range, optional feedthrough (``datagen.random_cells``, its own module; its
+  docstring defines what windows mean when D != 0).
+
+Gains of the first three families are positive by design, so a cell's sign is the same everywhere; the DESIGN §8 remark that a start
 does not identify a gain still holds for its magnitude.
 
 Example::
@@ -49,8 +53,8 @@ __all__ = [
     "stack_cells",
 ]
 
-FAMILIES: tuple[str, ...] = ("first-order", "gain", "second-order")
-"""Cell families every SISO topology accepts."""
+FAMILIES: tuple[str, ...] = ("first-order", "gain", "second-order", "random")
+"""Cell families every SISO topology accepts (``random``: ``datagen.random_cells``, SISO topologies only)."""
 
 GAIN_RANGE: tuple[float, float] = (0.5, 2.0)
 """Range of the DC gain ``g`` of a cell."""
@@ -127,8 +131,11 @@ def continuous_cell(family: str, params: dict[str, np.ndarray], k: int) -> contr
     return control.ss([[0.0, 1.0], [-w * w, -2.0 * z * w]], [[0.0], [1.0]], [[g * w * w, 0.0]], [[0.0]])
 
 
-def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> list[control.StateSpace]:
+def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator, options=None) -> list[control.StateSpace]:
     """``K`` random stable SISO cells of ``family``, discretised with ZOH at sampling time ``dt``.
+
+    ``options`` (a ``datagen.random_cells.RandomCellOptions`` or a dict of its fields) applies to the
+    ``random`` family only, whose cells come from ``datagen.random_cells``.
 
     Returns
     -------
@@ -139,6 +146,13 @@ def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> li
 
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if family == "random":
+        from .random_cells import RandomCellOptions, random_cell_systems
+
+        opts = options if isinstance(options, RandomCellOptions) else RandomCellOptions(**(options or {}))
+        return random_cell_systems(K, dt, rng, opts)
+    if options:
+        raise InputError(f"cell options {sorted(options)} apply to the random family only, not {family!r}")
     params = cell_parameters(family, K, rng)
     return [control.c2d(continuous_cell(family, params, k), dt, method="zoh") for k in range(K)]
 
@@ -161,6 +175,8 @@ def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random
 
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if family == "random":
+        raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     if family == "second-order":
         n_states = max(2, n_states // 2 * 2)
         z, w = rng.uniform(0.3, 1.2, n_states // 2), rng.uniform(1.0, 5.0, n_states // 2)

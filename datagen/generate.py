@@ -65,7 +65,15 @@ class GenerateConfig:
     out: str = "data/datagen.h5"
     """Output HDF5 path; its folder must exist."""
     family: str = "first-order"
-    """Cell family: first-order, gain or second-order."""
+    """Cell family: first-order, gain, second-order or random (``datagen.random_cells``)."""
+    max_order: int = 3
+    """``random`` family: largest cell order (each cell uniform over 1 … max_order)."""
+    gain_range: tuple[float, float] = (0.07, 20.0)
+    """``random`` family: range of |DC gain|, log-uniform."""
+    sign: str = "mixed"
+    """``random`` family: gain sign, positive or mixed (± with equal odds)."""
+    feedthrough: float = 0.0
+    """``random`` family: share of cells with direct feedthrough D != 0 (see datagen.random_cells)."""
     policy: str = "random"
     """Excitation: random (uniform), smooth (Gaussian-smoothed in time) or setpoint (oracle + noise)."""
     scenario: str = "constant"
@@ -126,6 +134,13 @@ def validate(cfg: GenerateConfig) -> None:
         check_block(getattr(cfg, name), cfg.grid, name.replace("_", " "))
     if cfg.topology == "random" and cfg.grid // cfg.subsystem_block < 2:
         raise InputError("the random topology needs at least 2 subsystems per side (grid / subsystem block >= 2)")
+    if cfg.family == "random":
+        from .random_cells import RandomCellOptions
+
+        RandomCellOptions(max_order=cfg.max_order, gain_range=tuple(cfg.gain_range), sign=cfg.sign,
+                          feedthrough=cfg.feedthrough)
+        if cfg.topology == "mimo":
+            raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     if not cfg.dt > 0 or cfg.noise < 0 or not cfg.smooth_sigma > 0:
         raise InputError("dt and smooth_sigma must be > 0 and noise >= 0")
     out = Path(cfg.out)

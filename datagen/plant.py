@@ -218,6 +218,7 @@ def make_plant(
     boundary: str = "periodic",
     rescale_coupling: bool = False,
     mimo_states: int | None = None,
+    cell_options=None,
     rng=None,
 ) -> Plant:
     """Build a random stable N×N grid plant.
@@ -241,6 +242,9 @@ def make_plant(
         If the coupled grid is unstable, scale the coupling down (with a warning) instead of raising.
     mimo_states : int, optional
         State size of the ``mimo`` system (default ``min(4 N, (N/b)²)``, even).
+    cell_options : dict or RandomCellOptions, optional
+        Options of the ``random`` family (``datagen.random_cells.RandomCellOptions``: max_order, gain_range,
+        sign, feedthrough); refused for other families.
     rng : int, numpy.random.Generator or None
         Seed or generator for every random draw.
 
@@ -268,6 +272,8 @@ def make_plant(
     rng = np.random.default_rng(rng)
     side = N // b
     coupling = DEFAULT_COUPLING[topology] if coupling is None else float(coupling)
+    if family == "random" and topology == "mimo":
+        raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     if topology == "mimo":
         n_states = mimo_states or max(2, min(4 * N, side * side) // 2 * 2)
         systems = [mimo_system(family, side * side, int(n_states), dt, rng)]
@@ -275,7 +281,7 @@ def make_plant(
         radius = float(np.abs(np.linalg.eigvals(np.asarray(systems[0].A))).max())  # stable by construction
         return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=W, radius=radius,
                      stability=f"stable (spectral radius {radius:.4f})")
-    systems = cell_systems(family, side * side, dt, rng)
+    systems = cell_systems(family, side * side, dt, rng, cell_options)
     W_unit = coupling_matrix(topology, side, 1.0, rng, boundary=boundary)
     cell_A, cell_B, cell_C, _ = stack_cells(systems)
     if topology == "independent":

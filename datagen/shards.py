@@ -40,16 +40,25 @@ def run_seed(seed: int, r: int) -> np.random.SeedSequence:
 
 @lru_cache(maxsize=8)
 def _cached_plant(spec: tuple, p: int) -> Plant:
-    (topology, N, family, block, dt, coupling, boundary, rescale, seed) = spec
+    (topology, N, family, block, dt, coupling, boundary, rescale, seed, options) = spec
     return make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
-                      rescale_coupling=rescale, rng=np.random.default_rng(plant_seed(seed, p)))
+                      rescale_coupling=rescale, cell_options=dict(options) if options else None,
+                      rng=np.random.default_rng(plant_seed(seed, p)))
 
 
 def build_plant(cfg: dict, p: int) -> Plant:
     """Plant p of a generation config (a ``GenerateConfig`` as dict), built once per process."""
     spec = (cfg["topology"], cfg["grid"], cfg["family"], cfg["subsystem_block"], cfg["dt"], cfg["coupling"],
-            cfg["boundary"], cfg["rescale_coupling"], cfg["seed"])
+            cfg["boundary"], cfg["rescale_coupling"], cfg["seed"], _cell_options(cfg))
     return _cached_plant(spec, p)
+
+
+def _cell_options(cfg: dict):
+    """The ``random`` family's options of a config as a hashable tuple of items (None for other families)."""
+    if cfg.get("family") != "random":
+        return None
+    return (("max_order", cfg.get("max_order", 3)), ("gain_range", tuple(cfg.get("gain_range", (0.07, 20.0)))),
+            ("sign", cfg.get("sign", "mixed")), ("feedthrough", cfg.get("feedthrough", 0.0)))
 
 
 def shard_ranges(runs: int, shard_runs: int) -> Iterator[tuple[int, int]]:
