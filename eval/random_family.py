@@ -1,0 +1,48 @@
+"""README table of issue 18's measurement (``scripts/random_family.py`` -> ``data/results/random_family.json``).
+
+    from eval.random_family import render_random_family
+    print(render_random_family(json.load(open("data/results/random_family.json"))))
+
+A pure function of the committed JSON: a markdown table (rows = controllers, columns = scenarios; cell = mean
+over training seeds of the median band reward, in brackets the ratio to the one-step oracle with its 95%
+bootstrap interval) and one-line readings computed from the numbers.
+"""
+
+from __future__ import annotations
+
+__all__ = ["render_random_family"]
+
+_DDPM = "ddpm (no plant knowledge)"
+
+
+def _cell(v: dict) -> str:
+    lo, hi = v["ratio_ci95"]
+    return f"{v['mean']:.3f} ({v['ratio']:.2f} [{lo:.2f}, {hi:.2f}])"
+
+
+def render_random_family(data: dict) -> str:
+    """Markdown table and readings of ``data`` (the JSON ``scripts/random_family.py`` writes)."""
+    scen = data["scenarios"]
+    names = list(next(iter(scen.values())))
+    cols = list(scen)
+    prot = data["protocol"]
+    lines = [f"| controller | {' | '.join(cols)} |", "|---|" + "---|" * len(cols)]
+    for n in names:
+        lines.append(f"| {n} | " + " | ".join(_cell(scen[c][n]) for c in cols) + " |")
+    pid = next((n for n in names if n.startswith("pid")), None)
+    rls = next((n for n in names if n.startswith("rls")), None)
+    reads = []
+    if _DDPM in names:
+        hit = [c for c in cols if scen[c][_DDPM]["ratio"] >= 0.9]
+        reads.append(f"DDPM >= 0.9x oracle in {len(hit)} of {len(cols)} scenarios"
+                     + (f" ({', '.join(hit)})" if hit else "") + ".")
+        if pid:
+            above = [c for c in cols if scen[c][_DDPM]["mean"] >= scen[c][pid]["mean"]]
+            reads.append(f"DDPM at least as good as PID given the sign in {len(above)} of {len(cols)} scenarios.")
+        if rls:
+            above = [c for c in cols if scen[c][_DDPM]["mean"] >= scen[c][rls]["mean"]]
+            reads.append(f"DDPM at least as good as the model-free RLS baseline in {len(above)} of {len(cols)}.")
+    setting = (f"{prot['split']} split (plant seed {prot['plant_seed']}, episode seed {prot['episode_seed']}), "
+               f"{prot['plants']} plants x {prot['episodes']} episodes, T = {prot['T']}, "
+               f"{prot['training_seeds']} DDPM training seeds.")
+    return "\n".join(lines) + "\n\n" + setting + " " + " ".join(reads) + "\n"
