@@ -43,7 +43,7 @@ from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, band_reward, make
 from .schema import InputError
 from .setpoints import make_setpoints, reachable_range
 
-__all__ = ["OBS_CHANNELS", "BAND_FRACTION", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
+__all__ = ["OBS_CHANNELS", "BAND_FRACTION", "REWARDS", "INITIAL_STATES", "DRAFT_ENV_KWARGS", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
            "register_envs", "SetpointWrapper"]
 
 OBS_CHANNELS: tuple[str, ...] = ("a_prev", "s_prev", "s", "sp_next")
@@ -53,9 +53,24 @@ BAND_FRACTION: float = 0.05
 """Half-width of the reward band as a fraction of the setpoint range ``2 * reach`` (DESIGN §6)."""
 
 
-def single_cell_plant(family: str, dt: float, rng) -> Plant:
+REWARDS: tuple[str, ...] = ("band", "three-tier")
+"""``LTIEnv`` rewards: eq. 8 (1 in the band, else 0.1) or the draft environment's 1 / 0.5 / 0 tiers."""
+
+INITIAL_STATES: tuple[str, ...] = ("rest", "random")
+"""``LTIEnv`` initial states: at rest under a random constant action, or that plus a random state offset."""
+
+DRAFT_ENV_KWARGS: dict[str, Any] = {"family": "random", "resample_plant": True, "dt": 10 / 249,
+                                    "cell_options": {"max_order": 3, "gain_range": (0.07, 20.0), "sign": "mixed",
+                                                     "feedthrough": 1 / 6},
+                                    "initial_state": "random", "reward": "three-tier", "terminate_outside": 2.0}
+"""``LTIEnv`` keyword arguments of the draft's setpoint LTI environment (issue 18): a fresh random cell each
+reset (order <= 3, |gain| 0.07-20 of either sign, feedthrough in 1 of 6), dt = 10/249 s, a random initial
+state, the three-tier reward and termination once |s| leaves twice the reachable range."""
+
+
+def single_cell_plant(family: str, dt: float, rng, cell_options=None) -> Plant:
     """A 1×1 ``Plant`` holding one SISO cell of ``family`` (``make_plant`` wants N >= 2), built the same way."""
-    systems = cell_systems(family, 1, float(dt), np.random.default_rng(rng))
+    systems = cell_systems(family, 1, float(dt), np.random.default_rng(rng), cell_options)
     return Plant(N=1, topology="independent", family=family, dt=dt, block=1, systems=systems,
                  W=sparse.csr_matrix((1, 1)))
 
@@ -173,8 +188,19 @@ class LTIEnv(gym.Env):
         ``linspace(-1, 1, n_actions)``. ``a_{t-1}`` in the observation is always the applied value.
     normalize : bool
         Divide ``s_{t-1}, s_t, sp_{t+1}`` of the observation by the cell's reach (the reward is unaffected).
+    cell_options : dict, optional
+        Options of the ``random`` family (``datagen.random_cells.RandomCellOptions``: max_order, gain_range,
+        sign, feedthrough).
+    initial_state : {"rest", "random"}
+        ``rest``: at rest under a random constant action (``Plant.reset``); ``random``: that plus a random state
+        offset moving ``s_0`` by up to half the reachable range.
+    reward : {"band", "three-tier"}
+        ``band``: eq. 8 (1 within the band ``0.05 * 2 * reach`` of the setpoint, else 0.1); ``three-tier``: the
+        draft environment's 1 inside the band D, 0.5 inside 2D, else 0.
+    terminate_outside : float, optional
+        Terminate (``terminated=True``) once ``|s| > terminate_outside * reach`` (out of the envelope); None: never.
 
-    ``info`` holds ``setpoint`` (the ``sp_{t+1}`` the reward was computed against, at reset the next one),
+    ``DRAFT_ENV_KWARGS`` sets all of these as the draft's environment has them. ``info`` holds ``setpoint`` (the ``sp_{t+1}`` the reward was computed against, at reset the next one),
     ``in_band``, ``reach`` and ``tol``. ``reset(options=...)`` may fix ``"x0"`` (n_x,) and ``"setpoint"``
     (a scalar or the schedule ``sp_0 ... sp_{horizon+2}``).
     """
@@ -183,10 +209,19 @@ class LTIEnv(gym.Env):
 
     def __init__(self, family: str = "first-order", mode: str = "constant", horizon: int = 200, *,
                  dt: float = 0.1, plant_seed: int = 0, resample_plant: bool = False,
-                 n_actions: int | None = None, normalize: bool = False):
+                 n_actions: int | None = None, normalize: bool = False, cell_options: dict | None = None,
+                 initial_state: str = "rest", reward: str = "band", terminate_outside: float | None = None):
         _check_mode(mode)
+        if initial_state not in INITIAL_STATES:
+            raise InputError(f"unknown initial state {initial_state!r}; choose one of {', '.join(INITIAL_STATES)}")
+        if reward not in REWARDS:
+            raise InputError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
+        if terminate_outside is not None and not terminate_outside > 0:
+            raise InputError(f"terminate_outside must be > 0 (a multiple of the reach), got {terminate_outside}")
         self.family, self.dt, self.resample_plant = family, float(dt), bool(resample_plant)
-        self._runs = _SetpointRuns(single_cell_plant(family, dt, plant_seed), mode, horizon,
+        self.cell_options = dict(cell_options) if cell_options else None
+        self.initial_state, self.reward_kind, self.terminate_outside = initial_state, reward, terminate_outside
+        self._runs = _SetpointRuns(single_cell_plant(family, dt, plant_seed, self.cell_options), mode, horizon,
                                    normalize)
         self._runs.allocate(1)
         if n_actions is None:
@@ -220,9 +255,17 @@ class LTIEnv(gym.Env):
         super().reset(seed=seed)
         if self.resample_plant:
             runs = self._runs
-            plant = single_cell_plant(self.family, self.dt, self.np_random)
+            plant = single_cell_plant(self.family, self.dt, self.np_random, self.cell_options)
             self._runs = _SetpointRuns(plant, runs.mode, runs.horizon, runs.normalize)
             self._runs.allocate(1)
+        if self.initial_state == "random" and not (options and "x0" in options):
+            plant = self._runs.plant
+            x0 = plant.reset(1, self.np_random)[0]
+            offset = self.np_random.standard_normal(plant.n_x)
+            ds = abs(float((plant.Cbar @ offset)[0]))
+            if ds > 0:
+                x0 = x0 + offset * (0.5 * float(self._runs.reach[0, 0]) * self.np_random.uniform() / ds)
+            options = {**(options or {}), "x0": x0}
         self._runs.restart(np.array([0]), self.np_random, options)
         return self._runs.observe()[0].ravel(), self._info(float(self._runs.sp[0, 2, 0, 0]))
 
@@ -237,7 +280,14 @@ class LTIEnv(gym.Env):
         cell_reward, truncated = self._runs.advance(np.array([0]), np.full((1, 1, 1), a))
         reward = float(cell_reward[0, 0, 0])
         info = {**self._info(sp_next), "in_band": reward == 1.0}
-        return self._runs.observe()[0].ravel(), reward, False, bool(truncated[0]), info
+        s1, tol, reach = float(self._runs.s[0, 0, 0]), float(self._runs.tol[0, 0]), float(self._runs.reach[0, 0])
+        if self.reward_kind == "three-tier":
+            err = abs(s1 - sp_next)
+            reward = 1.0 if err <= tol else 0.5 if err <= 2.0 * tol else 0.0
+        terminated = self.terminate_outside is not None and abs(s1) > self.terminate_outside * reach
+        if terminated:
+            self._runs.k[0] = self._runs.horizon  # the episode is over: step() now asks for reset()
+        return self._runs.observe()[0].ravel(), reward, bool(terminated), bool(truncated[0]) and not terminated, info
 
 
 class LTIGridVectorEnv(VectorEnv):

@@ -3,6 +3,7 @@
     python -m eval report --model runs/x --data data/y.h5 --out reports/x   # report.html + metrics.json
     python -m eval demo [--out reports/demo]       # generate -> train tiny -> evaluate -> report (README's main command)
     python -m eval bench [--quick] [--only datagen,train,control,closedloop] [--out bench.json]
+    python -m eval serve --controller {ddpm,rls,pid,bang-bang,zero} [--model RUN] [--gain G]   # JSON lines
 """
 
 from __future__ import annotations
@@ -41,6 +42,14 @@ def _demo(args) -> int:
     return 0
 
 
+def _serve(args) -> int:
+    from .serve import ServeConfig, serve
+
+    cfg = ServeConfig(controller=args.controller, model=args.model, gain=args.gain, kp=args.kp, ki=args.ki,
+                      kd=args.kd, samples=args.samples, steps=args.steps, probe=args.probe, seed=args.seed)
+    return serve(cfg)
+
+
 class _OneLineParser(argparse.ArgumentParser):
     """Usage errors as ``InputError``: one line on stderr and exit code 2, not argparse's usage block."""
 
@@ -72,6 +81,22 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--train-steps", type=int, default=None, help="override the demo's training steps")
     d.set_defaults(func=_demo)
+
+    from .serve import SERVE_CONTROLLERS, ServeConfig
+
+    sd = ServeConfig()
+    v = sub.add_parser("serve", help="a controller over JSON lines on stdin/stdout (eval.serve)")
+    v.add_argument("--controller", default=sd.controller, metavar="{" + ",".join(SERVE_CONTROLLERS) + "}")
+    v.add_argument("--model", default=None, help="run folder of a trained DDPM (--controller ddpm)")
+    v.add_argument("--gain", type=float, default=None, help="plant DC gain (pid, bang-bang: its sign and size)")
+    v.add_argument("--kp", type=float, default=sd.kp)
+    v.add_argument("--ki", type=float, default=sd.ki)
+    v.add_argument("--kd", type=float, default=sd.kd)
+    v.add_argument("--samples", type=int, default=sd.samples, help="ddpm: samples per action")
+    v.add_argument("--steps", type=int, default=sd.steps, help="ddpm: DDIM steps")
+    v.add_argument("--probe", type=float, default=sd.probe, help="ddpm/rls: episode-start probe action")
+    v.add_argument("--seed", type=int, default=sd.seed)
+    v.set_defaults(func=_serve)
     return p
 
 

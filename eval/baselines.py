@@ -39,8 +39,24 @@ def _out(a, shape) -> np.ndarray:
     return np.clip(np.asarray(a, dtype=np.float32).reshape(shape), -1.0, 1.0)
 
 
+def _lti_gain(system) -> float:
+    """DC gain of a SISO python-control LTI system (continuous or discrete; ``for_plant`` of any LTI)."""
+    import control
+
+    if not isinstance(system, control.LTI):
+        raise TypeError(f"for_plant wants a datagen Plant or a python-control LTI system, got {type(system).__name__}")
+    if system.ninputs != 1 or system.noutputs != 1:
+        raise ValueError(f"for_plant needs a SISO system, got {system.noutputs}x{system.ninputs}")
+    g = float(np.real(np.asarray(control.dcgain(system))).reshape(-1)[0])
+    if not np.isfinite(g) or g == 0:
+        raise ValueError(f"the system's DC gain is {g}: its reachable range is not finite and non-zero")
+    return g
+
+
 def _gain_sign(plant) -> np.ndarray:
-    """(N, N) sign of each pixel's own steady-state gain; cells with zero gain get +1."""
+    """(N, N) sign of each pixel's own steady-state gain (cells with zero gain get +1); a scalar for an LTI."""
+    if not hasattr(plant, "Cbar"):
+        return np.asarray(np.sign(_lti_gain(plant)))
     from datagen.setpoints import dc_gain
 
     g = np.diag(dc_gain(plant)).reshape(plant.N, plant.N)
@@ -48,6 +64,9 @@ def _gain_sign(plant) -> np.ndarray:
 
 
 def _reach(plant) -> np.ndarray:
+    """(N, N) setpoint half-range of each cell; for a python-control LTI, |DC gain| (a scalar)."""
+    if not hasattr(plant, "Cbar"):
+        return np.asarray(abs(_lti_gain(plant)))
     from datagen.setpoints import reachable_range
 
     return np.asarray(reachable_range(plant), dtype=np.float64)
@@ -97,6 +116,7 @@ class BangBangController:
         self.gain_sign = None if gain_sign is None else np.asarray(gain_sign, dtype=np.float64)
 
     def for_plant(self, plant) -> "BangBangController":
+        """Bind to a ``Plant`` or to any SISO python-control LTI system (its DC gain's sign)."""
         return BangBangController(_gain_sign(plant))
 
     def reset(self, batch: int) -> None:
@@ -141,6 +161,7 @@ class PIDController:
         return {"kp": self.kp, "ki": self.ki, "kd": self.kd}
 
     def for_plant(self, plant) -> "PIDController":
+        """Bind to a ``Plant`` or to any SISO python-control LTI system (sign and |DC gain| as the reach)."""
         return PIDController(self.kp, self.ki, self.kd, gain_sign=_gain_sign(plant), reach=_reach(plant))
 
     def reset(self, batch: int) -> None:

@@ -135,7 +135,9 @@ def main(argv=None) -> int:
                     f"{args.plants} held-out plants x {args.episodes} episodes, T = 50",
                     f"{len(args.seeds)} training seeds of the DDPM (baselines are deterministic: one run)"],
             "not_met": ["recipe chosen without a validation sweep (one affordable recipe, declared in advance)",
-                        "tiny preset, short training and 1 DDIM-10 sample: an affordable setting, not a tuned one"],
+                        "tiny preset, short training and 1 DDIM-10 sample: an affordable setting, not a tuned one"]
+                       + ([f"only {len(args.seeds)} training seeds (protocol: >= 3), for the CPU budget"]
+                          if len(args.seeds) < 3 else []),
         },
         "scenarios": scen,
         "seconds": time.perf_counter() - t_start,
