@@ -105,6 +105,9 @@ def _data_info(path: str) -> dict:
     for key, arg in (("coupling", "coupling"), ("boundary", "boundary"), ("subsystem_block", "block")):
         if cfg.get(key) is not None:
             plant_kwargs[arg] = cfg[key]
+    if attrs.get("family") == "random":  # the random family's options (datagen.random_cells), as generated
+        plant_kwargs["cell_options"] = {k: cfg[k] for k in ("max_order", "gain_range", "sign", "feedthrough")
+                                        if k in cfg}
     missing = [k for k in ("topology", "family", "N") if k not in attrs]
     if missing:
         raise InputError(f"{path}: no {missing[0]!r} attribute; the report needs a dataset from `python -m datagen`")
