@@ -65,6 +65,8 @@ class ProbeController:
 class RLSController:
     """Model-free adaptive one-step inverse: per-cell RLS on an ARX(2, 2) model, then solve it for the setpoint.
 
+    Outputs are divided by a per-cell unit fixed at the episode's first call (the largest of ``|s_t|``,
+    ``|s_{t-1}|``, ``|sp_{t+1}|`` then), so the actions do not depend on the gain's sign or size.
     Regressor of the prediction of ``s_{t+1}``: ``phi_t = [s_t, s_{t-1}, a_t, a_{t-1}, 1]``; the model is
     updated with ``(phi_{t-1}, s_t)`` at each call, then ``a_t = (sp_{t+1} - th . phi_t|_{a_t=0}) / th_a`` clipped.
     While ``|th_a|`` is below ``1e-6`` times the scale of the observed outputs (nothing identified yet) the
@@ -105,8 +107,13 @@ class RLSController:
             self._theta = np.zeros((M, 5))
             self._P = np.broadcast_to(self.p0 * np.eye(5), (M, 5, 5)).copy()
             self._prev = None
-            self._scale = np.maximum(np.abs(s), 1e-12)
+            # unit of each cell's outputs, fixed at the episode's first call: makes the estimate (and so the
+            # actions) exactly invariant to the gain's sign and size, which the prior theta = 0 would not be
+            self._unit = np.maximum(np.abs(s), np.maximum(np.abs(s_prev), np.abs(sp)))
+            self._unit = np.where(self._unit > 0, self._unit, 1.0)
+            self._scale = np.ones(M)
             self._calls = 0
+        s, s_prev, sp = s / self._unit, s_prev / self._unit, sp / self._unit
         self._calls += 1
         self._scale = np.maximum(self._scale, np.abs(s))
         if self._prev is not None:

@@ -80,6 +80,8 @@ def main(argv=None) -> int:
     from eval.tuning import tune_pid
 
     torch.set_num_threads(1)
+    # provenance taken now, at the start: the commit whose code this run imported
+    prov = provenance(0, {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds})
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -141,7 +143,7 @@ def main(argv=None) -> int:
         },
         "scenarios": scen,
         "seconds": time.perf_counter() - t_start,
-        **provenance(0, {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds}),
+        **prov,
     }
     out = Path(args.out)
     tmp = atomic_path(out)
