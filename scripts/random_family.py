@@ -2,7 +2,7 @@
 the one-step oracle, PID / bang-bang given the gain's sign and the model-free RLS baseline, on held-out cells.
 
     export OMP_NUM_THREADS=1
-    nice -n 10 python scripts/random_family.py --out data/results/random_family.json          # ~12 CPU-min
+    nice -n 10 python scripts/random_family.py --seeds 0 1 2 --steps 600      # ~14 CPU-min
     python -c "import json; from eval.random_family import render_random_family as r; \\
                print(r(json.load(open('data/results/random_family.json'))))"
 
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(ROOT / "data/results/random_family.json"))
     p.add_argument("--work", default=str(ROOT / "runs/random_family"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--steps", type=int, default=800, help="training steps per model")
+    p.add_argument("--steps", type=int, default=600, help="training steps per model")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
     args = p.parse_args(argv)
