@@ -17,7 +17,8 @@ Families (continuous-time transfer functions, DC gain ``g``):
   over a wide log-uniform range, optional feedthrough (``datagen.random_cells``, its own module; its
   docstring defines what windows mean when D != 0).
 
-Gains of the first three families are positive by design, so a cell's sign is the same everywhere; the DESIGN §8 remark that a start
+Gains of the first three families are positive by design, so a cell's sign is the same everywhere (not so in
+``random``, whose sign every gain-aware baseline reads off the plant); the DESIGN §8 remark that a start
 does not identify a gain still holds for its magnitude.
 
 Example::

@@ -43,8 +43,8 @@ from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, band_reward, make
 from .schema import InputError
 from .setpoints import make_setpoints, reachable_range
 
-__all__ = ["OBS_CHANNELS", "BAND_FRACTION", "REWARDS", "INITIAL_STATES", "DRAFT_ENV_KWARGS", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
-           "register_envs", "SetpointWrapper"]
+__all__ = ["OBS_CHANNELS", "BAND_FRACTION", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
+           "register_envs", "SetpointWrapper", "REWARDS", "INITIAL_STATES", "DRAFT_ENV_KWARGS"]
 
 OBS_CHANNELS: tuple[str, ...] = ("a_prev", "s_prev", "s", "sp_next")
 """Observation entries/channels in order: ``a_{t-1}, s_{t-1}, s_t, sp_{t+1}`` (draft eq. 4)."""
@@ -200,7 +200,9 @@ class LTIEnv(gym.Env):
     terminate_outside : float, optional
         Terminate (``terminated=True``) once ``|s| > terminate_outside * reach`` (out of the envelope); None: never.
 
-    ``DRAFT_ENV_KWARGS`` sets all of these as the draft's environment has them. ``info`` holds ``setpoint`` (the ``sp_{t+1}`` the reward was computed against, at reset the next one),
+    ``DRAFT_ENV_KWARGS`` sets all of these as the draft's environment has them.
+
+    ``info`` holds ``setpoint`` (the ``sp_{t+1}`` the reward was computed against, at reset the next one),
     ``in_band``, ``reach`` and ``tol``. ``reset(options=...)`` may fix ``"x0"`` (n_x,) and ``"setpoint"``
     (a scalar or the schedule ``sp_0 ... sp_{horizon+2}``).
     """
