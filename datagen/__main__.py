@@ -21,7 +21,7 @@ from .cli_errors import run_cli
 from .cells import FAMILIES
 from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate
 from .policies import POLICIES
-from .setpoints import SCENARIOS
+from .setpoints import ALL_SCENARIOS
 from .topology import TOPOLOGIES
 from .schema import InputError
 
@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feedthrough", type=float, default=_D.feedthrough, metavar="P",
                    help="random family: share of cells with feedthrough D != 0")
     p.add_argument("--policy", default=_D.policy, metavar="{" + ",".join(POLICIES) + "}", help="excitation policy")
-    p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(SCENARIOS) + "}",
+    p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(ALL_SCENARIOS) + "}",
                    help="setpoint scenario of the setpoint policy")
     p.add_argument("--noise", type=float, default=_D.noise, help="exploration noise std of the setpoint policy")
     p.add_argument("--smooth-sigma", type=float, default=_D.smooth_sigma, help="time smoothing (steps), smooth policy")
