@@ -40,6 +40,14 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
     "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
+    "issue12_large_test": (("data/results/issue12_large_test.json",), "eval.render_issue12:render_issue12"),
+    "issue12_n8_test": (("data/results/issue12_n8_test.json",), "eval.render_issue12:render_issue12"),
+    "issue12_n8_regression_unet_test": (("data/results/issue12_n8_regression_unet_test.json",), "eval.render_issue12:render_issue12"),
+    "issue12_second_order_validation": (("data/results/issue12_second_order_validation.json",), "eval.render_issue12:render_issue12"),
+    "issue12_first_order16_validation": (("data/results/issue12_first_order16_validation.json",), "eval.render_issue12:render_issue12"),
+    "issue12_diffusion_per_cell_validation": (("data/results/issue12_diffusion_per_cell_validation.json",), "eval.render_issue12:render_issue12"),
+    "issue12_noisy_target_validation": (("data/results/issue12_noisy_target_validation.json",), "eval.render_issue12:render_issue12"),
+    "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 
