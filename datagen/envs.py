@@ -15,6 +15,18 @@ Conventions (contract of the datagen package): the band of cell k is ``|s - sp| 
 ``x0 = plant.reset(...)`` and the probe action ``a_0 = 0``, so the first observation is
 ``[0, s_0, s_1, sp_2]`` and the agent acts from t = 1 on, like every controller of ``eval``.
 
+Plant switching (issue 16): ``switch_at=K`` (constructor, or ``reset(options={"switch_at": K, "switch":
+"redraw"|"gain-flip"|"scale", "switch_share": ..., "switch_scale": ...})``) replaces the plant at time K of
+every episode, exactly as ``eval.closedloop.ClosedLoopConfig(switch_at=K)`` does: the step from ``s_K`` to
+``s_{K+1}`` (the agent's K-th action) is the first one the switched plant makes, from the carried-over state
+(``datagen.switching``); post-switch setpoints it cannot reach are clipped, and rewards after the switch use
+its band. The switched plant is drawn from the env's generator at each ``reset()`` call (``LTIEnv``: one per
+episode, after any plant resample; ``LTIGrid-v0``: one for all sub-environments, kept by their autoresets and
+by a ``reset_mask`` reset that names no switch option).
+Reset options hold for that call and the autoresets after it; the constructor's values are the defaults.
+Observations are still normalised by the original reach; ``info["switched"]`` says whether the step just
+taken ran on the switched plant.
+
 Example::
 
     import gymnasium as gym
@@ -42,6 +54,7 @@ from .plant import Plant, make_plant
 from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, band_reward, make_setpoint_cartpole
 from .schema import InputError
 from .setpoints import make_setpoints, reachable_range
+from .switching import check_switch, switch_plant, switched_setpoints
 
 __all__ = ["OBS_CHANNELS", "BAND_FRACTION", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
            "register_envs", "SetpointWrapper"]
@@ -81,6 +94,32 @@ class _SetpointRuns:
         self.reach = np.asarray(reachable_range(plant), dtype=np.float64)  # (N, N)
         self.tol = BAND_FRACTION * 2.0 * self.reach
         self.batch = 0
+        self.switch_at: int | None = None
+        self.switched: Plant | None = None
+        self.changed: np.ndarray | None = None
+
+    _SWITCH_KEYS = ("switch_at", "switch", "switch_share", "switch_scale")
+
+    def set_switch(self, settings: dict[str, Any], rng: np.random.Generator) -> None:
+        """Switch settings of the episodes to come (``switch_at`` None: none); draws the switched plant."""
+        K = settings.get("switch_at")
+        if K is None:
+            self.switch_at, self.switched, self.changed = None, None, None
+            return
+        kind, share, scale = settings.get("switch", "gain-flip"), settings.get("switch_share", 0.5), \
+            settings.get("switch_scale", 0.5)
+        check_switch(kind, share, scale)
+        if int(K) != K or not 1 <= int(K) <= self.horizon:
+            raise InputError(f"switch_at must be an integer in [1, horizon] = [1, {self.horizon}], got {K}")
+        self.switch_at = int(K)
+        self.switched, self.changed = switch_plant(self.plant, kind, rng, share=share, scale=scale)
+        self.tol_switched = BAND_FRACTION * 2.0 * np.asarray(reachable_range(self.switched), dtype=np.float64)
+
+    def after_switch(self, rows=slice(None)) -> np.ndarray:
+        """(len(rows),) bool: whose next step (from time t = k + 1) runs on the switched plant."""
+        if self.switch_at is None:
+            return np.zeros(np.arange(self.batch)[rows].size, dtype=bool)
+        return self.k[rows] + 1 >= self.switch_at
 
     def allocate(self, batch: int) -> None:
         N = self.plant.N
@@ -98,9 +137,10 @@ class _SetpointRuns:
         """
         n, N = rows.size, self.plant.N
         options = options or {}
-        unknown = set(options) - {"x0", "setpoint", "reset_mask"}
+        unknown = set(options) - {"x0", "setpoint", "reset_mask"} - set(self._SWITCH_KEYS)
         if unknown:
-            raise InputError(f"unknown reset option {sorted(unknown)[0]!r}; options are x0, setpoint, reset_mask")
+            raise InputError(f"unknown reset option {sorted(unknown)[0]!r}; options are x0, setpoint, reset_mask, "
+                             + ", ".join(self._SWITCH_KEYS))
         if "x0" in options:
             x0 = np.broadcast_to(np.asarray(options["x0"], dtype=np.float64), (n, self.plant.n_x)).copy()
         else:
@@ -115,6 +155,8 @@ class _SetpointRuns:
                 # make_setpoints scales each field to peak 0.9 reach, which for one cell leaves only +-0.9
                 # reach; a random amplitude makes the constant setpoint uniform in [-0.9, 0.9] reach
                 sp = sp * rng.uniform(0.0, 1.0, (n, 1, 1, 1))
+        if self.switched is not None:
+            sp = switched_setpoints(sp, self.switch_at, self.switched)
         x1, s1 = self.plant.step(x0, np.zeros((n, self.plant.N, self.plant.N)))
         self.x[rows] = x1
         self.s_prev[rows] = self.plant.output(x0)
@@ -126,9 +168,19 @@ class _SetpointRuns:
     def advance(self, rows: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Apply actions ``a`` (len(rows), N, N) to ``rows``; return per-cell eq. 8 rewards and truncations."""
         a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
-        x1, s1 = self.plant.step(self.x[rows], a)
+        post = self.after_switch(rows)
+        if post.any():  # rows past the switch step on the switched plant, with its band
+            x1, s1 = np.empty_like(self.x[rows]), np.empty_like(self.s[rows])
+            tol = np.broadcast_to(self.tol, s1.shape).copy()
+            for plant, m in ((self.plant, ~post), (self.switched, post)):
+                if m.any():
+                    x1[m], s1[m] = plant.step(self.x[rows][m], a[m])
+            tol[post] = self.tol_switched
+        else:
+            x1, s1 = self.plant.step(self.x[rows], a)
+            tol = self.tol
         sp_next = self.sp[rows, self.k[rows] + 2]  # sp_{t+1}, t = k + 1
-        cell_reward = band_reward(s1, sp_next, self.tol)
+        cell_reward = band_reward(s1, sp_next, tol)
         self.x[rows] = x1
         self.s_prev[rows], self.s[rows], self.a_prev[rows] = self.s[rows], s1, a
         self.k[rows] += 1
@@ -173,22 +225,27 @@ class LTIEnv(gym.Env):
         ``linspace(-1, 1, n_actions)``. ``a_{t-1}`` in the observation is always the applied value.
     normalize : bool
         Divide ``s_{t-1}, s_t, sp_{t+1}`` of the observation by the cell's reach (the reward is unaffected).
+    switch_at, switch, switch_share, switch_scale
+        Plant switch at time K of every episode (module docstring; None: no switch), kind, share, scale.
 
     ``info`` holds ``setpoint`` (the ``sp_{t+1}`` the reward was computed against, at reset the next one),
-    ``in_band``, ``reach`` and ``tol``. ``reset(options=...)`` may fix ``"x0"`` (n_x,) and ``"setpoint"``
-    (a scalar or the schedule ``sp_0 ... sp_{horizon+2}``).
+    ``in_band``, ``reach`` and ``tol`` (of the plant that made the step), ``switched``. ``reset(options=...)``
+    may fix ``"x0"`` (n_x,) and ``"setpoint"`` (a scalar or the schedule ``sp_0 ... sp_{horizon+2}``) and
+    the switch settings (``"switch_at"``, ``"switch"``, ``"switch_share"``, ``"switch_scale"``).
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, family: str = "first-order", mode: str = "constant", horizon: int = 200, *,
                  dt: float = 0.1, plant_seed: int = 0, resample_plant: bool = False,
-                 n_actions: int | None = None, normalize: bool = False):
+                 n_actions: int | None = None, normalize: bool = False, switch_at: int | None = None,
+                 switch: str = "gain-flip", switch_share: float = 0.5, switch_scale: float = 0.5):
         _check_mode(mode)
         self.family, self.dt, self.resample_plant = family, float(dt), bool(resample_plant)
         self._runs = _SetpointRuns(single_cell_plant(family, dt, plant_seed), mode, horizon,
                                    normalize)
         self._runs.allocate(1)
+        self._switch_defaults = _switch_settings(switch_at, switch, switch_share, switch_scale, self._runs.horizon)
         if n_actions is None:
             self.levels = None
             self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
@@ -205,16 +262,20 @@ class LTIEnv(gym.Env):
 
     @property
     def plant(self) -> Plant:
-        """The single-cell plant of the current episode."""
-        return self._runs.plant
+        """The single-cell plant in force for the next step (the switched one from time ``switch_at`` on)."""
+        runs = self._runs
+        return runs.switched if runs.switched is not None and runs.after_switch()[0] else runs.plant
 
     @property
     def state(self) -> np.ndarray:
         """(n_x,) copy of the cell's state x_t, for controllers that need it (oracle, LQR)."""
         return self._runs.x[0].copy()
 
-    def _info(self, sp: float) -> dict[str, Any]:
-        return {"setpoint": sp, "reach": float(self._runs.reach[0, 0]), "tol": float(self._runs.tol[0, 0])}
+    def _info(self, sp: float, switched: bool = False) -> dict[str, Any]:
+        plant = self._runs.switched if switched else self._runs.plant
+        tol = self._runs.tol_switched if switched else self._runs.tol
+        return {"setpoint": sp, "reach": float(np.asarray(reachable_range(plant))[0, 0]) if switched
+                else float(self._runs.reach[0, 0]), "tol": float(tol[0, 0]), "switched": bool(switched)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
@@ -223,6 +284,7 @@ class LTIEnv(gym.Env):
             plant = single_cell_plant(self.family, self.dt, self.np_random)
             self._runs = _SetpointRuns(plant, runs.mode, runs.horizon, runs.normalize)
             self._runs.allocate(1)
+        self._runs.set_switch(_switch_options(self._switch_defaults, options, self._runs.horizon), self.np_random)
         self._runs.restart(np.array([0]), self.np_random, options)
         return self._runs.observe()[0].ravel(), self._info(float(self._runs.sp[0, 2, 0, 0]))
 
@@ -234,9 +296,10 @@ class LTIEnv(gym.Env):
         else:
             a = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
         sp_next = float(self._runs.sp[0, self._runs.k[0] + 2, 0, 0])
+        switched = bool(self._runs.after_switch()[0])
         cell_reward, truncated = self._runs.advance(np.array([0]), np.full((1, 1, 1), a))
         reward = float(cell_reward[0, 0, 0])
-        info = {**self._info(sp_next), "in_band": reward == 1.0}
+        info = {**self._info(sp_next, switched), "in_band": reward == 1.0}
         return self._runs.observe()[0].ravel(), reward, False, bool(truncated[0]), info
 
 
@@ -265,6 +328,9 @@ class LTIGridVectorEnv(VectorEnv):
         Declared in ``metadata["autoreset_mode"]``.
     plant_kwargs : dict, optional
         Extra keyword arguments of ``make_plant`` (e.g. ``coupling``).
+    switch_at, switch, switch_share, switch_scale
+        Plant switch at time K of every episode (module docstring; None: no switch), kind, share, scale.
+        ``switched_plant`` and ``changed`` (N, N) bool hold the plant switched to and the cells it changed.
 
     Observations (num_envs, 4, N, N) float32, channels ``OBS_CHANNELS``; actions (num_envs, N, N) in
     [-1, 1] (clipped); reward (num_envs,) the mean over cells of eq. 8; ``info["cell_reward"]``
@@ -276,7 +342,8 @@ class LTIGridVectorEnv(VectorEnv):
                  family: str = "first-order", mode: str = "constant", horizon: int = 100,
                  plant: Plant | None = None, plant_seed: int = 0, block: int = 1, dt: float = 0.1,
                  normalize: bool = False, autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-                 plant_kwargs: dict[str, Any] | None = None):
+                 plant_kwargs: dict[str, Any] | None = None, switch_at: int | None = None,
+                 switch: str = "gain-flip", switch_share: float = 0.5, switch_scale: float = 0.5):
         if int(num_envs) < 1:
             raise InputError(f"num_envs must be >= 1, got {num_envs}")
         autoreset_mode = AutoresetMode(autoreset_mode)
@@ -289,6 +356,7 @@ class LTIGridVectorEnv(VectorEnv):
         self.metadata = {"autoreset_mode": autoreset_mode, "render_modes": []}
         self._runs = _SetpointRuns(plant, mode, horizon, normalize)
         self._runs.allocate(self.num_envs)
+        self._switch_defaults = _switch_settings(switch_at, switch, switch_share, switch_scale, self._runs.horizon)
         low, high = self._runs.obs_bounds()
         self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(plant.N, plant.N), dtype=np.float32)
@@ -311,6 +379,21 @@ class LTIGridVectorEnv(VectorEnv):
         """(num_envs, n_x) copy of the plant states x_t, for controllers that need them (oracle, LQR)."""
         return self._runs.x.copy()
 
+    @property
+    def switched_plant(self) -> Plant | None:
+        """The plant episodes switch to at time ``switch_at`` (None without a switch)."""
+        return self._runs.switched
+
+    @property
+    def changed(self) -> np.ndarray | None:
+        """(N, N) bool: the cells whose gain the switch changes (None without a switch)."""
+        return self._runs.changed
+
+    @property
+    def after_switch(self) -> np.ndarray:
+        """(num_envs,) bool: the sub-environments whose next step runs on the switched plant."""
+        return self._runs.after_switch()
+
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         if isinstance(seed, (list, tuple)):
             self.np_random = np.random.default_rng([int(s) for s in seed])
@@ -321,6 +404,10 @@ class LTIGridVectorEnv(VectorEnv):
             mask = np.asarray(options["reset_mask"])
             if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
                 raise InputError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
+        # a partial reset keeps the switched plant of the runs still going, unless it names switch options
+        if mask.all() or any(k in (options or {}) for k in _SetpointRuns._SWITCH_KEYS):
+            self._runs.set_switch(_switch_options(self._switch_defaults, options, self._runs.horizon),
+                                  self.np_random)
         self._runs.restart(np.flatnonzero(mask), self.np_random, options)
         self._needs_reset[mask] = False
         return self._runs.observe(), {}
@@ -333,6 +420,7 @@ class LTIGridVectorEnv(VectorEnv):
         info: dict[str, Any] = {}
         pending = self._needs_reset.copy()
         active = np.flatnonzero(~pending)
+        switched = self._runs.after_switch() & ~pending
         if active.size:
             cell_reward[active], truncated[active] = self._runs.advance(active, a[active])
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
@@ -350,8 +438,27 @@ class LTIGridVectorEnv(VectorEnv):
                 self._runs.restart(np.flatnonzero(truncated), self.np_random)
                 obs = self._runs.observe()
         info["cell_reward"] = cell_reward
+        info["switched"] = switched
         reward = cell_reward.mean(axis=(1, 2))
         return obs, reward, np.zeros(n, dtype=bool), truncated, info
+
+
+def _switch_settings(switch_at, switch, switch_share, switch_scale, horizon) -> dict[str, Any]:
+    """Validated switch settings of an environment's constructor (``switch_at`` None: no switch)."""
+    settings = {"switch_at": switch_at, "switch": switch, "switch_share": switch_share, "switch_scale": switch_scale}
+    return _switch_options(settings, None, horizon)
+
+
+def _switch_options(defaults: dict[str, Any], options: dict[str, Any] | None, horizon: int) -> dict[str, Any]:
+    """The constructor's switch settings updated by those among the reset ``options``, validated."""
+    out = dict(defaults)
+    out.update({k: v for k, v in (options or {}).items() if k in _SetpointRuns._SWITCH_KEYS})
+    if out["switch_at"] is not None:
+        check_switch(out["switch"], out["switch_share"], out["switch_scale"])
+        K = out["switch_at"]
+        if isinstance(K, bool) or int(K) != K or not 1 <= int(K) <= horizon:
+            raise InputError(f"switch_at must be an integer in [1, horizon] = [1, {horizon}], got {K}")
+    return out
 
 
 def register_envs() -> None:

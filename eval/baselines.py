@@ -14,7 +14,8 @@ before each ``act``.
 - ``PIDController``: discrete PID per cell on the setpoint error normalised by the cell's setpoint half-range
   ``reach_k`` and signed by sign(g_k); derivative on the measurement; anti-windup by conditional integration.
   The three gains are shared by all cells and tuned per plant family by ``eval.tuning.tune_pid``.
-- ``OracleController``: the one-step model-inverse oracle of DESIGN §6 (``datagen.policies.oracle_action``).
+- ``OracleController``: the one-step model-inverse oracle of DESIGN §6 (``datagen.policies.oracle_action``);
+  told of a plant switch (``plant_changed``), the only baseline that is.
 - ``LQRController``: LQR tracking (python-control ``dlqr``) with steady-state feed-forward of the setpoint;
   per cell when the grid is uncoupled, on the whole grid otherwise (small grids only).
 """
@@ -185,6 +186,10 @@ class OracleController:
 
     def observe(self, x) -> None:
         self._x = np.asarray(x)
+
+    def plant_changed(self, plant) -> None:
+        """The plant switched (``ClosedLoopConfig.switch_at``): invert the new one from this step on."""
+        self.plant = plant
 
     def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
         from datagen.policies import oracle_action

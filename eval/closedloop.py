@@ -15,6 +15,17 @@ action ``a_0 = 0`` is a probe step every controller shares; from t = 1 the contr
 Episodes of one plant run as one batch; several plants are looped. Initial states and setpoints depend only on
 ``(seed, plant index, scenario)``, never on the controller, so every controller (the oracle included) meets
 the same episodes and ratios to the oracle compare like with like.
+
+Plant switching (issue 16, the draft's Fig. 2): with ``ClosedLoopConfig(switch_at=K, switch=kind)`` every
+episode's plant is replaced at step K by ``datagen.switching.switch_plant(plant, kind, ...)`` (drawn from
+``(seed, plant index, 2)``, the same for every controller and every episode of a plant): ``x_{K+1}`` is the
+new plant's step from the carried-over state ``x_K`` (what that keeps, per kind, is in
+``datagen.switching``), and post-switch setpoints the new plant cannot reach are clipped
+(``switched_setpoints``). Controllers are not told, except those with ``plant_changed(new_plant)`` (the
+oracle), which the runner calls before the step-K action; PID, LQR and bang-bang stay as ``for_plant`` made
+them on the original plant; a DDPM controller sees only its channels. Scores after the switch use the new
+plant's reach; ``recovery_times`` and ``band_reward_after`` (``eval.metrics``) are kept per episode on the
+cells the switch changed.
 """
 
 from __future__ import annotations
@@ -27,7 +38,8 @@ import numpy as np
 
 from datagen.schema import InputError
 
-from .metrics import band_reward, median_band_reward, tracking_nrmse
+from .metrics import (AFTER_SWITCH_WINDOW, RECOVERY_HOLD, band_reward, band_reward_after, median_band_reward,
+                      median_recovery, recovery_times, tracking_nrmse)
 
 __all__ = [
     "SCENARIOS",
@@ -68,6 +80,15 @@ class ClosedLoopConfig:
     """Block size of the random initial states (DESIGN §2, division)."""
     keep_traces: bool = False
     """Keep s, a, setpoint trajectories (float32) in the results, for plots."""
+    switch_at: int | None = None
+    """Step K at which every episode's plant switches (``x_{K+1}`` is the new plant's), or None: no switch.
+    1 <= K <= T - 3, so at least ``RECOVERY_HOLD`` outputs follow the switch."""
+    switch: str = "gain-flip"
+    """Kind of switch, one of ``datagen.switching.SWITCHES`` (``redraw``, ``gain-flip``, ``scale``)."""
+    switch_share: float = 0.5
+    """Share of the cells whose actuator flips or scales (``gain-flip``, ``scale``)."""
+    switch_scale: float = 0.5
+    """Factor on the switched cells' actuators (``scale``)."""
 
     def __post_init__(self):
         bad = [s for s in self.scenarios if s not in SCENARIOS]
@@ -77,6 +98,18 @@ class ClosedLoopConfig:
             raise InputError(f"episodes must be >= 1, got {self.episodes}")
         if self.T < 2:
             raise InputError(f"T must be >= 2 (a_0 is the shared probe step), got {self.T}")
+        if self.switch_at is not None:
+            from datagen.switching import check_switch
+
+            check_switch(self.switch, self.switch_share, self.switch_scale)
+            if int(self.switch_at) != self.switch_at or not 1 <= self.switch_at <= self.T - RECOVERY_HOLD:
+                raise InputError(f"switch_at must be an integer in [1, T - {RECOVERY_HOLD}] = "
+                                 f"[1, {self.T - RECOVERY_HOLD}], got {self.switch_at}")
+
+    def switch_kwargs(self) -> dict:
+        """The switch fields as keyword arguments of ``run_closed_loop``."""
+        return {"switch_at": self.switch_at, "switch": self.switch, "switch_share": self.switch_share,
+                "switch_scale": self.switch_scale}
 
 
 @dataclass(frozen=True)
@@ -99,6 +132,13 @@ class ClosedLoopResult:
     """Share of the controller's actions outside [-1, 1] (clipped before they were applied)."""
     traces: dict | None = field(default=None, repr=False)
     """With ``keep_traces``: ``s`` (E, T+1, N, N), ``a`` (E, T, N, N), ``sp`` (E, T+1, N, N) float32."""
+    recovery: np.ndarray | None = field(default=None, repr=False)
+    """With a switch: (E_total, N, N) ``recovery_times`` of every cell (inf: never recovered)."""
+    changed: np.ndarray | None = field(default=None, repr=False)
+    """With a switch: (E_total, N, N) bool, the cells whose gain the switch changed."""
+    band_after: np.ndarray | None = field(default=None, repr=False)
+    """With a switch: (E_total,) ``band_reward_after`` on the changed cells."""
+    switch_at: int | None = None
 
     @property
     def median_band_reward(self) -> float:
@@ -108,8 +148,23 @@ class ClosedLoopResult:
     def median_nrmse(self) -> float:
         return float(np.median(self.nrmse))
 
+    @property
+    def median_recovery(self) -> float | None:
+        """Median recovery time over the changed cells of every episode (inf: most never recover)."""
+        return None if self.recovery is None else median_recovery(self.recovery, self.changed)
+
+    @property
+    def never_recovered(self) -> float | None:
+        """Share of the changed cells that never recovered within the episode."""
+        return None if self.recovery is None else float(np.mean(~np.isfinite(self.recovery[self.changed])))
+
+    @property
+    def median_band_after(self) -> float | None:
+        """Median over episodes of the band reward on the changed cells in the steps after the switch."""
+        return None if self.band_after is None else float(np.median(self.band_after))
+
     def to_dict(self) -> dict:
-        return {
+        out = {
             "median_band_reward": self.median_band_reward,
             "mean_band_reward": float(np.mean(self.band)),
             "median_nrmse": self.median_nrmse,
@@ -118,6 +173,11 @@ class ClosedLoopResult:
             "seconds": self.seconds,
             "band_rewards": [float(v) for v in self.band],
         }
+        if self.recovery is not None:
+            rec = self.median_recovery
+            out.update({"switch_at": self.switch_at, "median_recovery": rec if np.isfinite(rec) else None,
+                        "never_recovered": self.never_recovered, "median_band_after": self.median_band_after})
+        return out
 
 
 def _plants_with_tag(tag, topology, N, family, n, seed, **plant_kwargs):
@@ -168,6 +228,10 @@ def run_closed_loop(
     keep_traces: bool = False,
     state_block: int = 1,
     name: str | None = None,
+    switch_at: int | None = None,
+    switch: str = "gain-flip",
+    switch_share: float = 0.5,
+    switch_scale: float = 0.5,
 ) -> ClosedLoopResult:
     """Run ``controller`` closed loop on every plant, ``episodes`` at once per plant.
 
@@ -181,8 +245,8 @@ def run_closed_loop(
         Held-out plants (``heldout_plants``), all of one grid size N.
     scenario : str
         One of ``SCENARIOS``; setpoints from ``datagen.setpoints.make_setpoints``.
-    episodes, T, seed, state_block, keep_traces
-        As in ``ClosedLoopConfig``.
+    episodes, T, seed, state_block, keep_traces, switch_at, switch, switch_share, switch_scale
+        As in ``ClosedLoopConfig`` (the module docstring says what a switch does).
     name : str, optional
         Name recorded in the result (default: the controller's ``name`` attribute or class name).
 
@@ -191,13 +255,17 @@ def run_closed_loop(
     ClosedLoopResult
     """
     from datagen.setpoints import make_setpoints, reachable_range
+    from datagen.switching import switch_plant, switched_setpoints
 
     cfg = ClosedLoopConfig(scenarios=(scenario,), episodes=episodes, T=T, seed=seed, state_block=state_block,
-                           keep_traces=keep_traces)
+                           keep_traces=keep_traces, switch_at=switch_at, switch=switch, switch_share=switch_share,
+                           switch_scale=switch_scale)
+    K = cfg.switch_at
     plant_list = _as_plant_list(plants)
     sc = SCENARIOS.index(scenario)
     E = cfg.episodes
     bands, errs, idx, traces = [], [], [], {"s": [], "a": [], "sp": []}
+    recs, chgs, afters = [], [], []
     n_clipped = n_actions = 0
     t0 = time.perf_counter()
     for p, plant in enumerate(plant_list):
@@ -212,12 +280,27 @@ def run_closed_loop(
         sp = np.asarray(make_setpoints(scenario, plant, E, T, rng_sp), dtype=np.float64)
         if sp.shape != (E, T + 1, N, N):
             raise ValueError(f"make_setpoints returned shape {sp.shape}, expected {(E, T + 1, N, N)}")
+        reach = np.asarray(reachable_range(plant), dtype=np.float64)
+        reach_t = np.broadcast_to(reach, (1, T + 1, N, N))  # reach of the plant that made s_t
+        if K is not None:
+            new_plant, changed = switch_plant(plant, cfg.switch, np.random.default_rng([int(seed), p, 2]),
+                                              share=cfg.switch_share, scale=cfg.switch_scale)
+            sp = switched_setpoints(sp, K, new_plant)
+            reach_new = np.asarray(reachable_range(new_plant), dtype=np.float64)
+            reach_t = reach_t.copy()
+            reach_t[:, K + 1:] = reach_new
         s_hist = np.empty((E, T + 1, N, N))
         a_hist = np.zeros((E, T, N, N))
         s_hist[:, 0] = plant.output(x)
         x, s_hist[:, 1] = plant.step(x, a_hist[:, 0])  # a_0 = 0: the shared probe step
         f32 = np.float32
+        current = plant
         for t in range(1, T):
+            if t == K:
+                current = new_plant
+                tell = getattr(ctl, "plant_changed", None)
+                if callable(tell):
+                    tell(new_plant)
             if needs_state:
                 ctl.observe(x)
             a = ctl.act(s_hist[:, t - 1].astype(f32), a_hist[:, t - 1].astype(f32), s_hist[:, t].astype(f32),
@@ -231,10 +314,14 @@ def run_closed_loop(
             n_clipped += int(out.sum())
             n_actions += a.size
             a_hist[:, t] = np.clip(a, -1.0, 1.0)
-            x, s_hist[:, t + 1] = plant.step(x, a_hist[:, t])
-        reach = np.asarray(reachable_range(plant), dtype=np.float64)
-        bands.append(band_reward(s_hist[:, 2:], sp[:, 2:], reach))
-        errs.append(tracking_nrmse(s_hist[:, 2:], sp[:, 2:], reach))
+            x, s_hist[:, t + 1] = current.step(x, a_hist[:, t])
+        bands.append(band_reward(s_hist[:, 2:], sp[:, 2:], reach_t[:, 2:]))
+        errs.append(tracking_nrmse(s_hist[:, 2:], sp[:, 2:], reach_t[:, 2:]))
+        if K is not None:
+            recs.append(recovery_times(s_hist[:, K + 1:], sp[:, K + 1:], reach_new))
+            chgs.append(np.broadcast_to(changed, (E, N, N)))
+            afters.append(band_reward_after(s_hist[:, K + 1:], sp[:, K + 1:], reach_new, changed,
+                                            window=AFTER_SWITCH_WINDOW))
         idx.append(np.full(E, p, dtype=np.int64))
         if keep_traces:
             traces["s"].append(s_hist.astype(np.float32))
@@ -251,6 +338,10 @@ def run_closed_loop(
         seconds=time.perf_counter() - t0,
         clipped=n_clipped / max(n_actions, 1),
         traces={k: np.concatenate(v) for k, v in traces.items()} if keep_traces else None,
+        recovery=np.concatenate(recs) if K is not None else None,
+        changed=np.concatenate(chgs) if K is not None else None,
+        band_after=np.concatenate(afters) if K is not None else None,
+        switch_at=K,
     )
 
 
@@ -279,6 +370,20 @@ class Comparison:
         ref = self.median(scenario, self.oracle)
         return self.median(scenario, controller) / ref if ref > 0 else float("nan")
 
+    def recovery_ratio(self, scenario: str, controller: str) -> float:
+        """Median recovery time after a switch over the oracle's (> 1: slower); inf if it never recovers."""
+        c = self.results[scenario][controller].median_recovery
+        ref = self.results[scenario][self.oracle].median_recovery
+        if c is None or ref is None or not np.isfinite(ref) or ref <= 0:
+            return float("nan")
+        return c / ref
+
+    def band_after_ratio(self, scenario: str, controller: str) -> float:
+        """Median band reward on the changed cells after a switch, over the oracle's."""
+        c = self.results[scenario][controller].median_band_after
+        ref = self.results[scenario][self.oracle].median_band_after
+        return c / ref if c is not None and ref else float("nan")
+
     def rewards(self) -> dict:
         """``{scenario: {controller: [per-episode band reward]}}`` (for box plots)."""
         return {s: {c: [float(v) for v in r.band] for c, r in by.items()} for s, by in self.results.items()}
@@ -291,6 +396,10 @@ class Comparison:
             for c, r in by.items():
                 d = r.to_dict()
                 d["ratio_to_oracle"] = self.ratio(s, c)
+                if r.recovery is not None:
+                    rr = self.recovery_ratio(s, c)
+                    d["recovery_ratio_to_oracle"] = rr if np.isfinite(rr) else None
+                    d["band_after_ratio_to_oracle"] = self.band_after_ratio(s, c)
                 out[s][c] = d
         return out
 
@@ -333,7 +442,8 @@ def compare(
         results[scenario] = {}
         for cname, ctl in ctls.items():
             r = run_closed_loop(ctl, plant_list, scenario, cfg.episodes, cfg.T, cfg.seed,
-                                keep_traces=cfg.keep_traces, state_block=cfg.state_block, name=cname)
+                                keep_traces=cfg.keep_traces, state_block=cfg.state_block, name=cname,
+                                **cfg.switch_kwargs())
             results[scenario][cname] = r
             if progress:
                 progress(f"{scenario:9s} {cname:12s} median band {r.median_band_reward:.3f} "

@@ -25,6 +25,11 @@ __all__ = [
     "band_reward",
     "median_band_reward",
     "tracking_nrmse",
+    "RECOVERY_HOLD",
+    "AFTER_SWITCH_WINDOW",
+    "recovery_times",
+    "median_recovery",
+    "band_reward_after",
 ]
 
 BAND_FRACTION: float = 0.05
@@ -194,3 +199,100 @@ def tracking_nrmse(s_next, sp_next, reach) -> np.ndarray:
     s, sp, r = _episodes(s_next, sp_next, reach)
     e = (s - sp) / (2.0 * r)
     return np.sqrt((e**2).reshape(s.shape[0], -1).mean(axis=1))
+
+
+RECOVERY_HOLD: int = 3
+"""Consecutive in-band steps that count as recovered after a plant switch (issue 16)."""
+
+AFTER_SWITCH_WINDOW: int = 20
+"""Steps after a plant switch over which ``band_reward_after`` scores."""
+
+
+def recovery_times(s_after, sp_after, reach, hold: int = RECOVERY_HOLD) -> np.ndarray:
+    """Steps after a plant switch until each cell is back in its band for ``hold`` consecutive steps.
+
+    With the switch at step K, ``s_after[:, j - 1]`` is ``s_{K+j}``, the j-th output after it. A cell's
+    recovery time is the smallest j >= 1 such that ``s_{K+j} … s_{K+j+hold-1}`` are all within the band
+    (``|s - sp| <= 0.05 · 2 · reach``, as ``band_reward``). A controller that keeps every cell in band
+    through the switch scores 1; a cell out of band at ``s_{K+1}, s_{K+2}`` and in band from ``s_{K+3}``
+    on scores 3.
+
+    Parameters
+    ----------
+    s_after, sp_after : array_like, (E, T', N, N)
+        Outputs ``s_{K+1} … s_{K+T'}`` and their setpoints, T' >= ``hold``.
+    reach : array_like, (N, N) or broadcastable to (E, T', N, N)
+        Reach of the plant in force after the switch.
+    hold : int >= 1
+
+    Returns
+    -------
+    (E, N, N) float64: j per cell, ``inf`` where no run of ``hold`` in-band steps starts within the
+    ``T' - hold + 1`` steps that leave room for one (never recovered in the episode).
+    """
+    s, sp, r = _episodes(s_after, sp_after, reach)
+    hold = int(hold)
+    if hold < 1:
+        raise ValueError(f"hold must be >= 1, got {hold}")
+    if s.shape[1] < hold:
+        raise ValueError(f"{s.shape[1]} steps after the switch cannot hold the band for {hold} steps")
+    inside = np.abs(s - sp) <= BAND_FRACTION * 2.0 * r + _TIE_SLACK * r
+    starts = s.shape[1] - hold + 1
+    run = np.ones((s.shape[0], starts) + s.shape[2:], dtype=bool)
+    for i in range(hold):
+        run &= inside[:, i:i + starts]
+    first = np.argmax(run, axis=1).astype(np.float64) + 1.0
+    return np.where(run.any(axis=1), first, np.inf)
+
+
+def median_recovery(times, mask=None) -> float:
+    """Median recovery time over cells and episodes; never-recovered cells (``inf``) rank above all others.
+
+    So the median is ``inf`` when more than half of the cells never recover, and finite otherwise (an
+    even count whose two middle values are a finite one and ``inf`` gives ``inf``). ``mask`` (broadcastable
+    to ``times``, bool) restricts the median to some cells, e.g. those the switch changed. NaN for no cells.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    if mask is not None:
+        t = t[np.broadcast_to(np.asarray(mask, dtype=bool), t.shape)]
+    t = t.ravel()
+    if t.size == 0:
+        return float("nan")
+    t = np.sort(t)
+    n = t.size
+    lo, hi = t[(n - 1) // 2], t[n // 2]
+    return float(hi) if not np.isfinite(hi) else float(0.5 * (lo + hi))
+
+
+def band_reward_after(s_after, sp_after, reach, mask=None, window: int = AFTER_SWITCH_WINDOW) -> np.ndarray:
+    """Band reward per episode over the first ``window`` steps after a switch, on the cells in ``mask``.
+
+    Parameters
+    ----------
+    s_after, sp_after : array_like, (E, T', N, N)
+        ``s_{K+1} …`` and their setpoints (as ``recovery_times``); the first ``min(window, T')`` are scored.
+    reach : array_like, (N, N) or broadcastable
+        Reach of the plant in force after the switch.
+    mask : array_like of bool, (N, N) or (E, N, N), optional
+        Cells to score (default all). Each episode needs at least one.
+    window : int >= 1
+
+    Returns
+    -------
+    (E,) float64 in [0.1, 1]: mean over the scored cells and steps of eq. 8 (1 in band, 0.1 outside).
+    """
+    s, sp, r = _episodes(s_after, sp_after, reach)
+    if int(window) < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    w = min(int(window), s.shape[1])
+    r = np.broadcast_to(r, s.shape)[:, :w]
+    s, sp = s[:, :w], sp[:, :w]
+    inside = np.abs(s - sp) <= BAND_FRACTION * 2.0 * r + _TIE_SLACK * r
+    score = np.where(inside, 1.0, BAND_OUTSIDE)
+    m = np.ones(s.shape[:1] + s.shape[2:], dtype=bool) if mask is None else \
+        np.broadcast_to(np.asarray(mask, dtype=bool), s.shape[:1] + s.shape[2:])
+    counts = m.reshape(m.shape[0], -1).sum(axis=1)
+    if np.any(counts == 0):
+        raise ValueError("mask selects no cell in some episode")
+    per_cell = score.mean(axis=1)  # (E, N, N)
+    return (per_cell * m).reshape(m.shape[0], -1).sum(axis=1) / (counts * 1.0)
