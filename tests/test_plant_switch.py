@@ -1,0 +1,190 @@
+"""Plants that change during an episode (issue 16): the switched plant, the recovery metrics on hand-computed
+examples, the closed-loop runner's switch and the Gymnasium environments' switch option."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from datagen import make_plant
+from datagen.schema import InputError
+from datagen.setpoints import dc_gain, reachable_range
+from datagen.switching import switch_plant, switched_setpoints
+from eval.baselines import OracleController, PIDController
+from eval.closedloop import ClosedLoopConfig, compare, heldout_plants, run_closed_loop
+from eval.metrics import band_reward_after, median_recovery, recovery_times
+
+
+def _traj(errors):
+    """(E, T', N, N) outputs whose error to a zero setpoint is ``errors`` (cells last), reach 1 (band 0.1)."""
+    e = np.asarray(errors, dtype=float)
+    e = np.moveaxis(e, 0, -1)[None, :, None, :] if e.ndim == 2 else e
+    return e, np.zeros_like(e)
+
+
+# --- metrics ---------------------------------------------------------------------------------------------
+
+
+def test_recovery_times_hand_computed():
+    # four cells over 6 steps after the switch; band half-width 0.1 (reach 1)
+    cells = [
+        [0.5, 0.2, 0.05, 0.0, 0.1, 0.3],   # out, out, in, in, in (tie), out -> back at step 3
+        [0.0, 0.0, 0.5, 0.0, 0.0, 0.0],    # in, in, out, in, in, in -> the first run of 3 starts at step 4
+        [0.0, 0.0, 0.5, 0.0, 0.0, 0.5],    # never three in a row
+        [0.0, -0.05, 0.02, 0.0, 0.0, 0.0],  # never left the band -> 1
+    ]
+    s, sp = _traj(cells)
+    t = recovery_times(s, sp, reach=np.ones((1, 4)))
+    assert t.shape == (1, 1, 4)
+    assert_array_equal(t.ravel(), [3.0, 4.0, np.inf, 1.0])
+    assert_array_equal(recovery_times(s, sp, np.ones((1, 4)), hold=1).ravel(), [3.0, 1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="cannot hold"):
+        recovery_times(s[:, :2], sp[:, :2], np.ones((1, 4)))
+
+
+def test_median_recovery_counts_never_recovered_as_largest():
+    assert median_recovery([1.0, 3.0, 4.0, np.inf]) == 3.5
+    assert median_recovery([1.0, 1.0, np.inf]) == 1.0
+    assert median_recovery([1.0, 3.0, np.inf, np.inf]) == np.inf  # the upper middle one never recovers
+    assert median_recovery([1.0, np.inf, np.inf]) == np.inf
+    t = np.array([[[2.0, np.inf], [5.0, 7.0]]])
+    assert median_recovery(t, mask=np.array([[True, False], [True, False]])) == 3.5
+    assert np.isnan(median_recovery(t, mask=np.zeros((2, 2), bool)))
+
+
+def test_band_reward_after_hand_computed():
+    # two cells, three steps after the switch: cell 0 in, out, in; cell 1 out everywhere
+    s, sp = _traj([[0.0, 0.3, 0.05], [0.5, 0.5, 0.5]])
+    reach = np.ones((1, 2))
+    assert_allclose(band_reward_after(s, sp, reach, mask=np.array([[True, False]])), [(1 + 0.1 + 1) / 3])
+    assert_allclose(band_reward_after(s, sp, reach, mask=np.array([[True, False]]), window=2), [(1 + 0.1) / 2])
+    assert_allclose(band_reward_after(s, sp, reach), [(2.1 + 0.3) / 6])
+    with pytest.raises(ValueError, match="no cell"):
+        band_reward_after(s, sp, reach, mask=np.zeros((1, 2), bool))
+
+
+# --- the switched plant -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("topology", ["independent", "diffusion"])
+def test_gain_flip_flips_the_chosen_gains_and_keeps_the_dynamics(topology):
+    plant = make_plant(topology, 4, "first-order", rng=3)
+    new, changed = switch_plant(plant, "gain-flip", rng=0, share=0.25)
+    assert changed.sum() == 4
+    assert_allclose((new.Abar - plant.Abar).toarray(), 0.0, atol=1e-15)
+    d = np.where(changed.ravel(), -1.0, 1.0)
+    assert_allclose(new.Bbar.toarray(), plant.Bbar.toarray() * d[None, :], atol=1e-15)
+    assert_allclose(np.diag(dc_gain(new)), np.diag(dc_gain(plant)) * d, rtol=1e-12)
+    assert_allclose(reachable_range(new), reachable_range(plant), rtol=1e-12)
+    # a genuine Plant: python-control's interconnect of its cells gives the same step
+    import control
+
+    x0 = plant.reset(1, rng=1)[0]
+    a = np.random.default_rng(2).uniform(-1, 1, (6, 16))
+    res = control.forced_response(new.to_control(), T=np.arange(6) * new.dt, U=a.T, X0=x0)
+    x, ours = x0[None], []
+    for t in range(6):
+        ours.append(new.output(x)[0].ravel())
+        x, _ = new.step(x, a[t].reshape(1, 4, 4))
+    assert_allclose(np.asarray(res.outputs).T, np.array(ours), atol=1e-9)
+    again, changed2 = switch_plant(plant, "gain-flip", rng=0, share=0.25)
+    assert_array_equal(changed, changed2)
+
+
+def test_scale_and_redraw():
+    plant = make_plant("independent", 4, "gain", rng=5)
+    new, changed = switch_plant(plant, "scale", rng=1, share=1.0, scale=0.5)
+    assert changed.all()
+    assert_allclose(reachable_range(new), 0.5 * reachable_range(plant), rtol=1e-12)
+    fo = make_plant("diffusion", 4, "first-order", rng=5)
+    red, changed = switch_plant(fo, "redraw", rng=1)
+    assert changed.all() and red.n_x == fo.n_x and red.radius < 1
+    assert not np.allclose(red.cell_A, fo.cell_A)
+    assert_allclose(red.Cbar.toarray(), fo.Cbar.toarray())  # first-order cells: the state is the output
+    for kind, kw in (("sideways", {}), ("scale", {"scale": 0.0}), ("gain-flip", {"share": 0.0})):
+        with pytest.raises(InputError):
+            switch_plant(plant, kind, rng=0, **kw)
+
+
+def test_switched_setpoints_clip_only_after_the_switch():
+    plant = make_plant("independent", 2, "gain", rng=0)
+    new, _ = switch_plant(plant, "scale", rng=0, share=1.0, scale=0.5)
+    sp = np.broadcast_to(0.9 * reachable_range(plant), (1, 6, 2, 2))
+    out = switched_setpoints(sp, 2, new)
+    assert_allclose(out[:, :3], sp[:, :3])
+    assert_allclose(out[:, 3:], np.broadcast_to(0.45 * reachable_range(plant), (1, 3, 2, 2)), rtol=1e-12)
+
+
+# --- closed loop ------------------------------------------------------------------------------------------
+
+
+def test_closed_loop_switch_oracle_follows_a_gain_flip_and_pid_does_not():
+    plants = heldout_plants("independent", 4, "gain", n=1, seed=2)
+    cfg = ClosedLoopConfig(scenarios=("constant",), episodes=4, T=30, seed=2, switch_at=15, switch="gain-flip")
+    cmp = compare({"pid": PIDController(16.0, 8.0)}, plants, cfg)
+    d = cmp.to_dict()["constant"]
+    assert d["oracle"]["median_recovery"] == 1.0 and d["oracle"]["never_recovered"] == 0.0
+    assert d["oracle"]["median_band_after"] > 0.95
+    # a fixed-sign PID pushes the flipped cells the wrong way: they leave the band for good
+    assert d["pid"]["median_recovery"] is None and d["pid"]["never_recovered"] > 0.5
+    assert d["pid"]["band_after_ratio_to_oracle"] < 0.3
+    assert cmp.recovery_ratio("constant", "pid") == np.inf
+
+
+def test_closed_loop_switch_changes_nothing_before_k():
+    plants = heldout_plants("diffusion", 4, "first-order", n=1, seed=2)
+    kw = dict(episodes=3, T=20, seed=1, keep_traces=True)
+    plain = run_closed_loop(OracleController(), plants, "varying", **kw)
+    sw = run_closed_loop(OracleController(), plants, "varying", switch_at=8, switch="redraw", **kw)
+    assert_array_equal(plain.traces["s"][:, :9], sw.traces["s"][:, :9])
+    assert not np.allclose(plain.traces["s"][:, 10:], sw.traces["s"][:, 10:])
+    assert sw.recovery.shape == (3, 4, 4) and sw.changed.all()
+    for bad in (0, 18, 2.5):
+        with pytest.raises(InputError, match="switch_at"):
+            ClosedLoopConfig(T=20, switch_at=bad)
+    with pytest.raises(InputError, match="plant switch"):
+        ClosedLoopConfig(switch_at=5, switch="sideways")
+
+
+# --- Gymnasium --------------------------------------------------------------------------------------------
+
+
+def test_envs_switch_option():
+    gym = pytest.importorskip("gymnasium")
+    from gymnasium.utils.env_checker import check_env
+
+    from datagen.envs import LTIEnv, LTIGridVectorEnv, register_envs
+
+    register_envs()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(gym.make("setpoint/LTI-v0", family="first-order", switch_at=3, switch="redraw",
+                           horizon=10).unwrapped, skip_render_check=True)
+    env = LTIEnv(family="gain", horizon=8)
+    env.reset(seed=0, options={"switch_at": 3, "switch": "gain-flip"})
+    g0 = float(dc_gain(env.plant)[0, 0])
+    flags = []
+    for _ in range(8):
+        _, _, _, _, info = env.step(np.array([0.5], np.float32))
+        flags.append(info["switched"])
+    assert flags == [False, False, True, True, True, True, True, True]
+    assert float(dc_gain(env.plant)[0, 0]) == pytest.approx(-g0)
+    env.reset(seed=0)  # options hold for their reset only: no switch now
+    assert env._runs.switched is None
+    with pytest.raises(InputError, match="switch_at"):
+        env.reset(options={"switch_at": 9})
+
+    # grid: after the switch, the zero-action step is the switched plant's
+    envs = LTIGridVectorEnv(3, topology="independent", N=2, family="gain", horizon=6, switch_at=2,
+                            switch="scale", switch_share=1.0, switch_scale=0.5)
+    envs.reset(seed=4)
+    a = np.full((3, 2, 2), 0.7, np.float32)
+    envs.step(a)
+    x = envs.state
+    _, _, _, _, info = envs.step(a)
+    assert info["switched"].all() and envs.changed.all()
+    _, s_next = envs.switched_plant.step(x, a)
+    assert_allclose(envs._runs.s, s_next, atol=1e-12)
