@@ -188,3 +188,65 @@ def test_envs_switch_option():
     assert info["switched"].all() and envs.changed.all()
     _, s_next = envs.switched_plant.step(x, a)
     assert_allclose(envs._runs.s, s_next, atol=1e-12)
+
+
+# --- the study's README block and command line ------------------------------------------------------------
+
+
+def _entry(rec, band_after, ratio):
+    return {"median_recovery": rec, "recovery_ratio_to_oracle": rec, "never_recovered": 0.0,
+            "median_band_after": band_after, "band_after_ratio_to_oracle": ratio, "median_band_reward": 0.9,
+            "ratio_to_oracle": 0.95}
+
+
+def test_render_plant_switch_table_and_readings():
+    from eval.plant_switch import PlantSwitchConfig, _targets, render_plant_switch
+
+    cells = [
+        {"family": "gain", "topology": "independent", "switch": "gain-flip",
+         "controllers": {"ddpm-h0": _entry(None, 0.2, 0.2), "pid": _entry(None, 0.13, 0.13),
+                         "oracle": _entry(1.0, 1.0, 1.0)}},
+        {"family": "gain", "topology": "independent", "switch": "scale",
+         "controllers": {"ddpm-h0": _entry(2.0, 0.95, 0.95), "pid": _entry(1.0, 1.0, 1.0),
+                         "oracle": _entry(1.0, 1.0, 1.0)}},
+    ]
+    cfg = PlantSwitchConfig(history=(0,))
+    data = {"cells": cells, "targets": _targets(cells, cfg),
+            "protocol": {"switch_at": 25, "T": 50, "scenario": "constant", "split": "TEST", "plants": 4,
+                         "episodes": 8, "training_seeds": [0], "not_met": ["plants_ge_8"], "note": "budget"}}
+    assert data["targets"]["ddpm-h0"] == {"cells": 2, "recovery_within_3": 1, "band_after_ge_0.9_oracle": 1,
+                                          "gain_flip_cells": 1, "gain_flip_band_after_above_pid": 1}
+    md = render_plant_switch(data)
+    lines = md.splitlines()
+    assert "| family | grid | switch | ddpm-h0 | pid | oracle |" in lines
+    assert "| `gain` | independent | gain-flip | never / 0.20 | never / 0.13 | 1 / 1.00 |" in lines
+    assert "| `gain` | independent | scale | 2 / 0.95 | 1 / 1.00 | 1 / 1.00 |" in lines
+    assert any(l.startswith("- `ddpm-h0`: recovery within 3 steps in 1 of 2 rows") for l in lines)
+    assert any("Protocol not met: plants_ge_8" in l for l in lines)
+
+
+def test_plant_switch_cli_bad_input_is_one_line(capsys):
+    from eval.plant_switch import main
+
+    assert main(["--switches", "sideways", "--out", "/tmp/never.json"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "sideways" in err[0]
+
+
+@pytest.mark.slow
+def test_plant_switch_quick_command(tmp_path):
+    """Toy-size run of the real command: the JSON records the protocol and provenance, the oracle recovers."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "ps.json"
+    res = subprocess.run([sys.executable, "-m", "eval.plant_switch", "--quick", "--switches", "gain-flip",
+                          "--work", str(tmp_path / "work"), "--out", str(out)], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert data["protocol"]["split"].startswith("TEST") and "plants_ge_8" in data["protocol"]["not_met"]
+    assert data["provenance"]["versions"]["numpy"] and data["config"]["switch_at"] == 25
+    (cell,) = data["cells"]
+    assert cell["controllers"]["oracle"]["median_recovery"] == 1.0
+    assert set(cell["controllers"]) == {"ddpm-h0", "ddpm-h2", "pid", "lqr", "bang-bang", "oracle"}
