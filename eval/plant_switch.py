@@ -7,10 +7,13 @@ and LQR stay as tuned (once, on training plants) and bound to the original plant
 gains' signs; the DDPM sees only its channels. Scores (``eval.metrics``) on the cells the switch changed:
 median recovery time (steps after K until back in band for 3 steps; never-recovered cells rank above all
 others, so the median is "never" when more than half never recover) and the median over episodes of the band
-reward over the 20 steps after K, each also as a ratio to the oracle on the same episodes.
+reward over the 20 steps after K, each also as a ratio to the oracle on the same episodes, with 95% bootstrap
+intervals over plants x training seeds (``eval.protocol.bootstrap_interval``, paired with the oracle).
 
     python -m eval.plant_switch --out data/results/plant_switch.json            # the committed table
     python -m eval.plant_switch --quick --out /tmp/ps.json                      # toy size, ~1 min
+    python -m eval.plant_switch --families gain --out a.json & python -m eval.plant_switch \
+        --families first-order --out b.json; python -m eval.plant_switch --merge a.json b.json --out all.json
 
 ``render_plant_switch(data) -> str`` renders the README block ``plant_switch`` from the JSON.
 """
@@ -28,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["PlantSwitchConfig", "run_plant_switch", "write_results", "render_plant_switch", "main"]
+__all__ = ["PlantSwitchConfig", "run_plant_switch", "merge_results", "write_results", "render_plant_switch", "main"]
 
 _DATA = dict(runs=512, plants=16, steps=50, policy="setpoint", scenario="varying", noise=0.3)
 _TRAIN = dict(mode="fixed-target", preset="tiny", steps=300, lr=1e-3, batch_size=64, target="s_next")
@@ -145,6 +148,11 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
     from .closedloop import ClosedLoopConfig, compare, heldout_plants
     from .tables import baseline_controllers
 
+    from .protocol import Protocol
+
+    proto = Protocol(split="test" if (cfg.plant_seed, cfg.episode_seed) == (2, 2) else "validation",
+                     n_plants=cfg.plants, episodes=cfg.episodes, training_seeds=cfg.train_seeds, T=cfg.T,
+                     scenarios=(cfg.scenario,))
     log = progress or (lambda s: None)
     t_start = time.perf_counter()
     cpu_start = time.process_time()
@@ -165,7 +173,7 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                 cl = ClosedLoopConfig(scenarios=(cfg.scenario,), episodes=cfg.episodes, T=cfg.T,
                                       seed=cfg.episode_seed, switch_at=cfg.switch_at, switch=kind,
                                       switch_share=cfg.switch_share, switch_scale=cfg.switch_scale)
-                per_seed = {}
+                per_seed, results = {}, {}
                 for i, seed in enumerate(cfg.train_seeds):
                     ctls = {f"ddpm-h{h}": DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed,
                                                                               **cfg.ctl) for h in cfg.history}
@@ -173,18 +181,23 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                         ctls.update(baselines)
                     cmp = compare(ctls, plants, cl, progress=lambda s: log(f"{family} {topo} {kind} seed {seed} {s}"))
                     per_seed[seed] = cmp.to_dict()[cfg.scenario]
-                cells.append({"family": family, "topology": topo, "switch": kind,
-                              "controllers": _summarise(per_seed, cfg)})
+                    for name, res in cmp.results[cfg.scenario].items():
+                        results.setdefault(name, []).append(res)
+                summary = _summarise(per_seed, cfg)
+                _add_intervals(summary, results, proto, np.random.default_rng(proto.bootstrap_seed))
+                cells.append({"family": family, "topology": topo, "switch": kind, "controllers": summary})
                 log(f"{family} {topo} {kind}: " + ", ".join(
                     f"{c} rec {v['median_recovery']} band-after {v['band_after_ratio_to_oracle']:.2f}"
                     for c, v in cells[-1]["controllers"].items()))
+    from .protocol import TEST
+
     met = {
-        "test_split": cfg.plant_seed == 2 and cfg.episode_seed == 2,
+        "test_split": (cfg.plant_seed, cfg.episode_seed) == (TEST.plant_seed, TEST.episode_seed),
         "plants_ge_8": cfg.plants >= 8,
         "episodes_ge_16": cfg.episodes >= 16,
         "training_seeds_ge_3": len(cfg.train_seeds) >= 3,
         "T_50": cfg.T == 50,
-        "bootstrap_interval": False,
+        "bootstrap_interval": True,
     }
     return {
         "section": "plant_switch",
@@ -202,11 +215,14 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
             "aggregation": "DDPM: mean over training seeds of each per-seed median (a never among seeds gives never)",
             "informed": "only the oracle is told the new plant (from step K); PID/LQR tuned once on training "
                         "plants, bound to the original plant; the DDPM sees only its channels",
+            "intervals": "95% percentile bootstrap over plants x training seeds (eval.protocol.bootstrap_interval, "
+                         f"{proto.n_boot} replicates, seed {proto.bootstrap_seed}); ratio intervals paired with the "
+                         "oracle; recovery resamples plants with all their episodes' changed cells",
+            "eval_protocol": proto.to_dict(),
             "met": met,
             "not_met": [k for k, v in met.items() if not v],
             "note": ("affordable setting for a 2-core CPU budget: DDIM-10, 1 sample, tiny preset trained "
-                     f"{cfg.train['steps']} steps on {cfg.train_topology} {cfg.N}x{cfg.N} data; no bootstrap "
-                     "interval (eval/protocol.py not on this branch)"),
+                     f"{cfg.train['steps']} steps on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
         },
         "config": _config_dict(cfg),
         "provenance": {"git_commit": git_commit(), "versions": package_versions(),
@@ -245,6 +261,48 @@ def _summarise(per_seed: dict, cfg: PlantSwitchConfig) -> dict:
     return out
 
 
+def _by_plant(results: list, values: list) -> np.ndarray | None:
+    """Per-seed ``ClosedLoopResult``s and per-episode arrays -> (S, P, ·): each plant's episodes' values,
+    flattened (``plant_index`` says which plant an episode ran on); None when plants differ in size."""
+    out = []
+    for res, v in zip(results, values):
+        idx = np.asarray(res.plant_index)
+        rows = [np.asarray(v(res, idx == p) if callable(v) else np.asarray(v)[idx == p]).ravel()
+                for p in np.unique(idx)]
+        if len({r.size for r in rows}) != 1:
+            return None
+        out.append(np.stack(rows))
+    return np.stack(out) if len({o.shape for o in out}) == 1 else None
+
+
+def _interval(pair):
+    return [_finite(x) for x in pair] if pair is not None else None
+
+
+def _add_intervals(summary: dict, results: dict, proto, rng: np.random.Generator) -> None:
+    """Bootstrap intervals of median band-after and median recovery (and their ratios to the oracle)."""
+    from .protocol import bootstrap_interval
+
+    def arrays(res_list):
+        band = _by_plant(res_list, [r.band_after for r in res_list])
+        # recovery of the changed cells of every episode; a fixed share gives every plant as many
+        rec = _by_plant(res_list, [lambda r, m: r.recovery[m][r.changed[m]]] * len(res_list))
+        return band, rec
+
+    ob, orec = arrays(results["oracle"])
+    for name, res_list in results.items():
+        band, rec = arrays(res_list)
+        ci, rci = bootstrap_interval(band, rng, reference=ob, n_boot=proto.n_boot, confidence=proto.confidence)
+        entry = summary[name]
+        entry["band_after_ci"], entry["band_after_ratio_ci"] = _interval(ci), _interval(rci)
+        entry["band_after_episodes"] = [[[round(float(x), 6) for x in pe] for pe in seed] for seed in band]
+        if rec is not None and orec is not None and rec.shape[1:] == orec.shape[1:]:
+            with np.errstate(invalid="ignore"):
+                ci, rci = bootstrap_interval(rec, rng, reference=orec, n_boot=proto.n_boot,
+                                             confidence=proto.confidence)
+            entry["recovery_ci"], entry["recovery_ratio_ci"] = _interval(ci), _interval(rci)
+
+
 def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
     """The issue's targets per DDPM variant: counts of table cells that meet each."""
     out = {}
@@ -259,6 +317,35 @@ def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
                         > c["controllers"]["pid"]["median_band_after"])
         out[name] = {"cells": len(rec), "recovery_within_3": within3, "band_after_ge_0.9_oracle": band,
                      "gain_flip_cells": len(flips), "gain_flip_band_after_above_pid": above_pid}
+    return out
+
+
+def merge_results(parts: list[dict]) -> dict:
+    """One results dict from runs of the same config over disjoint families (``--families`` split).
+
+    Raises ``InputError`` when the parts' configs differ in anything but ``families``.
+    """
+    from datagen.schema import InputError
+
+    if not parts:
+        raise InputError("nothing to merge")
+    strip = [{k: v for k, v in p["config"].items() if k != "families"} for p in parts]
+    if any(s != strip[0] for s in strip[1:]):
+        raise InputError("results to merge differ in their config beyond families")
+    fams = [f for p in parts for f in p["config"]["families"]]
+    if len(set(fams)) != len(fams):
+        raise InputError(f"results to merge overlap in families {fams}")
+    out = json.loads(json.dumps(parts[0]))
+    out["config"]["families"] = fams
+    for p in parts[1:]:
+        out["cells"] += p["cells"]
+        out["models"].update(p["models"])
+        out["tunings"].update(p["tunings"])
+        out["wall_seconds"] = max(out["wall_seconds"], p["wall_seconds"])
+        out["cpu_seconds"] += p["cpu_seconds"]
+    out["provenance"]["git_commit_parts"] = [p["provenance"]["git_commit"] for p in parts]
+    cfg = PlantSwitchConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in out["config"].items()})
+    out["targets"] = _targets(out["cells"], cfg)
     return out
 
 
@@ -339,6 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--history", type=int, nargs="+", default=None, help="DDPM history variants, e.g. 0 2")
     p.add_argument("--work", default=None, help="folder for training data and models")
     p.add_argument("--render", action="store_true", help="print the README block of --out and exit")
+    p.add_argument("--merge", nargs="+", default=None, metavar="PART",
+                   help="merge results JSONs of disjoint --families into --out and exit")
     return p
 
 
@@ -364,6 +453,11 @@ def _main(argv) -> int:
     args = build_parser().parse_args(argv)
     if args.render:
         print(render_plant_switch(json.loads(Path(args.out).read_text())))
+        return 0
+    if args.merge:
+        data = merge_results([json.loads(Path(f).read_text()) for f in args.merge])
+        print(render_plant_switch(data))
+        print(f"wrote {write_results(data, args.out)}")
         return 0
     cfg = config_from_args(args)
     data = run_plant_switch(cfg, progress=lambda s: print(s, flush=True))
