@@ -381,7 +381,7 @@ def render_plant_switch(data: dict) -> str:
         f"Plant switch at step K = {p['switch_at']} of T = {p['T']} (`{p['scenario']}` setpoints), {p['split']}, "
         f"{p['plants']} plants x {p['episodes']} episodes, training seeds {p['training_seeds']}. Each cell: median "
         "recovery time in steps on the changed cells (never = the median cell never recovered) / band reward "
-        "over the 20 steps after K as a ratio to the oracle.",
+        "over the 20 steps after K as a ratio to the oracle [95% bootstrap interval over plants x seeds].",
         "",
         "| family | grid | switch | " + " | ".join(names) + " |",
         "|---|---|---|" + "---|" * len(names),
@@ -390,7 +390,12 @@ def render_plant_switch(data: dict) -> str:
         vals = []
         for n in names:
             v = c["controllers"].get(n)
-            vals.append("" if v is None else f"{_rec(v['median_recovery'])} / {v['band_after_ratio_to_oracle']:.2f}")
+            if v is None:
+                vals.append("")
+                continue
+            ci = v.get("band_after_ratio_ci")
+            tail = f" [{ci[0]:.2f}, {ci[1]:.2f}]" if n != "oracle" and ci and None not in ci else ""
+            vals.append(f"{_rec(v['median_recovery'])} / {v['band_after_ratio_to_oracle']:.2f}{tail}")
         lines.append(f"| `{c['family']}` | {c['topology']} | {c['switch']} | " + " | ".join(vals) + " |")
     lines.append("")
     for name, t in data.get("targets", {}).items():

@@ -250,3 +250,23 @@ def test_plant_switch_quick_command(tmp_path):
     (cell,) = data["cells"]
     assert cell["controllers"]["oracle"]["median_recovery"] == 1.0
     assert set(cell["controllers"]) == {"ddpm-h0", "ddpm-h2", "pid", "lqr", "bang-bang", "oracle"}
+
+
+def test_merge_results_joins_families_and_recounts_targets():
+    from datagen.schema import InputError
+    from eval.plant_switch import PlantSwitchConfig, _config_dict, merge_results
+
+    def part(family, rec):
+        cfg = PlantSwitchConfig(families=(family,), history=(0,))
+        cell = {"family": family, "topology": "independent", "switch": "gain-flip",
+                "controllers": {"ddpm-h0": _entry(rec, 0.5, 0.5), "pid": _entry(None, 0.1, 0.1),
+                                "oracle": _entry(1.0, 1.0, 1.0)}}
+        return {"config": _config_dict(cfg), "cells": [cell], "models": {family: []}, "tunings": {},
+                "wall_seconds": 10.0, "cpu_seconds": 5.0, "provenance": {"git_commit": "abc"}, "targets": {}}
+
+    out = merge_results([part("gain", 2.0), part("first-order", None)])
+    assert out["config"]["families"] == ["gain", "first-order"] and len(out["cells"]) == 2
+    assert out["cpu_seconds"] == 10.0 and out["wall_seconds"] == 10.0
+    assert out["targets"]["ddpm-h0"]["recovery_within_3"] == 1 and out["targets"]["ddpm-h0"]["cells"] == 2
+    with pytest.raises(InputError, match="overlap"):
+        merge_results([part("gain", 2.0), part("gain", 2.0)])
