@@ -141,6 +141,7 @@ class ClosedLoopResult:
     band_after: np.ndarray | None = field(default=None, repr=False)
     """With a switch: (E_total,) ``band_reward_after`` on the changed cells."""
     switch_at: int | None = None
+    """Step K of the switch, or None."""
 
     @property
     def median_band_reward(self) -> float:
