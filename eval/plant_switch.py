@@ -140,15 +140,18 @@ def _mean_or_never(vals):
     return float(np.mean(vals))
 
 
-def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | None = None) -> dict:
-    """Run the study; returns the JSON-ready results (see ``write_results``)."""
-    from datagen.schema import git_commit, package_versions
+def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | None = None,
+                     partial: Callable[[dict], None] | None = None) -> dict:
+    """Run the study; returns the JSON-ready results (see ``write_results``).
+
+    ``partial``, when given, is called with the results so far (``"complete": false``) after every table row,
+    so an interrupted run keeps the rows it finished.
+    """
     from diffusion import DiffusionController
 
     from .closedloop import ClosedLoopConfig, compare, heldout_plants
-    from .tables import baseline_controllers
-
     from .protocol import Protocol
+    from .tables import baseline_controllers
 
     proto = Protocol(split="test" if (cfg.plant_seed, cfg.episode_seed) == (2, 2) else "validation",
                      n_plants=cfg.plants, episodes=cfg.episodes, training_seeds=cfg.train_seeds, T=cfg.T,
@@ -189,6 +192,14 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                 log(f"{family} {topo} {kind}: " + ", ".join(
                     f"{c} rec {v['median_recovery']} band-after {v['band_after_ratio_to_oracle']:.2f}"
                     for c, v in cells[-1]["controllers"].items()))
+                if partial:
+                    partial(_assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete=False))
+    return _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete=True)
+
+
+def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete: bool) -> dict:
+    from datagen.schema import git_commit, package_versions
+
     from .protocol import TEST
 
     met = {
@@ -232,6 +243,7 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
         "tunings": tunings,
         "cells": cells,
         "targets": _targets(cells, cfg),
+        "complete": complete,
         "wall_seconds": time.perf_counter() - t_start,
         "cpu_seconds": time.process_time() - cpu_start,
     }
@@ -343,6 +355,7 @@ def merge_results(parts: list[dict]) -> dict:
         out["tunings"].update(p["tunings"])
         out["wall_seconds"] = max(out["wall_seconds"], p["wall_seconds"])
         out["cpu_seconds"] += p["cpu_seconds"]
+    out["complete"] = all(p.get("complete", True) for p in parts)
     out["provenance"]["git_commit_parts"] = [p["provenance"]["git_commit"] for p in parts]
     cfg = PlantSwitchConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in out["config"].items()})
     out["targets"] = _targets(out["cells"], cfg)
@@ -403,6 +416,8 @@ def render_plant_switch(data: dict) -> str:
             f"- `{name}`: recovery within 3 steps in {t['recovery_within_3']} of {t['cells']} rows; band reward "
             f"after the switch >= 0.9x the oracle in {t['band_after_ge_0.9_oracle']} of {t['cells']}; above PID "
             f"on gain-flip in {t['gain_flip_band_after_above_pid']} of {t['gain_flip_cells']}.")
+    if not data.get("complete", True):
+        lines.append(f"- Incomplete run: {len(cells)} rows finished of the configured ones (the rest not run).")
     if p.get("not_met"):
         lines.append(f"- Protocol not met: {', '.join(p['not_met'])} ({p.get('note', '')}).")
     return "\n".join(lines)
@@ -465,7 +480,8 @@ def _main(argv) -> int:
         print(f"wrote {write_results(data, args.out)}")
         return 0
     cfg = config_from_args(args)
-    data = run_plant_switch(cfg, progress=lambda s: print(s, flush=True))
+    data = run_plant_switch(cfg, progress=lambda s: print(s, flush=True),
+                            partial=lambda d: write_results(d, args.out))
     path = write_results(data, args.out)
     print(render_plant_switch(data))
     print(f"wrote {path}")
