@@ -327,8 +327,10 @@ def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
         flips = [c for c in rec if c["switch"] == "gain-flip"]
         above_pid = sum(1 for c in flips if c["controllers"][name]["median_band_after"]
                         > c["controllers"]["pid"]["median_band_after"])
+        flip_recovered = sum(1 for c in flips if c["controllers"][name]["median_recovery"] is not None)
         out[name] = {"cells": len(rec), "recovery_within_3": within3, "band_after_ge_0.9_oracle": band,
-                     "gain_flip_cells": len(flips), "gain_flip_band_after_above_pid": above_pid}
+                     "gain_flip_cells": len(flips), "gain_flip_band_after_above_pid": above_pid,
+                     "gain_flip_recovered": flip_recovered}
     return out
 
 
@@ -414,8 +416,10 @@ def render_plant_switch(data: dict) -> str:
     for name, t in data.get("targets", {}).items():
         lines.append(
             f"- `{name}`: recovery within 3 steps in {t['recovery_within_3']} of {t['cells']} rows; band reward "
-            f"after the switch >= 0.9x the oracle in {t['band_after_ge_0.9_oracle']} of {t['cells']}; above PID "
-            f"on gain-flip in {t['gain_flip_band_after_above_pid']} of {t['gain_flip_cells']}.")
+            f"after the switch >= 0.9x the oracle in {t['band_after_ge_0.9_oracle']} of {t['cells']}; on gain-flip, "
+            f"band reward after the switch above PID's in {t['gain_flip_band_after_above_pid']} of "
+            f"{t['gain_flip_cells']} rows, median cell recovered at all in {t.get('gain_flip_recovered', 'n/a')} of "
+            f"{t['gain_flip_cells']}.")
     if not data.get("complete", True):
         lines.append(f"- Incomplete run: {len(cells)} rows finished of the configured ones (the rest not run).")
     if p.get("not_met"):

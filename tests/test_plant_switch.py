@@ -215,7 +215,8 @@ def test_render_plant_switch_table_and_readings():
             "protocol": {"switch_at": 25, "T": 50, "scenario": "constant", "split": "TEST", "plants": 4,
                          "episodes": 8, "training_seeds": [0], "not_met": ["plants_ge_8"], "note": "budget"}}
     assert data["targets"]["ddpm-h0"] == {"cells": 2, "recovery_within_3": 1, "band_after_ge_0.9_oracle": 1,
-                                          "gain_flip_cells": 1, "gain_flip_band_after_above_pid": 1}
+                                          "gain_flip_cells": 1, "gain_flip_band_after_above_pid": 1,
+                                          "gain_flip_recovered": 0}
     md = render_plant_switch(data)
     lines = md.splitlines()
     assert "| family | grid | switch | ddpm-h0 | pid | oracle |" in lines
