@@ -119,8 +119,9 @@ def switch_plant(plant: Plant, kind: str, rng=None, *, share: float = 0.5, scale
     m = plant.cell_B.shape[2]
     systems = []
     for k, sys in enumerate(plant.systems):
-        Bk = np.asarray(sys.B, dtype=float) * d[k * m:(k + 1) * m][None, :]
-        systems.append(control.ss(sys.A, Bk, sys.C, sys.D, sys.dt))
+        dk = d[k * m:(k + 1) * m][None, :]  # the cell's actuator gain: scales B (and D, were it nonzero)
+        systems.append(control.ss(sys.A, np.asarray(sys.B, dtype=float) * dk, sys.C,
+                                  np.asarray(sys.D, dtype=float) * dk, sys.dt))
     # u = M a + W y enters through B: W' = diag(1/d) W keeps B W, hence Abar, unchanged (module docstring)
     W = sp.diags(1.0 / d) @ plant.W
     new = Plant(N=plant.N, topology=plant.topology, family=plant.family, dt=plant.dt, block=plant.block,
