@@ -271,3 +271,28 @@ def test_merge_results_joins_families_and_recounts_targets():
     assert out["targets"]["ddpm-h0"]["recovery_within_3"] == 1 and out["targets"]["ddpm-h0"]["cells"] == 2
     with pytest.raises(InputError, match="overlap"):
         merge_results([part("gain", 2.0), part("gain", 2.0)])
+
+
+class _Constant:
+    """a = 0.6 everywhere; plant-blind, so the runner batches every plant's episodes together."""
+
+    name = "constant"
+
+    def act(self, s_prev, a_prev, s, setpoint):
+        return np.full(np.shape(s), 0.6, np.float32)
+
+
+class _BoundConstant(_Constant):
+    def for_plant(self, plant):  # binds: the runner goes plant by plant
+        return self
+
+
+def test_grouped_and_per_plant_runs_switch_alike():
+    plants = heldout_plants("independent", 4, "gain", n=2, seed=2)
+    kw = dict(episodes=2, T=20, seed=3, keep_traces=True, switch_at=6, switch="gain-flip")
+    grouped = run_closed_loop(_Constant(), plants, "constant", **kw)
+    single = run_closed_loop(_BoundConstant(), plants, "constant", **kw)
+    assert_allclose(grouped.traces["s"], single.traces["s"], atol=1e-6)
+    assert_array_equal(grouped.recovery, single.recovery)
+    plain = run_closed_loop(_Constant(), plants, "constant", **{**kw, "switch_at": None})
+    assert not np.allclose(plain.traces["s"][:, 8:], grouped.traces["s"][:, 8:])
