@@ -156,6 +156,9 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
     proto = Protocol(split="test" if (cfg.plant_seed, cfg.episode_seed) == (2, 2) else "validation",
                      n_plants=cfg.plants, episodes=cfg.episodes, training_seeds=cfg.train_seeds, T=cfg.T,
                      scenarios=(cfg.scenario,))
+    from datagen.schema import git_commit
+
+    commit = git_commit()  # of the code this run imported, read before anything can move HEAD
     log = progress or (lambda s: None)
     t_start = time.perf_counter()
     cpu_start = time.process_time()
@@ -193,12 +196,12 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                     f"{c} rec {v['median_recovery']} band-after {v['band_after_ratio_to_oracle']:.2f}"
                     for c, v in cells[-1]["controllers"].items()))
                 if partial:
-                    partial(_assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete=False))
-    return _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete=True)
+                    partial(_assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, complete=False))
+    return _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, complete=True)
 
 
-def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete: bool) -> dict:
-    from datagen.schema import git_commit, package_versions
+def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, complete: bool) -> dict:
+    from datagen.schema import package_versions
 
     from .protocol import TEST
 
@@ -236,7 +239,7 @@ def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, complete: 
                      f"{cfg.train['steps']} steps on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
         },
         "config": _config_dict(cfg),
-        "provenance": {"git_commit": git_commit(), "versions": package_versions(),
+        "provenance": {"git_commit": commit, "versions": package_versions(),
                        "seeds": {"plant": cfg.plant_seed, "episode": cfg.episode_seed,
                                  "training": list(cfg.train_seeds), "baseline_tuning": 0}},
         "models": models,
