@@ -48,6 +48,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_diffusion_per_cell_validation": (("data/results/issue12_diffusion_per_cell_validation.json",), "eval.render_issue12:render_issue12"),
     "issue12_noisy_target_validation": (("data/results/issue12_noisy_target_validation.json",), "eval.render_issue12:render_issue12"),
     "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
+    "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch:render_plant_switch"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 
