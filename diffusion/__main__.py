@@ -1,4 +1,4 @@
-"""Command line of stage 2: ``python -m diffusion {train,sample} ...`` (DESIGN §4).
+"""Command line of stage 2: ``python -m diffusion {train,sample,distill} ...`` (DESIGN §4).
 
     python -m diffusion train --data data/x.h5 --mode fixed-target --preset tiny --steps 2000 --out runs/x
     python -m diffusion train --out runs/x --steps 4000 --resume
@@ -105,10 +105,11 @@ def parse_known(spec: str) -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="python -m diffusion", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample}", parser_class=OneLineParser)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample,distill}", parser_class=OneLineParser)
     add_train_parser(sub)
-    if importlib.util.find_spec("diffusion.sample_cli") is not None:
-        importlib.import_module("diffusion.sample_cli").add_parser(sub)
+    for name in ("diffusion.sample_cli", "diffusion.distill"):
+        if importlib.util.find_spec(name) is not None:
+            importlib.import_module(name).add_parser(sub)
     return parser
 
 

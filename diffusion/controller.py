@@ -101,10 +101,10 @@ class DiffusionController:
     def from_pretrained(
         cls,
         run_dir,
-        sampler: str = "ddim",
+        sampler: str | None = None,
         steps: int | None = None,
         conditioning: str = "auto",
-        samples: int = 1,
+        samples: int | None = None,
         seed: int = 0,
         governor: bool = False,
         device: str = "cpu",
@@ -112,10 +112,14 @@ class DiffusionController:
     ) -> "DiffusionController":
         """Load ``run_dir`` (DESIGN §4 layout) and build a controller; see the class for the arguments.
 
-        ``steps=None`` (default) is 10 steps for DDIM and the full training schedule for DDPM.
+        ``sampler``, ``steps`` and ``samples`` left as None take the run's defaults: run.json ``sampling``
+        when it has one (a distilled student: DDIM, 1 step, 1 sample; ``diffusion.distill``), else DDIM,
+        ``steps=None`` (10 steps for DDIM, the full training schedule for DDPM) and 1 sample.
         """
+        run = load_run(run_dir, device=device)
+        sampler, steps, samples = _run_defaults(run.config, sampler, steps, samples)
         return cls(
-            load_run(run_dir, device=device),
+            run,
             sampler=sampler,
             steps=steps,
             conditioning=conditioning,
@@ -206,3 +210,19 @@ class DiffusionController:
         a = self.run.denormalize(gen)[:, self._a].reshape(self.samples, B, self.grid, self.grid)
         a = a.median(dim=0).values if self.samples > 1 else a[0]
         return a.clamp_(-1.0, 1.0).cpu().numpy().astype(np.float32)
+
+
+def _run_defaults(config: dict, sampler, steps, samples) -> tuple[str, int | None, int]:
+    """Fill the sampler settings not given from run.json ``sampling`` (a distilled student's defaults).
+
+    A student predicts x0 in one pass from t = T - 1 (``prediction_type="sample"``); sampled with other
+    settings than its own it is outside what it was trained for, which gets a warning.
+    """
+    own = config.get("sampling") or {}
+    given = {"sampler": sampler, "steps": steps, "samples": samples}
+    out = {k: (v if v is not None else own.get(k)) for k, v in given.items()}
+    if own and any(v is not None and v != own.get(k) for k, v in given.items() if k != "samples"):
+        warnings.warn(f"{config.get('teacher', {}).get('path', 'this')} student was distilled for "
+                      f"{own.get('sampler')}-{own.get('steps')}; sampling it with {out['sampler']}-{out['steps']} "
+                      f"leaves what it was trained for", stacklevel=3)
+    return out["sampler"] or "ddim", out["steps"], int(out["samples"] or 1)

@@ -1,0 +1,133 @@
+"""``python -m diffusion distill``: a toy teacher -> one-pass student round trip, resume, bad input (issue 13)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from _tiny_data import write_tiny_dataset
+from diffusion import DiffusionController
+from diffusion.__main__ import main
+from diffusion.distill import DistillConfig, distill, resume_distill_config, student_input
+from diffusion.run import load_run
+from diffusion.train import TrainConfig, train
+
+FAST = dict(batch_size=16, lr=1e-3, val_every=2, log_every=1, progress=False, teacher_steps=2, teacher_samples=3,
+            pool=48, val_windows=16)
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("distill")
+    data = write_tiny_dataset(tmp / "d.h5", runs=8, steps=12, grid=8, setpoints=True)
+    train(TrainConfig(data=str(data), out=str(tmp / "teacher"), preset="tiny", steps=3, batch_size=16, lr=1e-3,
+                      val_every=0, progress=False, val_windows=16))
+    return tmp / "teacher", data
+
+
+def _count_unet_calls(ctrl):
+    calls = []
+    forward = ctrl.unet.forward
+
+    def counted(*a, **k):
+        calls.append(1)
+        return forward(*a, **k)
+
+    ctrl.unet.forward = counted
+    return calls
+
+
+def test_student_round_trip_acts_in_one_pass(tmp_path, teacher):
+    model, data = teacher
+    out = tmp_path / "student"
+    r = distill(DistillConfig(model=str(model), data=str(data), out=str(out), steps=4, checkpoint_every=4, **FAST))
+    assert r.step == 4 and r.val_action_mae is not None and np.isfinite(r.train_loss)
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["sampling"] == {"sampler": "ddim", "steps": 1, "samples": 1}
+    assert meta["teacher"]["path"] == str(model) and meta["teacher"]["samples"] == 3
+    assert meta["teacher"]["weights_sha256"] == json.loads((model / "run.json").read_text())["weights_sha256"]
+    assert meta["distill"]["method"] == "median-regression" and meta["config"]["kind"] == "distill"
+    assert load_run(out).scheduler.config.prediction_type == "sample"
+
+    ctrl = DiffusionController.from_pretrained(out)  # the student's defaults, nothing passed
+    assert ctrl.samples == 1 and len(ctrl._sampling_scheduler.timesteps) == 1
+    calls = _count_unet_calls(ctrl)
+    rng = np.random.default_rng(0)
+    obs = [rng.normal(0, 0.3, (4, 8, 8)).astype(np.float32) for _ in range(4)]
+    ctrl.reset(4)
+    a = ctrl.act(*obs)
+    assert len(calls) == 1
+    assert a.shape == (4, 8, 8) and a.dtype == np.float32 and np.isfinite(a).all() and np.abs(a).max() <= 1.0
+
+    # the action is the student's one-pass x0 prediction itself (one DDIM step to abar = 1 returns it unchanged)
+    run = load_run(out)
+    g = torch.Generator().manual_seed(0)
+    x0 = run.normalize(torch.from_numpy(ctrl.window(*obs)))
+    x_T = torch.randn(x0.shape, generator=g)
+    x_in, t = student_input(x0, x_T, run.known_mask, run.mode, run.scheduler)
+    with torch.no_grad():
+        direct = run.denormalize(run.unet(x_in, t).sample)[:, run.channels.index("a")].clamp(-1, 1).numpy()
+    ctrl.reset(4)
+    np.testing.assert_allclose(ctrl.act(*obs), direct, rtol=1e-5, atol=1e-6)
+
+    teacher_ctrl = DiffusionController.from_pretrained(model, samples=3, steps=2)  # a normal run keeps its defaults
+    assert teacher_ctrl.samples == 3
+    assert DiffusionController.from_pretrained(model).samples == 1
+    with pytest.warns(UserWarning, match="distilled for ddim-1"):
+        DiffusionController.from_pretrained(out, steps=10)
+
+
+def test_resume_equals_an_uninterrupted_distillation(tmp_path, teacher):
+    model, data = teacher
+    base = dict(model=str(model), data=str(data), checkpoint_every=2, **FAST)
+    whole = distill(DistillConfig(out=str(tmp_path / "whole"), steps=5, **base))
+    distill(DistillConfig(out=str(tmp_path / "part"), steps=2, **base))
+    resumed = distill(resume_distill_config(tmp_path / "part", {"steps": 5}))
+    assert resumed.start_step == 2 and resumed.step == 5 and resumed.label_seconds > 0
+    for f in ("checkpoint/unet.safetensors", "checkpoint/ema.safetensors", "unet/diffusion_pytorch_model.safetensors",
+              "distill_targets.safetensors"):
+        a, b = load_file(tmp_path / "whole" / f), load_file(tmp_path / "part" / f)
+        assert a.keys() == b.keys()
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-6, atol=1e-7, msg=f"{f}:{k}")
+    assert resumed.val_loss == pytest.approx(whole.val_loss, rel=1e-5)
+    steps = [json.loads(ln)["step"] for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5]
+
+
+def _cli(capsys, *argv):
+    code = main(list(argv))
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path, teacher, capsys):
+    model, data = teacher
+    out = str(tmp_path / "s")
+    student = tmp_path / "student"
+    distill(DistillConfig(model=str(model), data=str(data), out=str(student), steps=1, **FAST))
+    other = write_tiny_dataset(tmp_path / "g4.h5", runs=8, steps=12, grid=4, setpoints=True)
+    cases = [
+        (["--model", str(tmp_path / "nope"), "--data", str(data)], "no such run directory"),
+        (["--model", str(model), "--data", str(tmp_path / "missing.h5")], "no such file"),
+        (["--model", str(model), "--data", str(other)], "grid 4x4"),
+        (["--model", str(model)], "--data is required"),
+        (["--model", str(model), "--data", str(data), "--teacher-samples", "0"], "teacher-samples must be >= 1"),
+        (["--model", str(model), "--data", str(data), "--teacher-steps", "2000"], "exceeds the teacher's 1000"),
+        (["--model", str(model), "--data", str(data), "--batch-size", "500"], "fewer than one batch of 500"),
+        (["--model", str(student), "--data", str(data)], "is itself a distilled student"),
+        (["--model", str(model), "--data", str(data), "--steps", "0"], "steps must be >= 1"),
+    ]
+    for extra, message in cases:
+        code, err = _cli(capsys, "distill", "--out", out, "--no-progress", *extra)
+        assert code == 2 and len(err) == 1 and message in err[0], (extra, err)
+    code, err = _cli(capsys, "distill", "--out", str(student), "--model", str(model), "--data", str(data))
+    assert code == 2 and len(err) == 1 and "already holds a run" in err[0]
+    code, err = _cli(capsys, "distill", "--out", str(student), "--resume", "--steps", "1")
+    assert code == 2 and len(err) == 1 and "already at step 1" in err[0]
+    code, err = _cli(capsys, "distill", "--out", str(student), "--resume", "--steps", "3", "--teacher-samples", "7")
+    assert code == 2 and len(err) == 1 and "teacher-samples=3, not 7" in err[0]
+    code, err = _cli(capsys, "distill", "--out", str(model), "--resume", "--steps", "9")
+    assert code == 2 and len(err) == 1 and "not a distilled run" in err[0]
+    assert not (tmp_path / "s").exists()
