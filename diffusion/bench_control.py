@@ -64,8 +64,12 @@ def _time(fn, repeats: int, device: torch.device = torch.device("cpu")) -> tuple
 
 
 def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, batches: tuple[int, ...] = (1, 64),
-              repeats: int | None = None, ddpm_measured_steps: int | None = None) -> dict:
-    """Time one control step per preset, batch and sampler; returns ``{"rows": [...], "notes": [...], ...}``."""
+              repeats: int | None = None, ddpm_measured_steps: int | None = None, student: bool = True) -> dict:
+    """Time one control step per preset, batch and sampler; returns ``{"rows": [...], "notes": [...], ...}``.
+
+    With ``student`` also ``student_rows``: a distilled one-pass student (``diffusion.bench_student``) at
+    N = 8, 32 (, 64 unless ``quick``), B = 1 and 64, beside one bare UNet forward of the same model.
+    """
     from datagen.schema import package_versions
 
     from .bench_train import bench_device
@@ -109,10 +113,17 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
             ms = r["ms_per_control_step"]
             notes.append(f"tiny, B=1, DDIM-10, {r['dtype']}: median {ms:.1f} ms, min {r['min_ms']:.1f} ms per control "
                          f"step (target <= {TARGET_MS:.0f} ms: {'met' if ms <= TARGET_MS else 'missed'})")
+    student_rows = []
+    if student:
+        from .bench_student import run_student_bench
+
+        sres = run_student_bench(quick, device=device)
+        student_rows, notes = sres["rows"], notes + sres["notes"]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     notes.append(f"1-min load average at the end {load:.1f} on {os.cpu_count()} CPUs" if load is not None else "")
     return {"grid": GRID, "threads": torch.get_num_threads(), "device": str(device), "repeats": repeats,
             "load_average": load, "cpu_count": os.cpu_count(), "versions": package_versions(), "rows": rows,
+            "student_rows": student_rows,
             "notes": [n for n in notes if n]}
 
 

@@ -46,6 +46,11 @@ class DiffusionController:
         toward the setpoint no larger than the training data's 95th-percentile one-step change.
     device : str
     eta, jump_length, resample, unet_dtype : see ``SamplerConfig`` (``unet_dtype="bfloat16"`` for speed).
+    channels_last : bool
+        Hold the UNet's weights in channels-last memory format (``torch.channels_last``); the same values to
+        float tolerance (``tests/test_distill.py``), faster or not depending on the CPU (``eval bench``).
+    compile : bool
+        Wrap the UNet in ``torch.compile`` (the first ``act`` pays the compilation; needs a C compiler).
     """
 
     def __init__(
@@ -63,6 +68,8 @@ class DiffusionController:
         jump_length: int = 1,
         resample: int = 1,
         unet_dtype: str = "float32",
+        channels_last: bool = False,
+        compile: bool = False,
     ):
         cfg = run.config
         self.run = run
@@ -92,6 +99,10 @@ class DiffusionController:
         self._sampling_scheduler = make_scheduler(dict(run.scheduler.config), self.sampler_config)
         self.device = torch.device(device)
         self.unet = run.unet.to(self.device).eval()
+        if channels_last:
+            self.unet = self.unet.to(memory_format=torch.channels_last)
+        if compile:
+            self.unet = torch.compile(self.unet)
         mask = torch.tensor([c in self.known for c in self.channels])
         self._mask = mask
         self._a = self.channels.index("a")

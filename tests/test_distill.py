@@ -131,3 +131,34 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, teacher, capsys):
     code, err = _cli(capsys, "distill", "--out", str(model), "--resume", "--steps", "9")
     assert code == 2 and len(err) == 1 and "not a distilled run" in err[0]
     assert not (tmp_path / "s").exists()
+
+
+def test_inference_variants_keep_the_sampled_values(tmp_path, teacher):
+    """channels-last: the same actions to float tolerance (teacher DDIM, k = 3, and student); bf16 autocast on
+    the one-pass student: within 0.02 of float32 (actions in [-1, 1]). A multi-step DDIM chain of an untrained
+    teacher amplifies bf16 rounding (sign flips of saturated cells), so bf16 is not asserted there."""
+    model, data = teacher
+    student = tmp_path / "student"
+    distill(DistillConfig(model=str(model), data=str(data), out=str(student), steps=2, **FAST))
+    rng = np.random.default_rng(1)
+    obs = [rng.normal(0, 0.3, (3, 8, 8)).astype(np.float32) for _ in range(4)]
+
+    def act(run, **kw):
+        ctrl = DiffusionController.from_pretrained(run, **kw)
+        ctrl.reset(3)
+        return ctrl.act(*obs)
+
+    for run, kw in ((model, dict(steps=3, samples=3)), (student, {})):
+        ref = act(run, **kw)
+        np.testing.assert_allclose(act(run, channels_last=True, **kw), ref, rtol=1e-4, atol=1e-4)
+    ref = act(student)
+    bf16 = act(student, unet_dtype="bfloat16")
+    assert 0 < np.abs(bf16 - ref).max() < 0.02  # bf16 really ran, and moved no action by more than 0.02
+
+
+def test_student_bench_rows_are_one_pass():
+    from diffusion.bench_student import run_student_bench
+
+    res = run_student_bench(quick=True, grids=(8,), batches=(1, 4), variants=("fp32", "channels-last"), repeats=1)
+    assert [(r["B"], r["variant"]) for r in res["rows"]] == [(1, "fp32"), (1, "channels-last"), (4, "fp32"), (4, "channels-last")]
+    assert all(r["unet_passes"] == 1 and r["act_ms"] > 0 and r["ratio_to_bare"] > 0 for r in res["rows"])
