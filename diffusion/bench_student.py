@@ -115,3 +115,33 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
             notes.append(f"student {r['variant']}, N=32, B=64: {r['cell_actions_per_ms']:.0f} cell-actions per ms "
                          f"(target >= 500: {'met' if ok else 'missed'})")
     return {"rows": rows, "notes": notes, "threads": torch.get_num_threads(), "device": str(device)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m diffusion.bench_student [--quick] [--out data/bench/bench_student.json]``."""
+    import argparse
+    import json
+    import os
+
+    from datagen.schema import atomic_path, git_commit, package_versions
+
+    p = argparse.ArgumentParser(prog="python -m diffusion.bench_student", description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="N = 8, 32; fp32 and bf16; fewer repeats")
+    p.add_argument("--out", help="write the result as JSON here (atomically)")
+    args = p.parse_args(argv)
+    tmp = atomic_path(args.out) if args.out else None
+    res = run_student_bench(args.quick)
+    res.update({"quick": args.quick, "cpu_count": os.cpu_count(),
+                "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+                "versions": package_versions(), "git_commit": git_commit(), "targets": TARGETS})
+    from .distill_report import render_distill_bench
+
+    print(render_distill_bench(res))
+    if tmp is not None:
+        Path(tmp).write_text(json.dumps(res, indent=1) + "\n")
+        os.replace(tmp, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

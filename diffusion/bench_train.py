@@ -45,8 +45,14 @@ def _sync(device: torch.device) -> None:
 
 
 def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_size: int, steps: int, *,
-              lr: float = 1e-4, seed: int = 0, device: torch.device | str = "cpu") -> tuple[list[float], list[float]]:
-    """(wall, CPU) seconds per step of a bare diffusers DDPM loop on windows ``batch`` ((M, C, N, N), normalised)."""
+              lr: float = 1e-4, seed: int = 0, device: torch.device | str = "cpu", channels_last: bool = False,
+              bf16: bool = False, fused: bool = False, phases: dict | None = None) -> tuple[list[float], list[float]]:
+    """(wall, CPU) seconds per step of a bare diffusers DDPM loop on windows ``batch`` ((M, C, N, N), normalised).
+
+    ``channels_last``: model and inputs in ``torch.channels_last``; ``bf16``: forward under CPU/CUDA
+    ``torch.autocast(bfloat16)`` (loss in float32); ``fused``: ``AdamW(fused=True)``; ``phases``: a dict that receives per-step wall seconds of
+    ``data`` (batch, noise, add_noise), ``forward``, ``backward``, ``clip``, ``optimizer`` and ``ema``.
+    """
     from diffusers import DDPMScheduler
     from diffusers.training_utils import EMAModel
 
@@ -56,31 +62,59 @@ def bare_loop(preset: str, grid: int, batch: np.ndarray | torch.Tensor, batch_si
     data = torch.as_tensor(batch).to(device)
     torch.manual_seed(seed)
     model = make_unet(preset, data.shape[1], grid).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-2)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-2, **({"fused": True} if fused else {}))
     ema = EMAModel(model.parameters(), decay=0.9999, foreach=True)
     sched = DDPMScheduler(num_train_timesteps=1000)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
     times, cpu = [], []
+    marks = []
+
+    def mark():
+        if phases is not None:
+            _sync(device)
+            marks.append(time.perf_counter())
+
     for _ in range(steps):
         t0, c0 = time.perf_counter(), time.process_time()
+        marks = [t0]
         x0 = data[torch.randint(0, len(data), (batch_size,))]
         noise = torch.randn_like(x0)
         t = torch.randint(0, 1000, (batch_size,), device=device)
-        pred = model(sched.add_noise(x0, noise, t), t).sample
-        loss = torch.nn.functional.mse_loss(pred, noise)
+        x_in = sched.add_noise(x0, noise, t)
+        if channels_last:
+            x_in = x_in.contiguous(memory_format=torch.channels_last)
+        mark()
+        with autocast:
+            pred = model(x_in, t).sample
+        loss = torch.nn.functional.mse_loss(pred.float(), noise)
+        mark()
         loss.backward()
+        mark()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        mark()
         opt.step()
         opt.zero_grad(set_to_none=True)
+        mark()
         ema.step(model.parameters())
         _sync(device)
+        mark()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        if phases is not None:
+            for name, a, b in zip(("data", "forward", "backward", "clip", "optimizer", "ema"), marks[:-1], marks[1:]):
+                phases.setdefault(name, []).append(b - a)
     return times, cpu
 
 
 def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, steps: int | None = None,
-              repeats: int | None = None, batch_size: int = 64) -> dict:
-    """Time both loops per preset; returns a JSON-able dict (see the module docstring)."""
+              repeats: int | None = None, batch_size: int = 64, variants: bool | None = None) -> dict:
+    """Time both loops per preset; returns a JSON-able dict (see the module docstring).
+
+    ``variants`` (default: not ``quick``): also ``variant_rows`` and ``profile_rows`` of
+    ``diffusion.bench_train_variants`` (channels-last, fused AdamW, bf16 autocast; phase profile).
+    """
     from datagen.generate import GenerateConfig, generate
     from datagen.schema import package_versions
 
@@ -133,6 +167,12 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
                    for name, r in out["presets"].items()]
     out["notes"] = [f"{name}: overhead {100 * r['overhead']:.1f}% is above the 5% target" for name, r in
                     out["presets"].items() if r["overhead"] > 0.05]
+    if variants if variants is not None else not quick:
+        from .bench_train_variants import run_variants
+
+        v = run_variants(quick, batch_size=batch_size)
+        out["variant_rows"], out["profile_rows"] = v["rows"], v["profile_rows"]
+        out["notes"] += v["notes"]
     out["notes"].append("medians of per-step seconds (first step of each repeat left out); bare = diffusers "
                         "add_noise + UNet2DModel + MSE + clip + AdamW + EMAModel on an in-memory tensor")
     return out

@@ -80,9 +80,9 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         result["stages"][stage] = res
         print(f"\n== {stage} ({res['wall_seconds']:.1f} s) ==")
         print(format_table(res.get("rows", [])))
-        if res.get("student_rows"):
-            print("\n-- distilled student (one pass) beside one bare UNet forward --")
-            print(format_table(res["student_rows"]))
+        for key in [k for k in res if k.endswith("_rows") and res[k]]:  # e.g. control's student_rows
+            print(f"\n-- {key} --")
+            print(format_table(res[key]))
         for note in res.get("notes", []):
             print(f"note: {note}")
     if out:

@@ -5,7 +5,7 @@
 Recipe (the README's best recipe, one training seed): independent ``gain`` N = 8, setpoint-policy data (512 runs x
 50 steps, 16 plants, varying setpoints, noise 0.3, seed 0), teacher ``tiny`` fixed-target with hindsight
 ``s_next``, 1000 steps at lr 1e-3; student ``python -m diffusion distill`` (median of 5 DDIM-10 teacher samples,
-4096 labelled windows, 2000 steps at lr 1e-3). Closed loop on the test split of issue 11 (held-out plant seed 2,
+2048 labelled windows, 1000 steps at lr 1e-3). Closed loop on the test split of issue 11 (held-out plant seed 2,
 episode seed 2): teacher DDIM-10 k = 5 (the reference), teacher DDIM-10 k = 1, the student with its defaults
 (1 pass), and the oracle; median band reward per scenario and its ratio to the teacher's, plus the seconds each
 controller spent. Everything is cached under --work by step.
@@ -16,22 +16,31 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = dict(topology="independent", grid=8, family="gain", runs=512, plants=16, steps=50, policy="setpoint",
             scenario="varying", noise=0.3, seed=0)
 TRAIN = dict(mode="fixed-target", preset="tiny", steps=1000, lr=1e-3, target="s_next", seed=0)
-DISTILL = dict(steps=2000, lr=1e-3, pool=4096, teacher_steps=10, teacher_samples=5, seed=0)
+DISTILL = dict(steps=1000, lr=1e-3, pool=2048, teacher_steps=10, teacher_samples=5, seed=0)
+
+
+def _write(out: Path, res: dict) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(res, indent=1) + "\n")
+    tmp.replace(out)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "distill_study")
     p.add_argument("--out", type=Path, default=ROOT / "data" / "results" / "distill_closedloop.json")
-    p.add_argument("--plants", type=int, default=4)
+    p.add_argument("--plants", type=int, default=2)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--T", type=int, default=50)
+    p.add_argument("--scenarios", default="constant,varying,zero")
     args = p.parse_args(argv)
 
     import torch
@@ -70,36 +79,34 @@ def main(argv=None) -> int:
     plants = heldout_plants("independent", 8, "gain", n=args.plants, seed=split["plant_seed"])
     cfg = ClosedLoopConfig(episodes=args.episodes, T=args.T, seed=split["episode_seed"])
     ctls = {
+        "student-1pass": DiffusionController.from_pretrained(student),
         "teacher-ddim10-k5": DiffusionController.from_pretrained(teacher, sampler="ddim", steps=10, samples=5),
         "teacher-ddim10-k1": DiffusionController.from_pretrained(teacher, sampler="ddim", steps=10, samples=1),
-        "student-1pass": DiffusionController.from_pretrained(student),
     }
-    cmp = compare(ctls, plants, cfg, progress=log)
-    table = cmp.to_dict()
-    for s in table:
-        ref = table[s]["teacher-ddim10-k5"]["median_band_reward"]
-        for c in table[s]:
-            table[s][c]["ratio_to_teacher"] = table[s][c]["median_band_reward"] / ref if ref > 0 else None
-            table[s][c].pop("band", None)
-    seconds = {c: sum(cmp.results[s][c].seconds for s in cmp.scenarios) for c in cmp.controllers}
     student_meta = json.loads((student / "run.json").read_text())
-    res = {
-        "what": "distilled one-pass student vs its teacher (DDIM-10, median of k = 5) in closed loop, test split",
-        "split": split, "plants": args.plants, "episodes": args.episodes, "T": args.T, "training_seeds": [0],
-        "published_protocol_met": False,
-        "size_note": (f"{args.plants} test plants x {args.episodes} episodes, ONE training seed (0) of teacher and "
-                      f"student: below issue 11's published protocol (>= 8 plants x 16 episodes, >= 3 seeds); "
-                      f"no recipe was tuned for the student (one recipe, chosen before measuring)"),
-        "recipe": {"data": DATA, "train": TRAIN, "distill": DISTILL},
-        "results": table, "controller_seconds": seconds,
-        "unet_passes_per_act": {"teacher-ddim10-k5": 50, "teacher-ddim10-k1": 10, "student-1pass": 1},
-        "student_val_action_mae": student_meta["distill"]["val_action_mae"], "timings": timings,
-        "versions": package_versions(), "git_commit": git_commit(),
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(f".{args.out.name}.tmp")
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
-    tmp.replace(args.out)
+    table, seconds = {}, {}
+    for scenario in args.scenarios.split(","):  # one scenario at a time, the JSON rewritten after each
+        cmp = compare(ctls, plants, replace(cfg, scenarios=(scenario,)), progress=log)
+        part = cmp.to_dict()[scenario]
+        ref = part["teacher-ddim10-k5"]["median_band_reward"]
+        for c in part:
+            part[c]["ratio_to_teacher"] = part[c]["median_band_reward"] / ref if ref > 0 else None
+            seconds[c] = seconds.get(c, 0.0) + cmp.results[scenario][c].seconds
+        table[scenario] = part
+        res = {
+            "what": "distilled one-pass student vs its teacher (DDIM-10, median of k = 5) in closed loop, test split",
+            "split": split, "plants": args.plants, "episodes": args.episodes, "T": args.T, "training_seeds": [0],
+            "published_protocol_met": False,
+            "size_note": (f"{args.plants} test plants x {args.episodes} episodes, ONE training seed (0) of teacher and "
+                          f"student: below issue 11's published protocol (>= 8 plants x 16 episodes, >= 3 seeds); "
+                          f"no recipe was tuned for the student (one recipe, chosen before measuring)"),
+            "recipe": {"data": DATA, "train": TRAIN, "distill": DISTILL},
+            "results": table, "controller_seconds": seconds,
+            "unet_passes_per_act": {"student-1pass": 1, "teacher-ddim10-k5": 50, "teacher-ddim10-k1": 10, "oracle": 0},
+            "student_val_action_mae": student_meta["distill"]["val_action_mae"], "timings": timings,
+            "versions": package_versions(), "git_commit": git_commit(),
+        }
+        _write(args.out, res)
     from diffusion.distill_report import render_distill_closedloop
 
     print(render_distill_closedloop(res))

@@ -162,3 +162,25 @@ def test_student_bench_rows_are_one_pass():
     res = run_student_bench(quick=True, grids=(8,), batches=(1, 4), variants=("fp32", "channels-last"), repeats=1)
     assert [(r["B"], r["variant"]) for r in res["rows"]] == [(1, "fp32"), (1, "channels-last"), (4, "fp32"), (4, "channels-last")]
     assert all(r["unet_passes"] == 1 and r["act_ms"] > 0 and r["ratio_to_bare"] > 0 for r in res["rows"])
+
+
+def test_renderers_read_their_numbers_from_the_data():
+    from diffusion.distill_report import render_distill_bench, render_distill_closedloop
+
+    row = dict(preset="tiny", N=32, B=1, variant="fp32", unet_passes=1, act_ms=12.5, bare_unet_ms=10.0,
+               ratio_to_bare=1.25, us_per_cell=12.2, cell_actions_per_ms=82.0)
+    text = render_distill_bench({"rows": [row, dict(row, B=64, act_ms=200.0, cell_actions_per_ms=327.7)],
+                                 "load_average": 3.0, "threads": 1, "cpu_count": 2})
+    assert "| 32 | 1 | fp32 | 1 | 12.50 | 10.00 | 1.25 |" in text
+    assert "<= 20 ms: met" in text and "328 cell-actions per ms (target >= 500: missed)" in text
+
+    def r(m, ref):
+        return {"median_band_reward": m, "ratio_to_teacher": m / ref}
+
+    res = {s: {"student-1pass": r(m, 0.9), "teacher-ddim10-k5": r(0.9, 0.9), "oracle": r(0.95, 0.9)}
+           for s, m in (("zero", 0.9), ("constant", 0.85))}
+    text = render_distill_closedloop({"results": res, "controller_seconds": {"student-1pass": 2.0, "teacher-ddim10-k5": 100.0},
+                                      "unet_passes_per_act": {"student-1pass": 1, "teacher-ddim10-k5": 50},
+                                      "size_note": "2 plants"})
+    assert "| constant | 0.850 (0.944) | 0.900 (1.000) | 0.950 (1.056) |" in text
+    assert "within 2% in 1 of 2 scenarios" in text and "50× less controller time" in text and "2 plants" in text

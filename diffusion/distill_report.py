@@ -1,0 +1,79 @@
+"""README renderers of the distilled student (issue 13): pure functions of committed JSON.
+
+    render_distill_bench(json.load(open("data/bench/bench_student.json")))          # section distill_bench
+    render_distill_closedloop(json.load(open("data/results/distill_closedloop.json")))  # section distill_closedloop
+
+``render_distill_bench`` also takes an ``eval bench`` JSON (its ``stages.control.student_rows``).
+"""
+
+from __future__ import annotations
+
+__all__ = ["render_distill_bench", "render_distill_closedloop"]
+
+
+def _student_rows(data: dict) -> list[dict]:
+    if "rows" in data and data["rows"] and "variant" in data["rows"][0]:
+        return data["rows"]
+    return data.get("stages", {}).get("control", {}).get("student_rows", [])
+
+
+def render_distill_bench(data: dict) -> str:
+    """Markdown table: ms per act and per cell beside one bare UNet forward, per N, B and variant."""
+    rows = _student_rows(data)
+    lines = ["| N | B | variant | UNet passes | act ms (median) | bare UNet ms | act / bare | µs per cell | cell-actions per ms |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['N']} | {r['B']} | {r['variant']} | {r['unet_passes']} | {r['act_ms']:.2f} | "
+                     f"{r['bare_unet_ms']:.2f} | {r['ratio_to_bare']:.2f} | {r['us_per_cell']:.3f} | "
+                     f"{r['cell_actions_per_ms']:.0f} |")
+    b1 = [r for r in rows if r["N"] == 32 and r["B"] == 1]
+    b64 = [r for r in rows if r["N"] == 32 and r["B"] == 64]
+    read = []
+    if b1:
+        best = min(b1, key=lambda r: r["act_ms"])
+        read.append(f"N = 32, B = 1: best {best['variant']} {best['act_ms']:.1f} ms per act = "
+                    f"{best['ratio_to_bare']:.2f} bare forwards (targets <= 20 ms: "
+                    f"{'met' if best['act_ms'] <= 20 else 'missed'}; <= 2.5 forwards: "
+                    f"{'met' if max(r['ratio_to_bare'] for r in b1) <= 2.5 else 'missed'} in "
+                    f"{sum(r['ratio_to_bare'] <= 2.5 for r in b1)} of {len(b1)} variants)")
+    if b64:
+        best = max(b64, key=lambda r: r["cell_actions_per_ms"])
+        read.append(f"N = 32, B = 64: best {best['variant']} {best['cell_actions_per_ms']:.0f} cell-actions per ms "
+                    f"(target >= 500: {'met' if best['cell_actions_per_ms'] >= 500 else 'missed'})")
+    load = data.get("load_average")
+    if load is not None:
+        read.append(f"{data.get('threads', '?')} torch thread(s), 1-min load average {load:.1f} on "
+                    f"{data.get('cpu_count', '?')} CPUs at the end")
+    return "\n".join(lines) + "\n\n" + "; ".join(read) + "."
+
+
+def render_distill_closedloop(data: dict) -> str:
+    """Markdown table: median band reward per scenario of teacher k = 5, teacher k = 1, student, oracle."""
+    res = data["results"]
+    scenarios = list(res)
+    ctls = list(res[scenarios[0]])
+    passes = data.get("unet_passes_per_act", {})
+    secs = data.get("controller_seconds", {})
+    head = "| scenario | " + " | ".join(f"{c}" for c in ctls) + " |"
+    lines = [head, "|---" * (len(ctls) + 1) + "|"]
+    for s in scenarios:
+        cells = []
+        for c in ctls:
+            r = res[s][c]
+            rt = r.get("ratio_to_teacher")
+            cells.append(f"{r['median_band_reward']:.3f} ({rt:.3f})" if rt is not None else f"{r['median_band_reward']:.3f}")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines.append("| UNet passes per act | " + " | ".join(str(passes.get(c, "–")) for c in ctls) + " |")
+    lines.append("| controller seconds (all scenarios) | " + " | ".join(f"{secs[c]:.1f}" if c in secs else "–" for c in ctls) + " |")
+    student = next((c for c in ctls if c.startswith("student")), None)
+    read = []
+    if student:
+        gaps = [res[s][student]["ratio_to_teacher"] for s in scenarios]
+        within = sum(g >= 0.98 for g in gaps)
+        read.append(f"student / teacher (k = 5) ratio {min(gaps):.3f}–{max(gaps):.3f}: within 2% in {within} of "
+                    f"{len(scenarios)} scenarios")
+        t5 = next((c for c in ctls if c.endswith("k5")), None)
+        if t5 and t5 in secs and student in secs and secs[student] > 0:
+            read.append(f"{secs[t5] / secs[student]:.0f}× less controller time than the teacher with k = 5")
+    read.append(data.get("size_note", ""))
+    return "\n".join(lines) + "\n\n" + "; ".join(r for r in read if r) + "."
