@@ -28,6 +28,10 @@ VARIANTS = {"fp32": dict(unet_dtype="float32"), "bf16": dict(unet_dtype="bfloat1
             "channels-last": dict(unet_dtype="float32", channels_last=True)}
 """Inference variants: controller keyword arguments."""
 
+SLOW_SKIP = 2.0
+"""A variant whose act is over this many times slower than fp32's (same N, B) is not run at the later sizes
+(bf16 on a CPU without bf16 instructions is 15-35x slower; at N = 64, B = 64 that would take minutes)."""
+
 TARGETS = {"ratio_to_bare_max": 2.5, "ms_b1_n32_max": 20.0, "cell_actions_per_ms_b64_min": 500.0}
 
 
@@ -63,7 +67,7 @@ def _median_time(fn, repeats: int, device) -> tuple[float, float]:
 
 def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple[int, ...] | None = None,
                       batches: tuple[int, ...] = (1, 64), variants: tuple[str, ...] | None = None,
-                      repeats: int | None = None, device: torch.device | None = None) -> dict:
+                      repeats: int | None = None, device: torch.device | None = None, skip_slow: bool = True) -> dict:
     """``{"rows": [...], "notes": [...]}``: one row per grid, batch and variant (see the module docstring)."""
     from .bench_train import bench_device
     from .controller import DiffusionController
@@ -71,9 +75,11 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
     device = device or bench_device()
     grids = grids or ((8, 32) if quick else (8, 32, 64))
     variants = variants or (("fp32", "bf16") if quick else tuple(VARIANTS))
+    if variants[0] != "fp32":
+        raise ValueError("the fp32 variant comes first (the others are compared with it)")
     repeats = repeats or (5 if quick else 15)
     rng = np.random.default_rng(0)
-    rows = []
+    rows, skip, skipped, fp32_s = [], set(), set(), float("inf")
     with tempfile.TemporaryDirectory(prefix="bench_student_") as tmp, torch.inference_mode():
         for N in grids:
             run = _student_run(Path(tmp) / f"{preset}{N}", preset, N)
@@ -81,6 +87,9 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
                 obs = [rng.normal(0, 0.3, (B, N, N)).astype(np.float32) for _ in range(4)]
                 reps = repeats if B * N * N <= 4096 else max(3, repeats // 5)
                 for name in variants:
+                    if name in skip:
+                        skipped.add(f"{name} not run at N={N}, B={B}: over {SLOW_SKIP:g}x slower than fp32 at a smaller size")
+                        continue
                     kw = VARIANTS[name]
                     ctrl = DiffusionController.from_pretrained(run, device=str(device), **kw)
                     calls = []
@@ -104,7 +113,11 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
                         "us_per_cell": 1e6 * act_s / (B * N * N), "cell_actions_per_ms": B * N * N / (1e3 * act_s),
                         "repeats": reps,
                     })
-    notes = []
+                    if skip_slow and name != "fp32" and act_s > SLOW_SKIP * fp32_s:
+                        skip.add(name)
+                    if name == "fp32":
+                        fp32_s = act_s
+    notes = sorted(skipped)
     for r in rows:
         if r["N"] == 32 and r["B"] == 1:
             ok = r["ratio_to_bare"] <= TARGETS["ratio_to_bare_max"] and r["act_ms"] <= TARGETS["ms_b1_n32_max"]

@@ -159,7 +159,8 @@ def test_inference_variants_keep_the_sampled_values(tmp_path, teacher):
 def test_student_bench_rows_are_one_pass():
     from diffusion.bench_student import run_student_bench
 
-    res = run_student_bench(quick=True, grids=(8,), batches=(1, 4), variants=("fp32", "channels-last"), repeats=1)
+    res = run_student_bench(quick=True, grids=(8,), batches=(1, 4), variants=("fp32", "channels-last"), repeats=1,
+                            skip_slow=False)
     assert [(r["B"], r["variant"]) for r in res["rows"]] == [(1, "fp32"), (1, "channels-last"), (4, "fp32"), (4, "channels-last")]
     assert all(r["unet_passes"] == 1 and r["act_ms"] > 0 and r["ratio_to_bare"] > 0 for r in res["rows"])
 
