@@ -8,7 +8,7 @@
 
 from __future__ import annotations
 
-__all__ = ["render_distill_bench", "render_distill_closedloop"]
+__all__ = ["render_distill_bench", "render_distill_closedloop", "render_train_variants"]
 
 
 def _student_rows(data: dict) -> list[dict]:
@@ -77,3 +77,35 @@ def render_distill_closedloop(data: dict) -> str:
             read.append(f"{secs[t5] / secs[student]:.0f}× less controller time than the teacher with k = 5")
     read.append(data.get("size_note", ""))
     return "\n".join(lines) + "\n\n" + "; ".join(r for r in read if r) + "."
+
+
+def render_train_variants(data: dict) -> str:
+    """Markdown table of ``diffusion.bench_train_variants``: steps/s, cells/s and CPU speed-up per variant,
+    and the bare loop's phase profile."""
+    rows = data["rows"]
+    lines = ["| preset | N | variant | steps/s | cells/s | steps per CPU-s | CPU speed-up vs bare fp32 |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['preset']} | {r['N']} | {r['variant']} | {r['steps_per_s']:.2f} | {r['cells_per_s']:,.0f} | "
+                     f"{r['steps_per_cpu_s']:.2f} | {r['cpu_speedup_vs_bare_fp32']:.2f}× |")
+    prof = data.get("profile_rows", [])
+    read = []
+    if prof:
+        unet = [p["forward_pct"] + p["backward_pct"] for p in prof]
+        read.append(f"UNet forward + backward {min(unet):.0f}–{max(unet):.0f}% of a bare step (optimizer "
+                    f"{min(p['optimizer_pct'] for p in prof):.1f}–{max(p['optimizer_pct'] for p in prof):.1f}%, EMA "
+                    f"≤ {max(p['ema_pct'] for p in prof):.1f}%, data ≤ {max(p['data_pct'] for p in prof):.1f}%)")
+    for name in ("project fp32", "bare channels-last", "bare fused AdamW", "bare bf16"):
+        sp = [r["cpu_speedup_vs_bare_fp32"] for r in rows if r["variant"] == name]
+        if sp:
+            read.append(f"{name} {min(sp):.2f}–{max(sp):.2f}× bare fp32 per CPU-second")
+    best = [r for r in rows if r["preset"] == "tiny" and r["N"] == 16]
+    if best:
+        b = max(best, key=lambda r: r["cpu_speedup_vs_bare_fp32"])
+        read.append(f"tiny N = 16: best {b['variant']} {b['cpu_speedup_vs_bare_fp32']:.2f}× (target 1.5×: "
+                    f"{'met' if b['cpu_speedup_vs_bare_fp32'] >= 1.5 else 'missed'})")
+    if data.get("load_average") is not None:
+        read.append(f"{data.get('threads', '?')} torch thread, {data.get('steps', '?')} steps per loop, load average "
+                    f"{data['load_average']:.0f} on {data.get('cpu_count', '?')} CPUs (wall steps/s are load-bound; "
+                    f"compare the CPU columns)")
+    return "\n".join(lines) + "\n\n" + "; ".join(read) + "."
