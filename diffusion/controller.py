@@ -236,4 +236,5 @@ def _run_defaults(config: dict, sampler, steps, samples) -> tuple[str, int | Non
         warnings.warn(f"{config.get('teacher', {}).get('path', 'this')} student was distilled for "
                       f"{own.get('sampler')}-{own.get('steps')}; sampling it with {out['sampler']}-{out['steps']} "
                       f"leaves what it was trained for", stacklevel=3)
-    return out["sampler"] or "ddim", out["steps"], int(out["samples"] or 1)
+    return (out["sampler"] if out["sampler"] is not None else "ddim", out["steps"],
+            int(out["samples"]) if out["samples"] is not None else 1)
