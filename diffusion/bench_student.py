@@ -141,7 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m diffusion.bench_student", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="N = 8, 32; fp32 and bf16; fewer repeats")
     p.add_argument("--out", help="write the result as JSON here (atomically)")
+    p.add_argument("--threads", type=int, help="torch threads (default: torch's own choice)")
     args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     tmp = atomic_path(args.out) if args.out else None
     res = run_student_bench(args.quick)
     res.update({"quick": args.quick, "cpu_count": os.cpu_count(),
