@@ -54,6 +54,11 @@ class DiffusionController:
         On a grid larger than the trained one, cut it into tiles of the trained size and sample each tile as
         its own window (a batch of tiles): exactly the model's behaviour at its own N, tile by tile, with no
         information across tile borders. False (default): the fully convolutional UNet sees the whole grid.
+    channels_last : bool
+        Hold the UNet's weights in channels-last memory format (``torch.channels_last``); the same values to
+        float tolerance (``tests/test_distill.py``), faster or not depending on the CPU (``eval bench``).
+    compile : bool
+        Wrap the UNet in ``torch.compile`` (the first ``act`` pays the compilation; needs a C compiler).
     """
 
     def __init__(
@@ -73,6 +78,8 @@ class DiffusionController:
         unet_dtype: str = "float32",
         grid: int | None | str = "trained",
         tiling: bool = False,
+        channels_last: bool = False,
+        compile: bool = False,
     ):
         cfg = run.config
         self.run = run
@@ -107,6 +114,10 @@ class DiffusionController:
         self._sampling_scheduler = make_scheduler(dict(run.scheduler.config), self.sampler_config)
         self.device = torch.device(device)
         self.unet = run.unet.to(self.device).eval()
+        if channels_last:
+            self.unet = self.unet.to(memory_format=torch.channels_last)
+        if compile:
+            self.unet = torch.compile(self.unet)
         mask = torch.tensor([c in self.known for c in self.channels])
         self._mask = mask
         self._a = self.channels.index("a")
@@ -116,10 +127,10 @@ class DiffusionController:
     def from_pretrained(
         cls,
         run_dir,
-        sampler: str = "ddim",
+        sampler: str | None = None,
         steps: int | None = None,
         conditioning: str = "auto",
-        samples: int = 1,
+        samples: int | None = None,
         seed: int = 0,
         governor: bool = False,
         device: str = "cpu",
@@ -127,10 +138,14 @@ class DiffusionController:
     ) -> "DiffusionController":
         """Load ``run_dir`` (DESIGN §4 layout) and build a controller; see the class for the arguments.
 
-        ``steps=None`` (default) is 10 steps for DDIM and the full training schedule for DDPM.
+        ``sampler``, ``steps`` and ``samples`` left as None take the run's defaults: run.json ``sampling``
+        when it has one (a distilled student: DDIM, 1 step, 1 sample; ``diffusion.distill``), else DDIM,
+        ``steps=None`` (10 steps for DDIM, the full training schedule for DDPM) and 1 sample.
         """
+        run = load_run(run_dir, device=device)
+        sampler, steps, samples = _run_defaults(run.config, sampler, steps, samples)
         return cls(
-            load_run(run_dir, device=device),
+            run,
             sampler=sampler,
             steps=steps,
             conditioning=conditioning,
@@ -245,3 +260,20 @@ class DiffusionController:
         if tiled:
             a = a.reshape(B, nt, nt, g, g).transpose(0, 1, 3, 2, 4).reshape(B, n, n)
         return a
+
+
+def _run_defaults(config: dict, sampler, steps, samples) -> tuple[str, int | None, int]:
+    """Fill the sampler settings not given from run.json ``sampling`` (a distilled student's defaults).
+
+    A student predicts x0 in one pass from t = T - 1 (``prediction_type="sample"``); sampled with other
+    settings than its own it is outside what it was trained for, which gets a warning.
+    """
+    own = config.get("sampling") or {}
+    given = {"sampler": sampler, "steps": steps, "samples": samples}
+    out = {k: (v if v is not None else own.get(k)) for k, v in given.items()}
+    if own and any(v is not None and v != own.get(k) for k, v in given.items() if k != "samples"):
+        warnings.warn(f"{config.get('teacher', {}).get('path', 'this')} student was distilled for "
+                      f"{own.get('sampler')}-{own.get('steps')}; sampling it with {out['sampler']}-{out['steps']} "
+                      f"leaves what it was trained for", stacklevel=3)
+    return (out["sampler"] if out["sampler"] is not None else "ddim", out["steps"],
+            int(out["samples"]) if out["samples"] is not None else 1)
