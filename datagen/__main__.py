@@ -9,7 +9,7 @@ Examples::
     python -m datagen ... --executor dask                      # LocalCluster of --workers workers
     python -m datagen ... --executor dask --scheduler tcp://host:8786
 
-Exit codes: 0 ok, 2 bad input (one line on stderr, nothing written), 1 anything unexpected.
+Exit codes: 0 ok, 2 bad input (one line on stderr, nothing written), 1 a full disk or anything unexpected.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ import sys
 
 from .cli_errors import run_cli
 from .cells import FAMILIES
-from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate
+from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate, validate
+from .outputs import claim_output
 from .policies import POLICIES
 from .setpoints import SCENARIOS
 from .topology import TOPOLOGIES
@@ -47,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, required=True, help="steps T per run (T >= 2)")
     p.add_argument("--plants", type=int, default=_D.plants, help="number of random plants P (run r uses r %% P)")
     p.add_argument("--seed", type=int, default=_D.seed, help="root seed")
-    p.add_argument("--out", required=True, help="output HDF5 file (its folder must exist)")
+    p.add_argument("--out", required=True, help="output HDF5 file (missing folders are created)")
     p.add_argument("--family", default=_D.family, metavar="{" + ",".join(FAMILIES) + "}", help="cell family")
     p.add_argument("--policy", default=_D.policy, metavar="{" + ",".join(POLICIES) + "}", help="excitation policy")
     p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(SCENARIOS) + "}",
@@ -110,8 +111,10 @@ def _main(argv: list[str] | None) -> int:
             bar = tqdm(total=cfg.runs, unit="run", desc="datagen", file=sys.stderr)
         bar.update(n)
 
+    validate(cfg)  # before anything is created
     try:
-        summary = generate(cfg, progress=None if args.no_progress else progress)
+        with claim_output(cfg.out):  # one writer per output: a second one is refused (exit 2)
+            summary = generate(cfg, progress=None if args.no_progress else progress)
     finally:
         if bar is not None:
             bar.close()

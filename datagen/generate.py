@@ -22,6 +22,7 @@ import dataclasses
 import errno
 import json
 import os
+import resource
 import shutil
 import time
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ import numpy as np
 from .cells import FAMILIES
 from .plant import Plant, check_block
 from .policies import POLICIES
+from .outputs import FailSafeFile, check_finite, check_output_parent, make_parents, write_failure
 from .schema import CHANNELS, SCHEMA_VERSION, InputError, atomic_path, provenance
 from .setpoints import SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
@@ -63,7 +65,7 @@ class GenerateConfig:
     seed: int = 0
     """Root seed: plants and runs draw from their own children of SeedSequence(seed)."""
     out: str = "data/datagen.h5"
-    """Output HDF5 path; its folder must exist."""
+    """Output HDF5 path; missing parent folders are created."""
     family: str = "first-order"
     """Cell family: first-order, gain or second-order."""
     policy: str = "random"
@@ -126,14 +128,33 @@ def validate(cfg: GenerateConfig) -> None:
         check_block(getattr(cfg, name), cfg.grid, name.replace("_", " "))
     if cfg.topology == "random" and cfg.grid // cfg.subsystem_block < 2:
         raise InputError("the random topology needs at least 2 subsystems per side (grid / subsystem block >= 2)")
-    if not cfg.dt > 0 or cfg.noise < 0 or not cfg.smooth_sigma > 0:
-        raise InputError("dt and smooth_sigma must be > 0 and noise >= 0")
+    _check_ranges(cfg)
     out = Path(cfg.out)
     if out.is_dir():
         raise InputError(f"output {cfg.out!r} is a folder; give a file name")
-    atomic_path(out)  # raises when the folder is missing or not writable
+    check_output_parent(out)  # the folder exists or can be created, and is writable
     if out.exists() and not cfg.overwrite:
         raise InputError(f"output {cfg.out!r} exists; pass --overwrite to replace it")
+
+
+RANGES = {"noise": (0.0, 10.0), "smooth_sigma": (1e-3, 1e3), "dt": (1e-6, 100.0), "coupling": (-1e3, 1e3)}
+"""Closed ranges of the float fields (``coupling`` None: the topology's default). Actions are clipped to
+[-1, 1], so noise beyond 10 is meaningless; the cells' time constants are about a second."""
+
+SEED_MAX = 2**63 - 1
+"""Seeds are stored as an int64 HDF5 attribute."""
+
+
+def _check_ranges(cfg: GenerateConfig) -> None:
+    """Every float field finite and within ``RANGES``; the seed a non-negative int64."""
+    for name, (lo, hi) in RANGES.items():
+        v = getattr(cfg, name)
+        if v is None and name == "coupling":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo <= v <= hi:
+            raise InputError(f"{name.replace('_', '-')} must be a finite number in [{lo:g}, {hi:g}], got {v!r}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, (int, np.integer)) or not 0 <= cfg.seed <= SEED_MAX:
+        raise InputError(f"seed must be an integer in [0, 2**63 - 1], got {cfg.seed!r}")
 
 
 def shard_size(cfg: GenerateConfig) -> int:
@@ -191,7 +212,7 @@ def _windows_layout(R: int, T: int, N: int) -> h5py.VirtualLayout:
 
 
 def _write_file(f: h5py.File, cfg: GenerateConfig, cfgd: dict, plants: list[Plant], runner: ShardRunner,
-                progress: Callable[[int], None] | None) -> None:
+                progress: Callable[[int], None] | None, raw: FailSafeFile | None = None) -> None:
     """Write attributes, plants and the (virtual) windows into the open file ``f``, then every shard of runs."""
     R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
     comp = {"none": {}, "lzf": {"compression": "lzf"}, "gzip": {"compression": "gzip", "compression_opts": 4}}
@@ -221,7 +242,10 @@ def _write_file(f: h5py.File, cfg: GenerateConfig, cfgd: dict, plants: list[Plan
         start = shard["start"]
         n = shard["run_plant"].shape[0]
         for name, dset in ds.items():
+            check_finite(name, shard[name], f"{cfg.out}: runs {start}..{start + n - 1}")
             dset[start:start + n] = shard[name]
+        if raw is not None and raw.failed is not None:
+            raise raw.failed  # the disk refused a write: stop simulating
         done += n
         if progress is not None:
             progress(n)
@@ -259,30 +283,39 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
     plants = [build_plant(cfgd, p) for p in range(cfg.plants)]  # an unstable grid fails here, before any file
     R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
     out = Path(cfg.out)
+    make_parents(out)
     tmp = atomic_path(out)
     need, free = estimated_bytes(cfg, plants), shutil.disk_usage(tmp.parent).free
-    if free < need:  # refuse up front: HDF5 may crash when the disk fills while it writes (h5py issue 914)
-        raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the dataset needs "
-                         f"about {need / 2**20:.1f} MiB")
+    if free < need:  # refuse up front (exit 1, like a disk that fills while writing)
+        raise OSError(errno.ENOSPC, f"output folder has {free / 2**20:.1f} MiB free; the dataset needs about "
+                      f"{need / 2**20:.1f} MiB; no file was written", str(out))
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and limit < need:
+        raise OSError(errno.EFBIG, f"the file-size limit (ulimit -f) is {limit / 2**20:.1f} MiB; the dataset needs "
+                      f"about {need / 2**20:.1f} MiB; no file was written", str(out))
     runner = ShardRunner(cfgd, workers=cfg.workers, executor=cfg.executor, scheduler=cfg.scheduler,
                          dask_processes=cfg.dask_processes)
     try:
         with runner:  # workers start before the file is opened
-            f = h5py.File(tmp, "w")
+            raw = FailSafeFile(tmp)  # HDF5 never sees a failed write (see FailSafeFile)
+            f = h5py.File(raw, "w")
             try:
-                _write_file(f, cfg, cfgd, plants, runner, progress)
-                f.flush()  # a full disk fails here, while the file is still open (see _abandon)
+                _write_file(f, cfg, cfgd, plants, runner, progress, raw)
+                f.flush()
             except BaseException:
                 _abandon(f, tmp)
+                raw.close()
                 raise
             f.close()
+            raw.close()
+            if raw.failed is not None:
+                raise raw.failed
         os.replace(tmp, out)
     except (OSError, RuntimeError) as exc:  # h5py reports a failed flush as RuntimeError, with errno in the text
         tmp.unlink(missing_ok=True)
-        code = getattr(exc, "errno", None) or next((e for e in (errno.ENOSPC, errno.EDQUOT)
-                                                    if f"errno = {e}," in str(exc)), None)
-        if code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
-            raise OSError(code, f"{os.strerror(code)}; no file was written", str(out)) from None
+        err = write_failure(exc, out, need, "no file was written")
+        if err is not exc:
+            raise err from None
         raise
     except BaseException:
         tmp.unlink(missing_ok=True)

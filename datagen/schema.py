@@ -20,6 +20,7 @@ __all__ = [
     "CHANNEL_INDEX",
     "SCHEMA_VERSION",
     "InputError",
+    "Interrupted",
     "parse_channels",
     "package_versions",
     "git_commit",
@@ -38,6 +39,15 @@ SCHEMA_VERSION: int = 1
 
 class InputError(ValueError):
     """Bad user input: the CLI prints the message as one line and exits with code 2."""
+
+
+class Interrupted(Exception):
+    """A signal (SIGINT, SIGTERM) stopped the work after it saved what it could; the CLI prints the message
+    as one line and exits with 128 + ``signum`` (130 for SIGINT, 143 for SIGTERM)."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = int(signum)
 
 
 def parse_channels(spec: str | list[str] | tuple[str, ...] | None) -> tuple[str, ...]:

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import importlib.util
 
 from datagen.cli_errors import run_cli
+from datagen.outputs import claim_output
 from datagen.schema import InputError, parse_channels
 
 from .data import TARGETS
@@ -45,6 +47,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=tuple(PRESETS), help="UNet preset (default tiny)")
     p.add_argument("--steps", type=int, help="optimiser steps in total (default 1000)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out that exists and is not empty (a run there is deleted first)")
     p.add_argument("--known", help="known channels, comma-separated (default: all but a)")
     p.add_argument("--batch-size", type=int, help="windows per step and process (default 64)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
@@ -81,16 +85,17 @@ def _train_command(args) -> int:
         given["tensorboard"] = True
     if args.no_progress:
         given["progress"] = False
-    if args.resume:
-        cfg = resume_config(args.out, given)
-    else:
-        if "data" not in given:
-            raise InputError("--data is required (unless --resume)")
-        cfg = TrainConfig(out=args.out, **given)
-    r = train(cfg)
+    if args.overwrite:
+        given["overwrite"] = True
+    if not args.resume and "data" not in given:
+        raise InputError("--data is required (unless --resume)")
+    # one writer per run folder (the main process holds the lock; accelerate's other ranks share it)
+    with claim_output(args.out, lock=os.environ.get("RANK", "0") == "0"):
+        cfg = resume_config(args.out, given) if args.resume else TrainConfig(out=args.out, **given)
+        r = train(cfg)
     if not r.main_process:
         return 0
-    fmt = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
+    fmt = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
     print(f"{r.run_dir}: {cfg.mode} {cfg.preset}, steps {r.start_step}->{r.step}, train loss {fmt(r.train_loss)}, "
           f"val loss {fmt(r.val_loss)} (x0 from noise {fmt(r.val_x0_mse)}), {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%")
     return 0

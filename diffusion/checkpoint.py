@@ -12,13 +12,14 @@ The data order needs nothing: it is a function of (seed, step) (``diffusion.data
 
 from __future__ import annotations
 
-import errno
+import math
 import shutil
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
+from datagen.outputs import write_failure
 from datagen.schema import InputError
 
 from .run import _sha256, recover_dir, replace_dir
@@ -58,15 +59,36 @@ def save_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen
 
 
 def write_error(exc: Exception, path: Path, need: int) -> Exception:
-    """The error to raise when writing ``path`` failed: torch.save and safetensors report a full disk as a
-    RuntimeError without errno, so when less than ``need`` bytes are free say so as ``OSError(ENOSPC)``."""
-    if isinstance(exc, OSError) and exc.errno is not None:
-        return exc
-    free = shutil.disk_usage(path.parent).free
-    if free < need:
-        return OSError(errno.ENOSPC, f"No space left on device ({free / 2**20:.1f} MiB free, about {need / 2**20:.1f} "
-                       f"MiB needed); the last complete checkpoint and run files are kept", str(path))
-    return exc
+    """The error to raise when writing ``path`` failed: torch.save and safetensors report a full disk or a
+    file-size limit (``ulimit -f``) as a RuntimeError / SafetensorError without errno, so
+    ``datagen.outputs.write_failure`` recognises them and says ``OSError(ENOSPC | EFBIG)``, one line."""
+    free = shutil.disk_usage(path.parent if path.parent.exists() else ".").free
+    note = (f"{free / 2**20:.1f} MiB free, about {need / 2**20:.1f} MiB needed; the last complete checkpoint and "
+            f"run files are kept")
+    return write_failure(exc, path, need, note)
+
+
+def _load(path: Path, **kw):
+    """``torch.load(weights_only=True)``; a file holding other Python objects is refused in one line."""
+    try:
+        return torch.load(path, weights_only=True, **kw)
+    except Exception as exc:
+        if type(exc).__name__ == "UnpicklingError" or "weights_only" in str(exc):
+            raise InputError(f"{path}: not a checkpoint file this toolkit wrote (it holds Python objects that a "
+                             f"safe load refuses); delete the checkpoint folder or train anew") from None
+        raise
+
+
+def _check_state(ckpt: Path, state) -> None:
+    """InputError unless state.pt holds a plausible step, times and world size."""
+    ok = isinstance(state, dict) and all(k in state for k in ("step", "seconds", "world_size", "lr_scheduler", "ema"))
+    ok = ok and isinstance(state["step"], int) and state["step"] >= 0 and isinstance(state["world_size"], int)
+    ok = ok and state["world_size"] >= 1 and all(
+        isinstance(state.get(k, 0.0), (int, float)) and math.isfinite(state.get(k, 0.0)) and state.get(k, 0.0) >= 0
+        for k in ("seconds", "cpu_seconds"))
+    if not ok:
+        raise InputError(f"{ckpt / 'state.pt'}: not a valid checkpoint state (step, times or world size missing, "
+                         f"negative or not numbers); cannot resume from this checkpoint")
 
 
 def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen) -> tuple[int, float, float]:
@@ -79,7 +101,8 @@ def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen
     if missing:
         raise InputError(f"{ckpt}: cannot resume, missing {missing[0]}")
     try:
-        state = torch.load(ckpt / "state.pt", weights_only=True)
+        state = _load(ckpt / "state.pt")
+        _check_state(ckpt, state)
         for name, digest in state.get("sha256", {}).items():
             if _sha256(ckpt / name) != digest:
                 raise InputError(f"{ckpt / name}: does not match the sha256 in state.pt (modified or truncated); "
@@ -92,9 +115,9 @@ def load_checkpoint(accelerator, ckpt: Path, unet, ema, optimizer, lr_sched, gen
         shadow = load_file(ckpt / "ema.safetensors")
         ema.load_state_dict({**state["ema"], "shadow_params": [shadow[n] for n, _ in model.named_parameters()]})
         ema.to(accelerator.device)
-        optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True, map_location="cpu"))
+        optimizer.load_state_dict(_load(ckpt / "optimizer.pt", map_location="cpu"))
         lr_sched.load_state_dict(state["lr_scheduler"])
-        rng = torch.load(ckpt / f"rng_rank{accelerator.process_index}.pt", weights_only=True)
+        rng = _load(ckpt / f"rng_rank{accelerator.process_index}.pt")
         gen.set_state(rng["generator"])
         torch.set_rng_state(rng["torch"])
     except InputError:

@@ -73,12 +73,25 @@ def check_file(path: str | os.PathLike) -> FileInfo:
         raise _fail(path, f"cannot be read, truncated or corrupt ({msg})") from None
 
 
+def _as_int(value) -> int | None:
+    """An integer attribute's value, or None when it is not one (a string, a list, a float with a fraction)."""
+    if isinstance(value, (np.integer, int)) and not isinstance(value, (bool, np.bool_)):
+        return int(value)
+    if isinstance(value, (np.floating, float)) and float(value).is_integer():
+        return int(value)
+    return None
+
+
+def _shown(value) -> str:
+    return str(int(value)) if _as_int(value) is not None else repr(value.tolist() if hasattr(value, "tolist") else value)
+
+
 def _check_open(path: str, f: h5py.File) -> FileInfo:
     version = f.attrs.get("schema_version")
     if version is None:
         raise _fail(path, "no schema_version attribute; not a dataset from `python -m datagen`")
-    if int(version) != SCHEMA_VERSION:
-        raise _fail(path, f"schema_version {int(version)}, this code reads {SCHEMA_VERSION}")
+    if _as_int(version) != SCHEMA_VERSION:
+        raise _fail(path, f"schema_version {_shown(version)}, this code reads {SCHEMA_VERSION}")
     for name in ("states", "actions", "windows"):
         if name not in f or not isinstance(f[name], h5py.Dataset):
             raise _fail(path, f"no '{name}' dataset (DESIGN §3)")
@@ -99,8 +112,8 @@ def _check_open(path: str, f: h5py.File) -> FileInfo:
     if T < 2 or R < 1:
         raise _fail(path, f"{R} runs of {T} steps hold no window (need T >= 2)")
     for key, value in (("N", N), ("T", T)):
-        if key in f.attrs and int(f.attrs[key]) != value:
-            raise _fail(path, f"attribute {key}={int(f.attrs[key])} but the arrays say {value}")
+        if key in f.attrs and _as_int(f.attrs[key]) != value:
+            raise _fail(path, f"attribute {key}={_shown(f.attrs[key])} but the arrays say {value}")
     for name in (n for n in names if n != "windows"):  # windows is checked against states/actions below
         ds = f[name]
         chunk = max(1, (64 << 20) // max(1, ds[0].nbytes))

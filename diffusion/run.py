@@ -13,14 +13,19 @@ Layout (no pickle anywhere; safetensors for weights)::
     <run>/run.json       run_schema 1: mode, channels, known, grid, preset, norm, target, step_p95, ...
     <run>/metrics.jsonl  <run>/checkpoint/   (written by diffusion.train)
 
-``run.json["weights_sha256"]`` is the SHA-256 of the weights file; ``load_run`` refuses a file that
-does not match it (safetensors itself would load flipped bytes silently).
+``run.json["weights_sha256"]`` is the SHA-256 of the weights file, ``run.json["files_sha256"]`` those of
+``unet/config.json`` and ``scheduler/scheduler_config.json``, and ``run.json["run_sha256"]`` the SHA-256 of
+run.json's own content (canonical JSON without that key: normalisation, channels, mode, ...). ``load_run``
+refuses any file that does not match (safetensors would load flipped bytes silently; an edited
+``beta_end``, norm or ``act_fn`` would give NaN or wrong actions), then checks every value's range. Runs
+written before these two keys existed are checked by their weights hash and the ranges only.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -46,12 +51,20 @@ __all__ = [
     "save_run",
     "load_run",
     "write_json",
+    "sign_run_json",
+    "BETA_SCHEDULES",
     "replace_dir",
     "recover_dir",
 ]
 
 MODES = ("full", "fixed-target", "noisy-target")
 """Training modes of DESIGN §5."""
+
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "sigmoid")
+"""``DDPMScheduler`` beta schedules a run may use."""
+
+CONFIG_FILES = ("unet/config.json", "scheduler/scheduler_config.json")
+"""Files of a run, besides the weights, whose SHA-256 run.json records."""
 
 RUN_SCHEMA = 1
 WEIGHTS = "diffusion_pytorch_model.safetensors"
@@ -188,8 +201,9 @@ def save_run(run_dir: str | os.PathLike, unet: UNet2DModel, scheduler: DDPMSched
 
             raise write_error(exc, run_dir / name, sum(p.numel() * p.element_size() for p in unet.parameters())) from None
         replace_dir(tmp, run_dir / name)
-    meta = {"run_schema": RUN_SCHEMA, **meta, "weights_sha256": _sha256(run_dir / "unet" / WEIGHTS)}
-    write_json(run_dir / "run.json", meta)
+    meta = {"run_schema": RUN_SCHEMA, **meta, "weights_sha256": _sha256(run_dir / "unet" / WEIGHTS),
+            "files_sha256": {name: _sha256(run_dir / name) for name in CONFIG_FILES}}
+    write_json(run_dir / "run.json", sign_run_json(meta))
     return run_dir
 
 
@@ -238,6 +252,16 @@ class TrainedRun:
         return x * self.std.to(x).view(1, -1, 1, 1) + self.mean.to(x).view(1, -1, 1, 1)
 
 
+def _content_sha256(config: dict) -> str:
+    body = {k: v for k, v in config.items() if k != "run_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def sign_run_json(config: dict) -> dict:
+    """``config`` with ``run_sha256``, the SHA-256 of its canonical JSON (that key left out)."""
+    return {**config, "run_sha256": _content_sha256(config)}
+
+
 def read_run_json(run_dir: Path) -> dict:
     """run.json of ``run_dir``, checked for its schema; InputError when absent or unreadable."""
     if not run_dir.is_dir():
@@ -252,6 +276,9 @@ def read_run_json(run_dir: Path) -> dict:
     if not isinstance(config, dict) or config.get("run_schema") != RUN_SCHEMA:
         raise InputError(f"{path}: run_schema {config.get('run_schema') if isinstance(config, dict) else None}, "
                          f"this code reads {RUN_SCHEMA}")
+    if "run_sha256" in config and config["run_sha256"] != _content_sha256(config):
+        raise InputError(f"{path}: does not match its run_sha256 (edited after training); retrain, or restore "
+                         f"the file")
     return config
 
 
@@ -266,6 +293,12 @@ def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> 
         raise InputError(f"{weights}: missing; the run has no model weights")
     if config.get("weights_sha256") != _sha256(weights):
         raise InputError(f"{weights}: does not match the weights_sha256 in run.json (modified or truncated)")
+    hashes = config.get("files_sha256", {})
+    for name in CONFIG_FILES if "run_sha256" in config else ():
+        if not (run_dir / name).is_file():
+            raise InputError(f"{run_dir / name}: missing; the run is incomplete")
+        if not isinstance(hashes, dict) or hashes.get(name) != _sha256(run_dir / name):
+            raise InputError(f"{run_dir / name}: does not match its sha256 in run.json (edited after training)")
     from diffusers import DDPMScheduler, UNet2DModel
 
     try:
@@ -274,6 +307,7 @@ def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> 
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(f"{run_dir}: cannot load the model ({' '.join(str(exc).split())[:200]})") from None
     _check_consistent(run_dir, config, unet)
+    _check_scheduler(run_dir, scheduler)
     unet.to(device).eval()
     norm = config["norm"]
     mean = torch.tensor(norm["mean"], dtype=torch.float32)
@@ -289,6 +323,9 @@ def _check_consistent(run_dir: Path, config: dict, unet) -> None:
         raise InputError(f"{where}: no {missing[0]!r} entry; not a complete training run")
     if config["mode"] not in MODES:
         raise InputError(f"{where}: unknown mode {config['mode']!r}; modes are {','.join(MODES)}")
+    for key in ("channels", "known"):
+        if not isinstance(config[key], list) or not all(isinstance(c, str) for c in config[key]):
+            raise InputError(f"{where}: {key} must be a list of channel names")
     channels, C = list(config["channels"]), int(unet.config.in_channels)
     if len(channels) != C or int(unet.config.out_channels) != C:
         raise InputError(f"{where}: {len(channels)} channels {','.join(channels)}, but the UNet has {C}")
@@ -296,11 +333,40 @@ def _check_consistent(run_dir: Path, config: dict, unet) -> None:
     if bad:
         raise InputError(f"{where}: known channel {bad[0]!r} is not one of the channels {','.join(channels)}")
     norm = config["norm"]
-    if not all(isinstance(norm.get(k), list) and len(norm[k]) == C for k in ("mean", "std")):
-        raise InputError(f"{where}: norm mean/std must hold {C} numbers, one per channel")
+    if not isinstance(norm, dict) or not all(isinstance(norm.get(k), list) and len(norm[k]) == C
+                                             and all(_finite(v) for v in norm[k]) for k in ("mean", "std")):
+        raise InputError(f"{where}: norm mean/std must hold {C} finite numbers, one per channel")
     if not all(v > 0 for v in norm["std"]):
         raise InputError(f"{where}: norm std must be > 0")
     size = unet.config.sample_size
     size = size[0] if isinstance(size, (list, tuple)) else size
-    if int(config["grid"]) != int(size):
-        raise InputError(f"{where}: grid {config['grid']}, but the UNet was built for {size}x{size}")
+    if not isinstance(config["grid"], int) or isinstance(config["grid"], bool) or config["grid"] != int(size):
+        raise InputError(f"{where}: grid {config['grid']!r}, but the UNet was built for {size}x{size}")
+    for key, lo, hi in (("step_p95", 0.0, math.inf), ("noisy_target_max_ratio", 0.0, 1.0)):
+        v = config.get(key)
+        if v is not None and not (_finite(v) and lo <= v <= hi):
+            raise InputError(f"{where}: {key} {v!r} must be a finite number in [{lo:g}, {hi:g}]")
+    h = config.get("history", 0)
+    if not isinstance(h, int) or isinstance(h, bool) or h < 0:
+        raise InputError(f"{where}: history {h!r} must be an integer >= 0")
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_scheduler(run_dir: Path, scheduler) -> None:
+    """InputError when the stored scheduler config would give NaN or a schedule the sampler cannot run."""
+    where, c = run_dir / "scheduler" / "scheduler_config.json", scheduler.config
+    if c.get("beta_schedule") not in BETA_SCHEDULES:
+        raise InputError(f"{where}: unknown beta_schedule {c.get('beta_schedule')!r}; schedules are "
+                         f"{','.join(BETA_SCHEDULES)}")
+    if c.get("prediction_type", "epsilon") != "epsilon":
+        raise InputError(f"{where}: prediction_type {c.get('prediction_type')!r}; this toolkit trains and samples "
+                         f"epsilon prediction")
+    if not (_finite(c.get("beta_start")) and _finite(c.get("beta_end")) and 0 < c["beta_start"] < c["beta_end"] < 1):
+        raise InputError(f"{where}: beta_start {c.get('beta_start')!r}, beta_end {c.get('beta_end')!r} must satisfy "
+                         f"0 < beta_start < beta_end < 1")
+    abar = scheduler.alphas_cumprod
+    if not (torch.isfinite(abar).all() and (abar > 0).all() and (abar <= 1).all()):
+        raise InputError(f"{where}: the schedule's cumulative alphas are not all in (0, 1]")

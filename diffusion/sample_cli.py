@@ -14,6 +14,7 @@ conditioning, ...) and provenance (config, versions, git commit). Generated acti
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import shutil
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.outputs import FailSafeFile, check_finite, check_output_parent, claim_output, make_parents, write_failure
 from datagen.schema import InputError, atomic_path, provenance
 
 from .sample import CONDITIONINGS, SAMPLERS
@@ -65,7 +67,38 @@ class SampleFileConfig:
     resample: int = 1
     """RePaint resample count (1 = off)."""
     device: str = "cpu"
-    """Torch device."""
+    """Torch device (``cpu``, ``cuda``, ``cuda:1``, ...)."""
+    overwrite: bool = False
+    """Replace an existing output file (never the ``data`` file itself)."""
+
+
+def _check_device(spec: str) -> None:
+    import torch
+
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, TypeError, ValueError):
+        raise InputError(f"unknown device {spec!r}; use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"--device {spec}, but torch sees no CUDA device")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise InputError(f"--device {spec}, but torch sees {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type not in ("cpu", "cuda"):
+        raise InputError(f"device {spec!r} is not supported; use cpu, cuda or cuda:N")
+
+
+def check_sample_output(cfg: "SampleFileConfig") -> Path:
+    """InputError unless ``cfg.out`` may be written: not a folder, not the ``--data`` file, not an existing
+    file without ``overwrite``, in a folder that exists or can be created. No side effect."""
+    out = Path(cfg.out)
+    if out.is_dir():
+        raise InputError(f"output {cfg.out!r} is a folder; give a file name")
+    if cfg.data is not None and out.exists() and Path(cfg.data).exists() and out.samefile(cfg.data):
+        raise InputError(f"--out {cfg.out!r} is the --data file; pick another output")
+    if out.exists() and not cfg.overwrite:
+        raise InputError(f"output {cfg.out!r} exists; pass --overwrite to replace it")
+    check_output_parent(out)
+    return out
 
 
 def _known(spec: str, channels: tuple[str, ...]) -> tuple[str, ...]:
@@ -91,8 +124,12 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
     for name in ("count", "limit"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise InputError(f"--{name} must be >= 1, got {getattr(cfg, name)}")
-    out = Path(cfg.out)
-    tmp = atomic_path(out)  # fails early when the folder is missing
+    if not (isinstance(cfg.eta, (int, float)) and np.isfinite(cfg.eta) and 0 <= cfg.eta <= 1):
+        raise InputError(f"--eta must be a finite number in [0, 1], got {cfg.eta!r}")
+    if not 0 <= cfg.seed < 2**63:
+        raise InputError(f"--seed must be in [0, 2**63 - 1], got {cfg.seed}")
+    _check_device(cfg.device)
+    out = check_sample_output(cfg)  # before minutes of sampling
     run = load_run(cfg.model, device=cfg.device)
     channels, grid = tuple(run.config["channels"]), int(run.config["grid"])
     known = _known(cfg.known, channels)
@@ -121,10 +158,12 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
 
     C = len(channels)
     need = (2 if true is not None else 1) * M * C * grid * grid * 4 + (1 << 20)  # uncompressed: an upper bound
+    make_parents(out)
+    tmp = atomic_path(out)
     free = shutil.disk_usage(tmp.parent).free
-    if free < need:  # before sampling, and before HDF5 meets a full disk (it may crash then, h5py issue 914)
-        raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the samples need "
-                         f"up to {need / 2**20:.1f} MiB")
+    if free < need:  # before sampling (exit 1, like a disk that fills while writing)
+        raise OSError(errno.ENOSPC, f"output folder has {free / 2**20:.1f} MiB free; the samples need up to "
+                      f"{need / 2**20:.1f} MiB; no file was written", str(out))
     t0 = time.perf_counter()
     generated = generate_windows(run, true, known, config=scfg, conditioning=conditioning, seed=cfg.seed,
                                  count=M, batch_size=cfg.batch_size, progress=progress)
@@ -149,15 +188,23 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
         "actions_clipped": 1,
         "N": grid,
     }
+    check_finite("generated", generated, str(out))
     try:
-        with h5py.File(tmp, "w") as f:
+        raw = FailSafeFile(tmp)  # HDF5 never sees a failed write (datagen.outputs.FailSafeFile)
+        with h5py.File(raw, "w") as f:
             f.create_dataset("generated", data=generated, compression="gzip", shuffle=True)
             if true is not None:
                 f.create_dataset("windows", data=true, compression="gzip", shuffle=True)
                 f.create_dataset("index", data=index)
             f.attrs.update(provenance(cfg.seed, asdict(cfg)))
             f.attrs.update(settings)
-        os.replace(tmp, out)
+        raw.close()
+        if raw.failed is not None:
+            raise write_failure(raw.failed, out, need, "no file was written")
+        try:
+            os.replace(tmp, out)
+        except OSError as exc:
+            raise write_failure(exc, out) from None
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -198,7 +245,8 @@ def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eta", type=float, default=d.eta, help="DDIM eta (0: deterministic)")
     p.add_argument("--jump-length", type=int, default=d.jump_length, help="RePaint jump length")
     p.add_argument("--resample", type=int, default=d.resample, help="RePaint resample count (1: off)")
-    p.add_argument("--device", default=d.device)
+    p.add_argument("--device", default=d.device, help="torch device: cpu, cuda or cuda:N")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file (never --data)")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -206,9 +254,11 @@ def _run(args: argparse.Namespace) -> int:
         model=args.model, out=args.out, data=args.data, known=args.known, sampler=args.sampler, steps=args.steps,
         count=args.count, seed=args.seed, conditioning=args.conditioning, limit=args.limit, target=args.target,
         batch_size=args.batch_size, eta=args.eta, jump_length=args.jump_length, resample=args.resample,
-        device=args.device,
+        device=args.device, overwrite=args.overwrite,
     )
-    s = sample_file(cfg, progress=True)
+    check_sample_output(cfg)  # before a folder or lock is created
+    with claim_output(cfg.out):  # one writer per output file
+        s = sample_file(cfg, progress=True)
     line = (f"wrote {s['out']}: {s['windows']} windows, {s['sampler']} {s['steps']} steps, known {s['known']}, "
             f"conditioning {s['conditioning']}, {s['seconds']:.1f} s")
     if "corr_a" in s:

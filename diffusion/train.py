@@ -26,12 +26,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from datagen.outputs import check_output_parent
 from datagen.schema import InputError, git_commit, package_versions
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import TARGETS, StepBatchSampler, WindowData, load_data, stack_batch
 from .presets import PRESETS, make_unet
-from .run import MODES, conditioning_input, known_mask, loss_mask, read_run_json, save_run
+from .run import BETA_SCHEDULES, MODES, conditioning_input, known_mask, loss_mask, read_run_json, save_run
+from .stop import StopOnSignal
 
 __all__ = ["TrainConfig", "TrainResult", "NonFiniteLoss", "StepBatchSampler", "diffusion_loss", "train", "resume_config"]
 
@@ -100,10 +102,12 @@ class TrainConfig:
     """Show a tqdm progress bar."""
     resume: bool = False
     """Continue the run in ``out`` from its checkpoint (see ``resume_config``)."""
+    overwrite: bool = False
+    """Write into an ``out`` that exists and is not empty (a run there is replaced: its files are deleted)."""
 
 
 RESUMABLE_CHANGES = {"steps", "checkpoint_every", "val_every", "log_every", "device", "num_workers", "in_memory",
-                     "tensorboard", "progress", "resume", "mixed_precision"}
+                     "tensorboard", "progress", "resume", "mixed_precision", "overwrite"}
 """Fields a resumed run may change; the others must equal those the run was started with."""
 
 
@@ -129,9 +133,33 @@ class TrainResult:
     main_process: bool = True
 
 
-def _config_from_dict(d: dict) -> TrainConfig:
+def _check_types(d: dict, where: str) -> None:
+    """InputError unless every TrainConfig field in ``d`` has its field's type (a config read from run.json)."""
+    for f in fields(TrainConfig):
+        if f.name not in d:
+            continue
+        v, default = d[f.name], f.default
+        if f.name == "known":
+            ok = v is None or (isinstance(v, (list, tuple)) and all(isinstance(c, str) for c in v))
+        elif isinstance(default, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(default, int):
+            ok = isinstance(v, int) and not isinstance(v, bool)
+        elif isinstance(default, float):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+        else:
+            ok = isinstance(v, str)
+        if not ok:
+            raise InputError(f"{where}: config field {f.name}={v!r} is not a valid {f.name.replace('_', '-')} "
+                             f"(expected like {default!r}); the run's run.json was edited or damaged")
+
+
+def _config_from_dict(d: dict, where: str = "run.json") -> TrainConfig:
+    if not isinstance(d, dict):
+        raise InputError(f"{where}: 'config' is not a JSON object; the run's run.json was edited or damaged")
     names = {f.name for f in fields(TrainConfig)}
     d = {k: v for k, v in d.items() if k in names}
+    _check_types(d, where)
     if d.get("known") is not None:
         d["known"] = tuple(d["known"])
     return TrainConfig(**d)
@@ -143,12 +171,13 @@ def resume_config(out: str | os.PathLike, overrides: dict | None = None) -> Trai
     Overriding a field outside ``RESUMABLE_CHANGES`` with a different value raises ``InputError``.
     """
     run_json = read_run_json(Path(out))
-    stored = _config_from_dict(run_json["config"])
+    stored = _config_from_dict(run_json.get("config"), str(Path(out) / "run.json"))
+    _check_config(stored)
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     if overrides.get("known") is not None:
         overrides["known"] = tuple(overrides["known"])
     for key, value in overrides.items():
-        before = tuple(run_json["known"]) if key == "known" else getattr(stored, key, None)
+        before = tuple(run_json.get("known") or ()) if key == "known" else getattr(stored, key, None)
         if key not in RESUMABLE_CHANGES and key != "out" and before != value:
             raise InputError(f"{out} was trained with {key.replace('_', '-')}={before!r}, not {value!r}; "
                              f"drop that option to resume, or start a new run")
@@ -165,8 +194,15 @@ def _check_config(cfg: TrainConfig) -> None:
     for name in ("steps", "batch_size", "checkpoint_every", "log_every", "num_train_timesteps"):
         if getattr(cfg, name) < 1:
             raise InputError(f"{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    if not cfg.lr > 0:
-        raise InputError(f"lr must be > 0, got {cfg.lr}")
+    for name in ("lr", "weight_decay", "grad_clip", "ema_decay", "noisy_target_max_ratio", "val_fraction"):
+        if not math.isfinite(getattr(cfg, name)):
+            raise InputError(f"{name.replace('_', '-')} must be a finite number, got {getattr(cfg, name)}")
+    if not 0 < cfg.lr <= 1:
+        raise InputError(f"lr must be in (0, 1], got {cfg.lr}")
+    if cfg.beta_schedule not in BETA_SCHEDULES:
+        raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
+    if not 0 <= cfg.val_fraction < 1:
+        raise InputError(f"val-fraction must be in [0, 1), got {cfg.val_fraction}")
     for name in ("num_workers", "val_every", "lr_warmup_steps", "grad_clip", "weight_decay", "history"):
         if getattr(cfg, name) < 0:
             raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
@@ -266,8 +302,27 @@ def _trim_metrics(path: Path, step: int) -> None:
     """Keep the metrics lines up to ``step`` (a resumed run rewrites what came after its checkpoint)."""
     if not path.is_file():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    keep = []
+    for i, ln in enumerate(path.read_text().splitlines()):
+        try:
+            rec = json.loads(ln) if ln.strip() else None
+            if rec is not None and not (isinstance(rec, dict) and isinstance(rec.get("step"), int)):
+                raise ValueError("no integer 'step'")
+        except ValueError as exc:
+            raise InputError(f"{path}: line {i + 1} is not a metrics record ({exc}); fix or delete that line") from None
+        if rec is not None and rec["step"] <= step:
+            keep.append(ln)
     path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def _clear_run(out: Path) -> None:
+    """``--overwrite`` of a folder holding a run: delete the run's files, so nothing of it is mixed in."""
+    import shutil
+
+    for name in ("run.json", "metrics.jsonl"):
+        (out / name).unlink(missing_ok=True)
+    for name in ("checkpoint", "unet", "scheduler", "tensorboard"):
+        shutil.rmtree(out / name, ignore_errors=True)
 
 
 def train(cfg: TrainConfig) -> TrainResult:
@@ -283,15 +338,19 @@ def train(cfg: TrainConfig) -> TrainResult:
     _check_config(cfg)
     out = Path(cfg.out)
     if cfg.resume:
-        stored = _config_from_dict(read_run_json(out)["config"])
+        stored = _config_from_dict(read_run_json(out).get("config"), str(out / "run.json"))
         for f in fields(TrainConfig):
             if f.name not in RESUMABLE_CHANGES | {"out"} and getattr(stored, f.name) != getattr(cfg, f.name):
                 raise InputError(f"{out} was trained with {f.name}={getattr(stored, f.name)!r}, "
                                  f"not {getattr(cfg, f.name)!r}; use resume_config to resume it")
-    elif (out / "run.json").exists() or (out / "checkpoint").exists():
-        raise InputError(f"{out} already holds a run; add --resume to continue it, or pick another --out")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    elif not cfg.overwrite and ((out / "run.json").exists() or (out / "checkpoint").exists()):
+        raise InputError(f"{out} already holds a run; add --resume to continue it, --overwrite to replace it, "
+                         f"or pick another --out")
+    elif not cfg.overwrite and out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
+        first = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))[0]
+        raise InputError(f"--out {str(out)!r} exists and is not a run (it holds {first!r}); pass --overwrite to "
+                         f"write a run into it, or pick another --out")
+    check_output_parent(out)  # missing folders are created below, once the input is checked
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file; a run is a folder")
     if not os.access(out if out.is_dir() else out.parent, os.W_OK):
@@ -342,8 +401,13 @@ def train(cfg: TrainConfig) -> TrainResult:
         start, seconds0, cpu0 = load_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen)
         if start >= cfg.steps:
             raise InputError(f"{out} is already at step {start}; resume with --steps larger than {start}")
-    out.mkdir(exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the run folder {str(out)!r}: {exc.strerror}") from None
     if accelerator.is_main_process:
+        if cfg.overwrite and not cfg.resume:
+            _clear_run(out)
         _trim_metrics(metrics_path, start)
     sampler = StepBatchSampler(len(data.train), cfg.batch_size, cfg.seed, start, accelerator.process_index,
                                accelerator.num_processes)
@@ -363,6 +427,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     last_good = start if cfg.resume else None
     step = start
     it = iter(loader)
+    stop = StopOnSignal().install()  # SIGINT/SIGTERM: finish the step, save a checkpoint, exit 130/143
     try:
         for step in range(start, cfg.steps):
             t0, c0 = time.perf_counter(), time.process_time()
@@ -387,7 +452,8 @@ def train(cfg: TrainConfig) -> TrainResult:
             waits.append(t1 - t0)
             is_last = done == cfg.steps
             do_val = is_last or (cfg.val_every > 0 and done % cfg.val_every == 0)
-            do_ckpt = is_last or done % cfg.checkpoint_every == 0
+            stop_now = stop.requested(accelerator)
+            do_ckpt = is_last or done % cfg.checkpoint_every == 0 or stop_now
             if not (is_last or do_val or do_ckpt or done % cfg.log_every == 0):
                 continue
             mean_loss = float(accelerator.reduce(loss_sum, "mean")) / loss_n
@@ -416,7 +482,7 @@ def train(cfg: TrainConfig) -> TrainResult:
                     if do_val and val_loss is not None:
                         writer.add_scalar("val_loss", val_loss, done)
                         writer.add_scalar("val_x0_mse", val_x0, done)
-            bar.set_postfix(loss=f"{train_loss:.4f}", **({"val": f"{val_loss:.4f}"} if val_loss is not None else {}))
+            bar.set_postfix(loss=f"{train_loss:.4g}", **({"val": f"{val_loss:.4g}"} if val_loss is not None else {}))
             if do_ckpt:
                 save_checkpoint(accelerator, ckpt, unet, ema, optimizer, lr_sched, gen, done, seconds, cpu_seconds)
                 if accelerator.is_main_process:
@@ -425,7 +491,10 @@ def train(cfg: TrainConfig) -> TrainResult:
                 accelerator.wait_for_everyone()
                 last_good = done
             bar.update(done - bar.n)
+            if stop_now:
+                raise stop.interrupted(done, ckpt, out)
     finally:
+        stop.restore()
         bar.close()
         del it
         if metrics is not None:

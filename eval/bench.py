@@ -15,6 +15,7 @@ import platform
 import time
 from pathlib import Path
 
+from datagen.outputs import make_parents, write_failure
 from datagen.schema import InputError, atomic_path, package_versions
 
 __all__ = ["STAGES", "machine_info", "run_all", "format_table"]
@@ -70,7 +71,11 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise InputError(f"unknown benchmark stage {unknown[0]!r}; stages are {','.join(STAGES)}")
-    tmp = atomic_path(out) if out else None  # fail on a bad folder before minutes of measuring
+    if out:  # fail on a bad path before minutes of measuring
+        if Path(out).is_dir():
+            raise InputError(f"--out {str(out)!r} is a folder; give a file name")
+        make_parents(out)
+        tmp = atomic_path(out)
     result = {"quick": quick, "machine": machine_info(), "stages": {}}
     for stage in stages:
         t0 = time.perf_counter()
@@ -83,6 +88,11 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         for note in res.get("notes", []):
             print(f"note: {note}")
     if out:
-        Path(tmp).write_text(json.dumps(result, indent=1))
-        os.replace(tmp, out)
+        try:
+            Path(tmp).write_text(json.dumps(result, indent=1))
+            os.replace(tmp, out)
+        except OSError as exc:
+            raise write_failure(exc, out) from None
+        finally:
+            Path(tmp).unlink(missing_ok=True)
     return result

@@ -72,13 +72,14 @@ class DemoConfig:
 def run_demo(cfg: DemoConfig = DemoConfig(), progress=print) -> Path:
     """Run the demo; returns the path of the report page."""
     from datagen.generate import GenerateConfig, generate
+    from datagen.outputs import make_parents
     from diffusion.train import TrainConfig, train
 
     from .evaluate import ReportConfig, build_report
 
     t0 = time.perf_counter()
     root = Path(cfg.out)
-    (root / "data").mkdir(parents=True, exist_ok=True)
+    make_parents(root / "data" / "train.h5")  # one line (exit 2) when a folder cannot be created
     (root / "runs").mkdir(parents=True, exist_ok=True)
     gen = GenerateConfig(topology=cfg.topology, grid=cfg.grid, runs=cfg.train_runs, steps=cfg.steps,
                          plants=cfg.train_plants, seed=cfg.seed, out=str(root / "data" / "train.h5"),
@@ -98,7 +99,8 @@ def run_demo(cfg: DemoConfig = DemoConfig(), progress=print) -> Path:
                          checkpoint_every=10**9, progress=False, device="cpu")
         progress(f"[demo] training tiny/{mode} for {tc.steps} steps")
         res = train(tc)
-        progress(f"[demo]   loss {res.train_loss:.4f} (val {res.val_loss}), {res.steps_per_s:.1f} steps/s")
+        val = "n/a" if res.val_loss is None else f"{res.val_loss:.4g}"
+        progress(f"[demo]   loss {res.train_loss:.4g} (val {val}), {res.steps_per_s:.3g} steps/s")
         runs.append(str(out))
     rc = ReportConfig(models=tuple(runs), data=held.out, out=str(root / "report"), episodes=cfg.episodes,
                       T=cfg.T, plants=cfg.plants, samples=cfg.samples, offline_windows=cfg.offline_windows,

@@ -21,6 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from datagen.outputs import check_output_parent, claim_output
 from datagen.schema import InputError, provenance
 
 from . import figures
@@ -97,27 +98,59 @@ def _data_info(path: str) -> dict:
     """Topology, family, N and plant settings of a dataset file (InputError when unreadable)."""
     from diffusion.data import check_file
 
-    check_file(path)
+    info = check_file(path)
     with h5py.File(path, "r") as f:
         attrs = dict(f.attrs)
-    cfg = json.loads(attrs.get("config", "{}"))
-    plant_kwargs = {"dt": float(attrs.get("dt", cfg.get("dt", 0.1)))}
-    for key, arg in (("coupling", "coupling"), ("boundary", "boundary"), ("subsystem_block", "block")):
-        if cfg.get(key) is not None:
-            plant_kwargs[arg] = cfg[key]
+    try:
+        cfg = json.loads(attrs.get("config", "{}"))
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: the 'config' attribute is not JSON; not a dataset from `python -m datagen`") from None
+    if not isinstance(cfg, dict):
+        raise InputError(f"{path}: the 'config' attribute is not a JSON object; not a dataset from `python -m datagen`")
     missing = [k for k in ("topology", "family", "N") if k not in attrs]
     if missing:
         raise InputError(f"{path}: no {missing[0]!r} attribute; the report needs a dataset from `python -m datagen`")
-    return {"topology": str(attrs["topology"]), "family": str(attrs["family"]), "N": int(attrs["N"]),
-            "plant_kwargs": plant_kwargs, "seed": int(attrs.get("seed", -1))}
+
+    def number(key, value, kind):
+        try:
+            v = kind(value)
+        except (TypeError, ValueError):
+            v = None
+        if v is None or isinstance(value, (str, bytes, bool)) or not np.isfinite(v):
+            raise InputError(f"{path}: attribute {key}={value!r} is not a {'number' if kind is float else 'whole number'}")
+        return v
+
+    dt = number("dt", attrs.get("dt", cfg.get("dt", 0.1)), float)
+    if not 0 < dt <= 100:
+        raise InputError(f"{path}: attribute dt={dt} must be in (0, 100] seconds")
+    plant_kwargs = {"dt": dt}
+    for key, arg in (("coupling", "coupling"), ("boundary", "boundary"), ("subsystem_block", "block")):
+        if cfg.get(key) is not None:
+            plant_kwargs[arg] = cfg[key]
+    if "coupling" in plant_kwargs:
+        plant_kwargs["coupling"] = number("config.coupling", plant_kwargs["coupling"], float)
+    if "block" in plant_kwargs:
+        plant_kwargs["block"] = number("config.subsystem_block", plant_kwargs["block"], int)
+    N = number("N", attrs["N"], int)
+    if N != info.grid:
+        raise InputError(f"{path}: attribute N={N} but the arrays say {info.grid}")
+    return {"topology": str(attrs["topology"]), "family": str(attrs["family"]), "N": N,
+            "plant_kwargs": plant_kwargs, "seed": number("seed", attrs.get("seed", -1), int)}
 
 
 def _loss_curve(run_dir: Path) -> dict:
     curve = {"step": [], "train_loss": [], "val_loss": []}
     path = run_dir / "metrics.jsonl"
     if path.is_file():
-        for line in path.read_text().splitlines():
-            rec = json.loads(line)
+        for i, line in enumerate(path.read_text().splitlines()):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+                if not isinstance(rec, dict) or not isinstance(rec.get("step"), int):
+                    raise ValueError("no integer 'step'")
+            except ValueError as exc:
+                raise InputError(f"{path}: line {i + 1} is not a metrics record ({exc}); fix or delete that line") from None
             curve["step"].append(rec["step"])
             curve["train_loss"].append(rec.get("train_loss"))
             curve["val_loss"].append(rec.get("val_loss"))
@@ -243,12 +276,13 @@ def _episode_figures(cmp, controller: str) -> tuple[bytes, bytes]:
 def build_report(cfg: ReportConfig, progress=print) -> Path:
     """Evaluate as ``cfg`` says and write ``report.html`` + ``metrics.json`` to ``cfg.out``; returns the page."""
     out = Path(cfg.out)
-    if not out.parent.is_dir() and str(out.parent):
-        raise InputError(f"output folder {str(out.parent)!r} does not exist")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file; the report needs a folder")
-    folder = out if out.is_dir() else (out.parent if str(out.parent) else Path("."))
-    if not os.access(folder, os.W_OK):
-        raise InputError(f"output folder {str(folder)!r} is not writable")
+    if out.is_dir():
+        if not os.access(out, os.W_OK):
+            raise InputError(f"output folder {str(out)!r} is not writable")
+    else:
+        check_output_parent(out)  # the folder and its missing parents are created once the report is ready
     metrics, figs = evaluate(cfg, progress=progress)
-    return write_report(out, metrics, figs)
+    with claim_output(out / "report.html", lock=False):  # creates the missing folders, one line if it cannot
+        return write_report(out, metrics, figs)

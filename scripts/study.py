@@ -104,8 +104,8 @@ def make_model(work: Path, data_path: Path, train: dict, seed: int, log) -> Path
         t0 = time.perf_counter()
         res = train_fn(TrainConfig(data=str(data_path), out=str(out), seed=seed, val_every=max(1, train["steps"] // 5),
                                    checkpoint_every=10**9, progress=False, device="cpu", **train))
-        log(f"  trained {out.name}: {res.step} steps in {time.perf_counter() - t0:.0f} s, loss {res.train_loss:.4f}, "
-            f"val {res.val_loss}")
+        log(f"  trained {out.name}: {res.step} steps in {time.perf_counter() - t0:.0f} s, loss {res.train_loss:.4g}, "
+            f"val {'n/a' if res.val_loss is None else format(res.val_loss, '.4g')}")
     return out
 
 
