@@ -1,4 +1,4 @@
-"""Every bad input of issue 8, through the command lines, in one table.
+"""Every bad input of issues 8 and 14, through the command lines, in one table.
 
 Each row names a command line (``datagen``, ``diffusion``, ``eval``), its argv, a setup that makes the bad
 artefact in the row's ``tmp_path`` and the fragment its one stderr line must hold. Every row asserts what a
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -179,12 +180,124 @@ def no_run_json(tmp, b):
     return {"model": m}
 
 
-def _edit_run_json(tmp, b, **changes):
+def _edit_run_json(tmp, b, sign=True, **changes):
+    """A model whose run.json has ``changes``; ``sign``: with its run_sha256 recomputed (as a buggy tool that
+    rewrote the file would), so the range checks behind the hash are what refuses it."""
+    from diffusion.run import sign_run_json
+
     m = _model_copy(tmp, b)
     cfg = json.loads((m / "run.json").read_text())
     cfg.update(changes)
-    (m / "run.json").write_text(json.dumps(cfg))
+    (m / "run.json").write_text(json.dumps(sign_run_json(cfg) if sign else cfg))
     return {"model": m}
+
+
+def run_json_edited(tmp, b):  # an edited norm, the hash left as it was
+    return _edit_run_json(tmp, b, sign=False, norm={"mean": [0.5] * 5, "std": [1.0] * 5})
+
+
+def run_json_nan_norm(tmp, b):
+    return _edit_run_json(tmp, b, norm={"mean": [float("nan")] + [0.0] * 4, "std": [1.0] * 5})
+
+
+def run_json_grid_abc(tmp, b):
+    return _edit_run_json(tmp, b, grid="abc")
+
+
+def _edit_model_file(tmp, b, name: str, resign: bool, **changes):
+    import hashlib
+
+    from diffusion.run import sign_run_json
+
+    m = _model_copy(tmp, b)
+    cfg = json.loads((m / name).read_text())
+    cfg.update(changes)
+    (m / name).write_text(json.dumps(cfg))
+    if resign:
+        run = json.loads((m / "run.json").read_text())
+        run["files_sha256"][name] = hashlib.sha256((m / name).read_bytes()).hexdigest()
+        (m / "run.json").write_text(json.dumps(sign_run_json(run)))
+    return {"model": m}
+
+
+def scheduler_beta_end(tmp, b):
+    return _edit_model_file(tmp, b, "scheduler/scheduler_config.json", False, beta_end=0.9)
+
+
+def scheduler_beta_end_resigned(tmp, b):
+    return _edit_model_file(tmp, b, "scheduler/scheduler_config.json", True, beta_end=1.5)
+
+
+def unet_act_fn(tmp, b):
+    return _edit_model_file(tmp, b, "unet/config.json", False, act_fn="relu")
+
+
+def _edit_trained_config(tmp, b, **changes):
+    from diffusion.run import sign_run_json
+
+    run = _trained_copy(tmp, b)
+    cfg = json.loads((run / "run.json").read_text())
+    cfg["config"].update(changes)
+    (run / "run.json").write_text(json.dumps(sign_run_json(cfg)))
+    return {"run": run}
+
+
+def resume_lr_abc(tmp, b):
+    return _edit_trained_config(tmp, b, lr="abc")
+
+
+def resume_known_5(tmp, b):
+    return _edit_trained_config(tmp, b, known=5)
+
+
+def _write_state(tmp, b, edit) -> dict:
+    import torch
+
+    run = _trained_copy(tmp, b)
+    st = run / "checkpoint" / "state.pt"
+    state = torch.load(st, weights_only=True)
+    torch.save(edit(state), st)
+    return {"run": run}
+
+
+def negative_step(tmp, b):
+    return _write_state(tmp, b, lambda s: {**s, "step": -3})
+
+
+def pickled_state(tmp, b):  # a reference to a function: a safe load refuses it, an unsafe one would run code
+    return _write_state(tmp, b, lambda s: {**s, "payload": os.getcwd})
+
+
+def corrupt_metrics(tmp, b):
+    run = _trained_copy(tmp, b)
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"step": 3, "train_lo\n')
+    return {"run": run}
+
+
+def model_corrupt_metrics(tmp, b):
+    m = _model_copy(tmp, b)
+    (m / "metrics.jsonl").write_text('{"step": 1, "train_loss": 0.5}\nnot json\n')
+    return {"model": m}
+
+
+def _attr(name, value):
+    def setup(tmp, b):
+        return {"data": _data_copy(tmp, b, lambda f: f.attrs.__setitem__(name, value))}
+    setup.__name__ = f"attr_{name}"
+    return setup
+
+
+def not_a_run_folder(tmp, b):
+    (tmp / "mine").mkdir()
+    (tmp / "mine" / "unet").mkdir()
+    (tmp / "mine" / "unet" / "notes.txt").write_text("my own files\n")
+    (tmp / "mine" / "metrics.jsonl").write_text('{"step": 0}\n{"step": 5}\n')
+    return {"out": tmp / "mine"}
+
+
+def folder_and_file(tmp, b):
+    return {**a_folder(tmp, b), **a_file(tmp, b)}
 
 
 def run_json_history_channels(tmp, b):  # claims 7 channels; the weights have 5
@@ -264,6 +377,12 @@ class Row:
     problem: str  # what the README table calls it
 
 
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
 GEN = ("--grid", "4", "--runs", "4", "--steps", "3", "--seed", "0", "--no-progress", "--out", "{out}")
 TRAIN = ("train", "--data", "{data}", "--out", "{out}", "--steps", "1", "--batch-size", "4", "--no-progress")
 SAMPLE = ("sample", "--model", "{model}", "--data", "{data}", "--out", "{out}", "--steps", "2")
@@ -283,8 +402,24 @@ ROWS = [
         "unknown policy 'lazy'", "unknown excitation policy"),
     Row("datagen-out-is-folder", "datagen", ("--topology", "independent", *GEN), a_folder, "is a folder; give a file name",
         "output path is a folder"),
-    Row("datagen-out-under-a-file", "datagen", ("--topology", "independent", *GEN[:-1], "{afile}/x.h5"), a_file,
-        "does not exist", "a file where the output folder should be"),
+    Row("datagen-out-under-a-file", "datagen", ("--topology", "independent", *GEN[:-1], "{afile}/sub/x.h5"), a_file,
+        "cannot create output folder", "a file where the output folder should be"),
+    # datagen: every float option finite and in range, the seed an int64 (issue 14)
+    Row("datagen-noise-nan", "datagen", ("--topology", "independent", "--policy", "setpoint", *GEN, "--noise", "nan"),
+        nothing, "noise must be a finite number in [0, 10], got nan", "--noise nan"),
+    Row("datagen-coupling-nan", "datagen", ("--topology", "diffusion", *GEN, "--coupling", "nan"), nothing,
+        "coupling must be a finite number", "--coupling nan"),
+    Row("datagen-coupling-inf", "datagen", ("--topology", "random", *GEN, "--coupling", "inf"), nothing,
+        "coupling must be a finite number", "--coupling inf"),
+    Row("datagen-smooth-sigma-inf", "datagen", ("--topology", "independent", "--policy", "smooth", *GEN,
+                                                "--smooth-sigma", "inf"), nothing,
+        "smooth-sigma must be a finite number", "--smooth-sigma inf"),
+    Row("datagen-dt-huge", "datagen", ("--topology", "independent", *GEN, "--dt", "1e308"), nothing,
+        "dt must be a finite number in [1e-06, 100]", "--dt 1e308"),
+    Row("datagen-seed-negative", "datagen", ("--topology", "independent", *GEN, "--seed", "-1"), nothing,
+        "seed must be an integer in [0, 2**63 - 1], got -1", "--seed -1"),
+    Row("datagen-seed-2**70", "datagen", ("--topology", "independent", *GEN, "--seed", str(2**70)), nothing,
+        "seed must be an integer in [0, 2**63 - 1]", "--seed 2**70"),
     # diffusion train: bad dataset files
     Row("train-truncated", "diffusion", TRAIN, truncated, "truncated or corrupt", "truncated HDF5 file"),
     Row("train-schema-v2", "diffusion", TRAIN, schema_v2, "schema_version 2, this code reads 1",
@@ -297,6 +432,21 @@ ROWS = [
         "windows that disagree with states/actions"),
     Row("train-unknown-preset", "diffusion", (*TRAIN, "--preset", "huge"), nothing, "invalid choice: 'huge'",
         "unknown preset"),
+    Row("train-beta-schedule", "diffusion", (*TRAIN, "--beta-schedule", "bogus"), nothing,
+        "unknown beta schedule 'bogus'", "--beta-schedule bogus"),
+    Row("train-lr-nan", "diffusion", (*TRAIN, "--lr", "nan"), nothing, "lr must be a finite number, got nan",
+        "--lr nan"),
+    Row("train-schema-version-text", "diffusion", TRAIN, _attr("schema_version", "one"),
+        "schema_version 'one', this code reads 1", "schema_version attribute \"one\""),
+    Row("train-schema-version-list", "diffusion", TRAIN, _attr("schema_version", [1, 1]),
+        "schema_version [1, 1], this code reads 1", "schema_version attribute [1, 1]"),
+    Row("train-N-text", "diffusion", TRAIN, _attr("N", "eight"), "attribute N='eight' but the arrays say 8",
+        "N attribute \"eight\""),
+    Row("train-out-not-a-run", "diffusion", TRAIN, not_a_run_folder,
+        "exists and is not a run (it holds 'metrics.jsonl'); pass --overwrite",
+        "--out an existing folder that is not a run (its files kept)"),
+    Row("train-out-under-a-file", "diffusion", (*TRAIN[:4], "{afile}/runs/x", *TRAIN[5:]), a_file,
+        "cannot create output folder", "--out below a file"),
     Row("train-out-is-the-data-file", "diffusion", ("train", "--data", "{data}", "--out", "{data}", "--steps", "1"),
         nothing, "is a file; a run is a folder", "run directory path is a file"),
     Row("resume-tampered-checkpoint", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"),
@@ -305,10 +455,20 @@ ROWS = [
         truncated_state, "cannot resume from this checkpoint", "truncated checkpoint"),
     Row("resume-other-mode", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3", "--mode", "full"),
         trained_run, "was trained with mode='fixed-target', not 'full'", "resume with a different mode"),
+    Row("resume-config-lr-text", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"), resume_lr_abc,
+        "config field lr='abc' is not a valid lr", "resume: run.json config lr \"abc\""),
+    Row("resume-config-known-5", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"), resume_known_5,
+        "config field known=5 is not a valid known", "resume: run.json config known 5"),
+    Row("resume-negative-step", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"), negative_step,
+        "not a valid checkpoint state", "resume: state.pt step negative"),
+    Row("resume-pickled-state", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"), pickled_state,
+        "state.pt: not a checkpoint file this toolkit wrote", "resume: a pickled state.pt"),
+    Row("resume-corrupt-metrics", "diffusion", ("train", "--out", "{run}", "--resume", "--steps", "3"),
+        corrupt_metrics, "metrics.jsonl: line 2 is not a metrics record", "resume: corrupt metrics.jsonl"),
     # diffusion sample: bad model directories, mismatches, choices
     Row("sample-missing-weights", "diffusion", SAMPLE, missing_weights, "missing; the run has no model weights",
         "model directory without weights"),
-    Row("sample-tampered-weights", "diffusion", SAMPLE, existing_out_and(flipped_weights),
+    Row("sample-tampered-weights", "diffusion", (*SAMPLE, "--overwrite"), existing_out_and(flipped_weights),
         "does not match the weights_sha256 in run.json", "tampered weights file"),
     Row("sample-no-run-json", "diffusion", SAMPLE, no_run_json, "not a training run (no run.json)",
         "folder that is not a run"),
@@ -316,10 +476,38 @@ ROWS = [
         "7 channels s_prev,a_prev,s,a,s_next,s_prev2,a_prev2, but the UNet has 5", "run.json disagrees with its weights"),
     Row("sample-run-json-mode", "diffusion", SAMPLE, run_json_unknown_mode, "unknown mode 'inpaint'",
         "run.json with an unknown mode"),
+    Row("sample-run-json-edited", "diffusion", SAMPLE, run_json_edited, "does not match its run_sha256",
+        "run.json edited after training (normalisation)"),
+    Row("sample-run-json-nan-norm", "diffusion", SAMPLE, run_json_nan_norm, "norm mean/std must hold 5 finite numbers",
+        "run.json with a NaN norm mean"),
+    Row("sample-run-json-grid-text", "diffusion", SAMPLE, run_json_grid_abc, "grid 'abc', but the UNet was built for 8x8",
+        "run.json grid \"abc\""),
+    Row("sample-scheduler-edited", "diffusion", SAMPLE, scheduler_beta_end,
+        "scheduler_config.json: does not match its sha256", "scheduler config edited (beta_end)"),
+    Row("sample-scheduler-out-of-range", "diffusion", SAMPLE, scheduler_beta_end_resigned,
+        "must satisfy 0 < beta_start < beta_end < 1", "scheduler beta_end 1.5 (hash recomputed)"),
+    Row("sample-unet-config-edited", "diffusion", SAMPLE, unet_act_fn, "unet/config.json: does not match its sha256",
+        "UNet config edited (act_fn)"),
+    Row("sample-out-exists", "diffusion", SAMPLE, existing_out, "exists; pass --overwrite to replace it",
+        "existing output without --overwrite (kept)"),
+    Row("sample-out-is-its-data", "diffusion", ("sample", "--model", "{model}", "--data", "{data}", "--out", "{data}",
+                                                "--overwrite"), nothing, "is the --data file",
+        "--out the --data file, even with --overwrite"),
+    Row("sample-out-is-folder", "diffusion", (*SAMPLE[:5], "--out", "{out}", *SAMPLE[7:]), a_folder,
+        "is a folder; give a file name", "output path is a folder"),
+    Row("sample-out-under-a-file", "diffusion", (*SAMPLE[:5], "--out", "{afile}/x/s.h5", *SAMPLE[7:]), a_file,
+        "cannot create output folder", "--out below a file"),
+    Row("sample-eta-nan", "diffusion", (*SAMPLE, "--eta", "nan"), nothing, "--eta must be a finite number in [0, 1]",
+        "--eta nan"),
+    Row("sample-device-bogus", "diffusion", (*SAMPLE, "--device", "bogus"), nothing, "unknown device 'bogus'",
+        "--device bogus"),
+    *([Row("sample-device-cuda", "diffusion", (*SAMPLE, "--device", "cuda"), nothing,
+           "--device cuda, but torch sees no CUDA device", "--device cuda without CUDA")]
+      if not _cuda() else []),
     Row("sample-channel-not-in-model", "diffusion", (*SAMPLE, "--known", "s_prev,a_prev,s,s_next,s_prev2"), nothing,
         "unknown channel 's_prev2'; the model's channels are s_prev,a_prev,s,a,s_next",
         "channel set that does not match the model"),
-    Row("sample-inf-data", "diffusion", SAMPLE, existing_out_and(inf_actions), "'actions' holds NaN or Inf (run 1)",
+    Row("sample-inf-data", "diffusion", (*SAMPLE, "--overwrite"), existing_out_and(inf_actions), "'actions' holds NaN or Inf (run 1)",
         "Inf in the data"),
     Row("sample-not-hdf5", "diffusion", SAMPLE, not_hdf5, "not an HDF5 file", "not an HDF5 file"),
     Row("sample-unknown-sampler", "diffusion", (*SAMPLE, "--sampler", "euler"), nothing,
@@ -342,6 +530,24 @@ ROWS = [
         "dataset without the attributes a report needs"),
     Row("report-out-is-a-file", "eval", REPORT, existing_out, "is a file; the report needs a folder",
         "report path is a file"),
+    Row("report-out-under-a-file", "eval", (*REPORT[:5], "--out", "{afile}/rep", *REPORT[7:]), a_file,
+        "cannot create output folder", "report folder below a file"),
+    Row("report-config-not-json", "eval", REPORT, _attr("config", "{not json"), "the 'config' attribute is not JSON",
+        "data whose config attribute is not JSON"),
+    Row("report-config-list", "eval", REPORT, _attr("config", "[1, 2]"), "the 'config' attribute is not a JSON object",
+        "data whose config attribute is a list"),
+    Row("report-dt-text", "eval", REPORT, _attr("dt", "fast"), "attribute dt='fast' is not a number",
+        "data with dt \"fast\""),
+    Row("report-seed-text", "eval", REPORT, _attr("seed", "abc"), "attribute seed='abc' is not a whole number",
+        "data with seed \"abc\""),
+    Row("report-corrupt-metrics", "eval", REPORT, model_corrupt_metrics, "metrics.jsonl: line 2 is not a metrics record",
+        "model with a corrupt metrics.jsonl"),
+    Row("bench-out-is-a-folder", "eval", ("bench", "--only", "datagen", "--out", "{out}"), a_folder,
+        "is a folder; give a file name", "bench --out a folder (refused before benchmarking)"),
+    Row("bench-out-under-a-file", "eval", ("bench", "--only", "datagen", "--out", "{afile}/b/bench.json"), a_file,
+        "cannot create output folder", "bench --out below a file (refused before benchmarking)"),
+    Row("demo-out-under-a-file", "eval", ("demo", "--out", "{afile}/demo"), a_file, "cannot create output folder",
+        "demo --out below a file"),
     Row("bench-unknown-stage", "eval", ("bench", "--only", "datagen,gpu", "--out", "{out}"), existing_out,
         "unknown benchmark stage 'gpu'", "unknown benchmark stage"),
 ]

@@ -1,4 +1,8 @@
-"""Faults injected into real runs (issue 8): SIGKILL, full disks, unwritable folders; determinism; scale-out.
+"""Faults injected into real runs (issues 8, 14): SIGKILL, SIGINT/SIGTERM, full disks, ``ulimit -f``, two
+writers of one output, unwritable folders; determinism; scale-out.
+
+``FAULTS`` lists every fault with the exit code and the fragment of the one stderr line a user sees; the
+tests below assert exactly those, and README "Reliability" renders the list (``python tests/test_bad_input.py``).
 
 What a user would notice, each asserted:
 - a generation killed with SIGKILL (1 or 2 workers) leaves no file under the final name, its workers exit by
@@ -27,6 +31,7 @@ import subprocess
 import sys
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -38,6 +43,49 @@ from safetensors.torch import load_file
 from _tiny_data import write_tiny_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class Fault:
+    id: str
+    command: str
+    code: int  # exit code (negative: killed by that signal)
+    expect: str  # fragment of the one stderr line ("" for none)
+    fault: str  # what the README table calls it
+    keeps: str  # what survives
+
+
+FAULTS = [
+    Fault("datagen-sigkill", "python -m datagen", -9, "", "SIGKILL during generation (1 or 2 workers)",
+          "no file under the final name; the rerun writes the same arrays"),
+    Fault("train-sigkill", "python -m diffusion train", -9, "", "SIGKILL during training",
+          "the last checkpoint; `--resume` ends with the weights of an uninterrupted run"),
+    Fault("train-sigint", "python -m diffusion train", 130, "interrupted: SIGINT at step",
+          "SIGINT (Ctrl-C) during training", "a checkpoint of the step it stopped at; `--resume` continues exactly"),
+    Fault("train-sigterm", "python -m diffusion train", 143, "interrupted: SIGTERM at step",
+          "SIGTERM during training", "a checkpoint of the step it stopped at"),
+    Fault("datagen-two-writers", "python -m datagen", 2, "is being written by another process",
+          "a second generation into the same `--out`", "the first one's file"),
+    Fault("train-two-writers", "python -m diffusion train", 2, "is being written by another process",
+          "a second training into the same `--out`", "the first training, untouched"),
+    Fault("datagen-disk-full", "python -m datagen", 1, "MiB free; the dataset needs about",
+          "disk too full for the dataset (checked before writing)", "nothing written"),
+    Fault("datagen-disk-fills", "python -m datagen", 1, "No space left on device; no file was written",
+          "disk fills while the dataset is written", "no file, no temporary file"),
+    Fault("datagen-ulimit", "python -m datagen", 1, "the file-size limit (ulimit -f)",
+          "`ulimit -f` below the dataset's size (checked before writing)", "nothing written"),
+    Fault("datagen-ulimit-writing", "python -m datagen", 1, "File too large; no file was written",
+          "`ulimit -f` reached while the dataset is written", "no file, no temporary file"),
+    Fault("sample-disk-full", "python -m diffusion sample", 1, "MiB free; the samples need up to",
+          "disk too full for the samples (checked before sampling)", "nothing written"),
+    Fault("train-disk-fills", "python -m diffusion train", 1, "No space left on device",
+          "disk fills at a checkpoint", "the last complete checkpoint and run files; the run loads"),
+    Fault("train-ulimit", "python -m diffusion train", 1, "File too large",
+          "`ulimit -f` reached at a checkpoint (was a SafetensorError traceback)", "no partial checkpoint"),
+    Fault("read-only", "datagen, train, sample, report", 2, "is not writable", "read-only output folder",
+          "nothing written"),
+]
+FAULT = {f.id: f for f in FAULTS}
 
 
 # -- helpers -------------------------------------------------------------------------------------------------
@@ -286,25 +334,55 @@ GEN = ["--topology", "independent", "--grid", "8", "--runs", "64", "--steps", "2
 
 
 def test_full_disk_is_refused_before_generation_writes(tmp_path, capsys):
+    f = FAULT["datagen-disk-full"]
     with _tmpfs(tmp_path / "full", "256k") as full:
         code = _cli("datagen")([*GEN, "--out", str(full / "x.h5")])
         line = _one_line(capsys)
-        assert code == 2 and "MiB free; the dataset needs about 1.7 MiB" in line, line
+        assert code == f.code and f.expect in line and "about 1.7 MiB" in line, line
         assert list(full.iterdir()) == []
+
+
+NO_ESTIMATE = ("import sys, datagen.generate as g; g.estimated_bytes = lambda *a: 0\n"
+               "from datagen.__main__ import main; sys.exit(main(sys.argv[1:]))")
+"""The datagen CLI with its up-front size check disabled, so the disk refuses a write while HDF5 writes."""
+
+
+def _one_line_result(res, fault: Fault) -> str:
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == fault.code, (res.returncode, res.stderr[-3000:])
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-3000:]
+    assert fault.expect in lines[0], lines[0]
+    return lines[0]
 
 
 def test_disk_filling_during_generation_leaves_no_file(tmp_path):
-    """The free-space check skipped, so the disk fills while HDF5 writes. No file under the final name and no
-    temporary is left; the last stderr line says what happened. (HDF5 itself may still print
-    'Exception ignored' lines and crash at exit after a failed write, h5py issue 914; hence a subprocess.)"""
+    """The free-space check skipped, so the disk fills while HDF5 writes: exit 1, one line naming the user's
+    path, no file under the final name and no temporary (HDF5 never sees the failed write: FailSafeFile)."""
     with _tmpfs(tmp_path / "full", "256k") as full:
-        code = ("import sys, datagen.generate as g; g.estimated_bytes = lambda *a: 0\n"
-                "from datagen.__main__ import main; sys.exit(main(sys.argv[1:]))")
-        res = subprocess.run([sys.executable, "-c", code, *GEN, "--out", str(full / "x.h5")], cwd=ROOT,
+        res = subprocess.run([sys.executable, "-c", NO_ESTIMATE, *GEN, "--out", str(full / "x.h5")], cwd=ROOT,
                              capture_output=True, text=True, timeout=120)
-        assert res.returncode != 0
-        assert f"error: {full / 'x.h5'}: No space left on device; no file was written" in res.stderr
+        line = _one_line_result(res, FAULT["datagen-disk-fills"])
+        assert line.startswith(f"error: {full / 'x.h5'}: "), line
         assert list(full.iterdir()) == []
+
+
+def _fsize_limit(nbytes: int):
+    import resource
+
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
+
+@pytest.mark.parametrize("estimate", [True, False], ids=["checked-up-front", "while-writing"])
+def test_ulimit_f_during_generation_is_one_line_exit_1(tmp_path, estimate):
+    """``ulimit -f`` below the file's size: refused before writing, or (size check disabled) the write that
+    crosses the limit fails; HDF5 never crashes (was exit 139 and ten tracebacks) and no file is left."""
+    fault = FAULT["datagen-ulimit" if estimate else "datagen-ulimit-writing"]
+    argv = ["-m", "datagen"] if estimate else ["-c", NO_ESTIMATE]
+    res = subprocess.run([sys.executable, *argv, *GEN, "--out", str(tmp_path / "x.h5")], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120, preexec_fn=_fsize_limit(200 << 10))
+    line = _one_line_result(res, fault)
+    assert line.startswith(f"error: {tmp_path / 'x.h5'}: "), line
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_full_disk_is_refused_before_sampling(tmp_path, train_data, capsys):
@@ -315,7 +393,8 @@ def test_full_disk_is_refused_before_sampling(tmp_path, train_data, capsys):
         code = _cli("diffusion")(["sample", "--model", str(model), "--data", str(train_data), "--out",
                                   str(full / "s.h5"), "--steps", "2"])
         line = _one_line(capsys)
-        assert code == 2 and "MiB free; the samples need up to" in line, line
+        f = FAULT["sample-disk-full"]
+        assert code == f.code and f.expect in line, line
         assert list(full.iterdir()) == []
 
 
@@ -328,10 +407,94 @@ def test_full_disk_during_training_keeps_the_last_checkpoint(tmp_path, train_dat
         run = full / "run"
         code = _cli("diffusion")(_train_argv(train_data, run, steps=6))
         line = _one_line(capsys)
-        assert code == 1 and "No space left on device" in line and "last complete checkpoint" in line, line
+        f = FAULT["train-disk-fills"]
+        assert code == f.code and f.expect in line and "last complete checkpoint" in line, line
         assert sorted(p.name for p in run.iterdir()) == ["checkpoint", "metrics.jsonl", "run.json", "scheduler", "unet"]
         assert load_run(run).config["step"] == 3
         assert torch.load(run / "checkpoint" / "state.pt", weights_only=True)["step"] == 3
+
+
+def test_ulimit_f_during_training_is_one_line_exit_1(tmp_path, train_data):
+    """The first checkpoint crosses ``ulimit -f`` (safetensors raised a SafetensorError traceback): exit 1, one
+    line, and no partial checkpoint folder."""
+    run = tmp_path / "run"
+    res = subprocess.run([sys.executable, "-m", "diffusion", *_train_argv(train_data, run, steps=3)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300, preexec_fn=_fsize_limit(1 << 20))
+    line = _one_line_result(res, FAULT["train-ulimit"])
+    assert str(run / "checkpoint") in line, line
+    assert not (run / "checkpoint").exists() and not (run / ".checkpoint.tmp").exists()
+
+
+# -- one writer per output -----------------------------------------------------------------------------------
+def test_a_second_generation_into_the_same_out_is_refused(tmp_path, capsys):
+    """Two ``python -m datagen`` with one ``--out`` both printed "Wrote" and one result was lost: now the
+    second is refused in one line while the first holds the lock, and the first finishes normally."""
+    out = tmp_path / "d.h5"
+    argv = ["--topology", "independent", "--grid", "8", "--runs", "16", "--steps", "10", "--shard-runs", "2",
+            "--seed", "3", "--no-progress", "--out", str(out)]
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_DATAGEN, str(marks), *argv], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    _wait_for(lambda: len(list(marks.iterdir())) >= 1, 120, "the first shard", proc)
+    f = FAULT["datagen-two-writers"]
+    code = _cli("datagen")([*argv, "--overwrite"])  # even with --overwrite
+    line = _one_line(capsys)
+    assert code == f.code and f.expect in line and f"pid {proc.pid}" in line, line
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0 and stdout.startswith(f"Wrote {out}"), stderr
+    with h5py.File(out, "r") as h:
+        assert h["states"].shape == (16, 11, 8, 8)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.h5", "marks"]  # the lock file is gone
+
+
+def _start_training(data, run, *extra):
+    argv = ["train", "--data", str(data), "--out", str(run), "--steps", "100000", "--checkpoint-every", "100000",
+            "--batch-size", "4", "--log-every", "1", "--val-every", "0", "--lr", "1e-3", "--no-progress", *extra]
+    return subprocess.Popen([sys.executable, "-m", "diffusion", *argv], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _metric_lines(run: Path) -> int:
+    try:
+        return len((run / "metrics.jsonl").read_text().splitlines())
+    except OSError:
+        return 0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_signal_during_training_saves_a_checkpoint_and_resume_continues_exactly(tmp_path, train_data, capsys, sig):
+    """SIGINT/SIGTERM mid-training (before any scheduled checkpoint) lost every step: now the step finishes, a
+    checkpoint is saved, exit 130 / 143 with one line; ``--resume`` ends with the weights of an uninterrupted
+    run. With ``SIGINT`` the run also shows that a second training into the same ``--out`` is refused."""
+    main = _cli("diffusion")
+    run = tmp_path / "run"
+    proc = _start_training(train_data, run)
+    _wait_for(lambda: _metric_lines(run) >= 2, 240, "two training steps", proc)
+    if sig == signal.SIGINT:
+        f = FAULT["train-two-writers"]
+        code = main(["train", "--data", str(train_data), "--out", str(run), "--steps", "2", "--overwrite"])
+        line = _one_line(capsys)
+        assert code == f.code and f.expect in line, line
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=120)
+    f = FAULT["train-sigint" if sig == signal.SIGINT else "train-sigterm"]
+    lines = stderr.strip().splitlines()
+    assert proc.returncode == f.code and len(lines) == 1 and f.expect in lines[0], stderr[-3000:]
+    step = torch.load(run / "checkpoint" / "state.pt", weights_only=True)["step"]
+    assert step >= 2 and f"at step {step}:" in lines[0]
+    assert json.loads((run / "run.json").read_text())["step"] == step
+    assert not (tmp_path / ".run.lock").exists()
+
+    capsys.readouterr()
+    assert main(["train", "--out", str(run), "--resume", "--steps", str(step + 2), "--no-progress"]) == 0
+    assert f"steps {step}->{step + 2}" in capsys.readouterr().out
+    ref = tmp_path / "ref"
+    assert main(["train", "--data", str(train_data), "--out", str(ref), "--steps", str(step + 2), "--batch-size", "4",
+                 "--val-every", "0", "--lr", "1e-3", "--no-progress"]) == 0
+    a, b = load_file(ref / "checkpoint" / "unet.safetensors"), load_file(run / "checkpoint" / "unet.safetensors")
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=1e-5, atol=1e-6, msg=k)
 
 
 @pytest.mark.parametrize("cli, argv, expect", [
