@@ -631,13 +631,66 @@ def test_table_covers_issue_8():
     assert len({r.id for r in ROWS}) == len(ROWS)
 
 
-def readme_table() -> str:
-    """Markdown rows for README "Reliability" (``python tests/test_bad_input.py`` prints them)."""
-    out = ["| bad input | command | what the user sees (stderr, exit code 2) |", "|---|---|---|"]
-    for r in ROWS:
-        cmd = r.cli if r.cli == "datagen" else f"{r.cli} {r.argv[0]}"
-        out.append(f"| {r.problem} | `python -m {cmd}` | `error: …{r.expect}…` |")
-    return "\n".join(out)
+def test_table_covers_issue_14():
+    """Every bad input that issue 14 found giving a traceback or exit-0 garbage has a row."""
+    ids = {r.id for r in ROWS}
+    for row in ("train-out-not-a-run", "sample-out-exists", "sample-out-is-its-data", "sample-run-json-edited",
+                "sample-scheduler-edited", "sample-unet-config-edited", "sample-run-json-nan-norm", "datagen-noise-nan",
+                "sample-eta-nan", "train-beta-schedule", "train-schema-version-text", "train-schema-version-list",
+                "train-N-text", "resume-config-lr-text", "resume-config-known-5", "resume-negative-step",
+                "resume-corrupt-metrics", "sample-device-bogus", "sample-run-json-grid-text", "report-config-not-json",
+                "report-config-list", "report-dt-text", "report-seed-text", "report-corrupt-metrics",
+                "datagen-seed-negative", "datagen-seed-2**70", "datagen-coupling-nan", "datagen-coupling-inf",
+                "datagen-smooth-sigma-inf", "datagen-dt-huge", "sample-out-is-folder", "bench-out-is-a-folder",
+                "resume-pickled-state"):
+        assert row in ids, row
+
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+RELIABILITY_JSON = Path(__file__).resolve().parents[1] / "data" / "reliability.json"
+MARKERS = ("<!-- BEGIN rendered:reliability -->", "<!-- END rendered:reliability -->")
+
+
+def reliability_data() -> dict:
+    """The rows of this file and of ``test_faults.FAULTS`` as JSON-ready data for ``render_reliability``."""
+    from test_faults import FAULTS
+
+    subcommands = ("train", "sample", "report", "bench", "demo")
+    bad = [{"id": r.id, "problem": r.problem, "command": "python -m " + (f"{r.cli} {r.argv[0]}" if r.argv[0] in
+                                                                         subcommands else r.cli),
+            "code": 2, "message": r.expect} for r in ROWS]
+    faults = [{"id": f.id, "fault": f.fault, "command": f.command, "code": f.code, "message": f.expect,
+               "keeps": f.keeps} for f in FAULTS]
+    return {"generated_by": ".venv/bin/python tests/test_bad_input.py", "bad_input": bad, "faults": faults}
+
+
+def _readme_block(text: str) -> str:
+    start, end = text.index(MARKERS[0]) + len(MARKERS[0]), text.index(MARKERS[1])
+    return text[start:end].strip("\n")
+
+
+def test_readme_reliability_table_is_rendered_from_the_tests():
+    """README's table is the rendering of these rows (regenerate: ``.venv/bin/python tests/test_bad_input.py``),
+    data/reliability.json holds the same rows, and README shows no traceback anywhere."""
+    from eval.reliability import render_reliability
+
+    data = reliability_data()
+    text = README.read_text()
+    assert "Traceback" not in text
+    assert json.loads(RELIABILITY_JSON.read_text()) == data, "data/reliability.json is stale"
+    assert _readme_block(text) == render_reliability(data), "README reliability table is stale"
+
+
+def write_readme_table() -> None:
+    """Write data/reliability.json and the README block from the rows (``python tests/test_bad_input.py``)."""
+    from eval.reliability import render_reliability
+
+    data = reliability_data()
+    RELIABILITY_JSON.write_text(json.dumps(data, indent=1, ensure_ascii=False) + "\n")
+    text = README.read_text()
+    start, end = text.index(MARKERS[0]) + len(MARKERS[0]), text.index(MARKERS[1])
+    README.write_text(text[:start] + "\n" + render_reliability(data) + "\n" + text[end:])
+    print(f"wrote {RELIABILITY_JSON} and the reliability block of {README}")
 
 
 # -- setpoints outside the reachable range (Python entry points; no command line takes a setpoint) -------
@@ -680,4 +733,4 @@ def test_controller_setpoint_beyond_one_step_is_governed_and_actions_stay_bounde
 
 
 if __name__ == "__main__":
-    print(readme_table())
+    write_readme_table()
