@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Create .venv (if missing) and install the toolkit with the given extras, torch pinned first.
-# Usage: source scripts/setup.sh [extras]     e.g. extras=dev
+# Usage: bash scripts/setup.sh [extras]     e.g. bash scripts/setup.sh dev
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 extras="${1:-}"

@@ -8,4 +8,5 @@ if ! command -v chromium >/dev/null 2>&1; then
     (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) || echo "chromium not installed; report render test will skip"
 fi
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
-exec .venv/bin/python -m pytest -q "$@"
+# -rA: a line per test with its outcome; --durations: the slowest tests, so a long one is seen to be alive
+exec .venv/bin/python -m pytest -q -rA --durations=10 "$@"
