@@ -8,5 +8,6 @@ if ! command -v chromium >/dev/null 2>&1; then
     (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) || echo "chromium not installed; report render test will skip"
 fi
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
-# -rA: a line per test with its outcome; --durations: the slowest tests, so a long one is seen to be alive
-exec .venv/bin/python -m pytest -q -rA --durations=10 "$@"
+# -v prints each test's name when it starts, so a test that runs for minutes (demo, sample quality) is seen to be
+# alive; -rfE repeats failures and errors at the end; --durations=10 names the slowest tests.
+exec .venv/bin/python -m pytest -v -rfE --durations=10 "$@"
