@@ -189,6 +189,11 @@ def _sha256(path: Path) -> str:
 def save_run(run_dir: str | os.PathLike, unet: UNet2DModel, scheduler: DDPMScheduler, meta: dict) -> Path:
     """Write ``unet`` (pass the EMA weights), ``scheduler`` and ``run.json`` (``meta`` + run_schema + hash)."""
     run_dir = Path(run_dir)
+    bad = next((n for n, p in unet.named_parameters() if not torch.isfinite(p).all()), None)
+    if bad is not None:  # never written under the final name (datagen.outputs.check_finite's rule)
+        from datagen.outputs import NonFiniteOutput
+
+        raise NonFiniteOutput(f"{run_dir}: UNet parameter {bad} holds NaN or Inf; the run files were not written")
     run_dir.mkdir(parents=True, exist_ok=True)
     for name, obj in (("unet", unet), ("scheduler", scheduler)):
         tmp = run_dir / f".{name}.tmp.{os.getpid()}"
