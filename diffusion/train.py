@@ -198,7 +198,7 @@ def _check_config(cfg: TrainConfig) -> None:
         if not math.isfinite(getattr(cfg, name)):
             raise InputError(f"{name.replace('_', '-')} must be a finite number, got {getattr(cfg, name)}")
     if not 0 < cfg.lr <= 1:
-        raise InputError(f"lr must be in (0, 1], got {cfg.lr}")
+        raise InputError(f"lr must be > 0 and <= 1, got {cfg.lr}")
     if cfg.beta_schedule not in BETA_SCHEDULES:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
     if not 0 <= cfg.val_fraction < 1:

@@ -49,13 +49,13 @@ def test_cli_bad_inputs_exit_2_one_line(tmp_path):
         out = tmp_path / f"{name.replace(' ', '_')}.h5"
         procs[name] = (out, subprocess.Popen([sys.executable, "-m", "datagen", *args, "--out", str(out)],
                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-    procs["missing folder"] = (tmp_path / "nope" / "x.h5", subprocess.Popen(
-        [sys.executable, "-m", "datagen", "--topology", "independent", *BASE, "--out", str(tmp_path / "nope" / "x.h5")],
+    procs["folder below a file"] = (existing / "x.h5", subprocess.Popen(  # a missing folder is created; this one cannot be
+        [sys.executable, "-m", "datagen", "--topology", "independent", *BASE, "--out", str(existing / "sub" / "x.h5")],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     procs["exists"] = (None, subprocess.Popen(
         [sys.executable, "-m", "datagen", "--topology", "independent", *BASE, "--out", str(existing)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
-    expect = {k: v[1] for k, v in cases.items()} | {"missing folder": "does not exist", "exists": "--overwrite"}
+    expect = {k: v[1] for k, v in cases.items()} | {"folder below a file": "cannot create output folder", "exists": "--overwrite"}
     for name, (out, proc) in procs.items():
         stdout, stderr = proc.communicate(timeout=120)
         lines = stderr.strip().splitlines()
@@ -86,4 +86,5 @@ def test_sigkill_leaves_no_final_file(tmp_path):
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert not out.exists()
-    assert all(p.name.startswith(".big.h5.") and p.name.endswith(".tmp") for p in tmp_path.iterdir())
+    # the partial temporary file, and the dead run's lock file (harmless: the kernel released its lock)
+    assert all(p.name.startswith(".big.h5.") and p.name.endswith((".tmp", ".lock")) for p in tmp_path.iterdir())

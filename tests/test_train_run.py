@@ -185,6 +185,13 @@ def test_refuses_to_overwrite_a_run(tmp_path, data, capsys):
                 "--no-progress")[0] == 0
     code, err = _cli(capsys, "train", "--data", str(data), "--out", str(out), "--steps", "3")
     assert code == 2 and len(err) == 1 and "already holds a run; add --resume" in err[0]
+    # --overwrite replaces it: a new run from step 0, nothing of the old one left in metrics.jsonl
+    assert _cli(capsys, "train", "--data", str(data), "--out", str(out), "--steps", "2", "--batch-size", "16",
+                "--log-every", "1", "--val-every", "0", "--seed", "1", "--overwrite", "--no-progress")[0] == 0
+    import json
+
+    assert json.loads((out / "run.json").read_text())["config"]["seed"] == 1
+    assert [json.loads(ln)["step"] for ln in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
 
 
 def test_tensorboard_is_optional(tmp_path, data, capsys):
