@@ -17,9 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shlex
 from pathlib import Path
 
-__all__ = ["blocks", "shell_commands", "python_snippets", "toy", "TOY"]
+__all__ = ["blocks", "shell_commands", "python_snippets", "toy", "bash_steps", "TOY"]
 
 SKIP = re.compile(r"<!--\s*readme-check:\s*skip:?\s*(.*?)\s*-->")
 
@@ -136,13 +137,29 @@ def python_snippets(text: str) -> list[dict]:
             for b in blocks(text) if b["kind"] == "python"]
 
 
+def bash_steps(commands: list[dict]) -> list[str]:
+    """Lines of the runner that ``scripts/readme_check.sh`` executes: ``step LINE COMMAND`` per command (a bash
+    function it defines), a ``skipped`` line per skipped one."""
+    out = []
+    for c in commands:
+        if c["skip"]:
+            out.append(f"skipped {c['line']} {shlex.quote(c['readme'])} {shlex.quote(c['skip'])}")
+        else:
+            out.append(f"step {c['line']} {shlex.quote(c['run'])}")
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("readme", nargs="?", default="README.md")
     p.add_argument("--size", choices=("toy", "full"), default="toy")
+    p.add_argument("--bash", action="store_true", help="print the runner's step lines instead of JSON")
     args = p.parse_args()
-    for c in shell_commands(Path(args.readme).read_text(), args.size):
-        print(json.dumps(c))
+    commands = shell_commands(Path(args.readme).read_text(), args.size)
+    if not any(c["run"] for c in commands):
+        raise SystemExit(f"error: no shell command found in {args.readme}")
+    for line in bash_steps(commands) if args.bash else map(json.dumps, commands):
+        print(line)
 
 
 if __name__ == "__main__":

@@ -42,25 +42,17 @@ runner="$tmp/run.sh"
 {
     echo 'set -uo pipefail'
     echo 'export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"'
-    echo 'step() {  # step LINE README_TEXT COMMAND'
-    echo '    local t0=$SECONDS; echo "--- README line $1: $3" >&2'
-    echo '    eval "$3"; local rc=$?'
-    echo '    printf "%-4s %5ss  README line %s: %s\n" "$([ $rc = 0 ] && echo ok || echo FAIL)" "$((SECONDS - t0))" "$1" "$3" >> "$STEPS"'
+    echo 'step() {  # step LINE COMMAND: run COMMAND in this shell (exports persist), log its time and exit code'
+    echo '    local t0=$SECONDS; echo "--- README line $1: $2" >&2'
+    echo '    eval "$2"; local rc=$?'
+    echo '    printf "%-4s %5ss  README line %s: %s\n" "$([ $rc = 0 ] && echo ok || echo FAIL)" "$((SECONDS - t0))" "$1" "$2" >> "$STEPS"'
     echo '    if [ $rc != 0 ]; then echo "exit code $rc" >> "$STEPS"; exit $rc; fi'
-    echo '    [ -f .venv/bin/activate ] && source .venv/bin/activate; true'
+    echo '    if [ -f .venv/bin/activate ]; then source .venv/bin/activate; fi'
     echo '}'
-    echo '[ -f .venv/bin/activate ] && source .venv/bin/activate'
-    python3 "$src/scripts/readme_blocks.py" "$clone/README.md" --size "$size" | python3 -c '
-import json, shlex, sys
-for raw in sys.stdin:
-    c = json.loads(raw)
-    if c["skip"]:
-        print(f"printf \"%-4s %5s   README line %s: %s (%s)\\n\" skip - {c[\"line\"]} {shlex.quote(c[\"readme\"])} "
-              f"{shlex.quote(c[\"skip\"])} >> \"$STEPS\"")
-    else:
-        print(f"step {c[\"line\"]} {shlex.quote(c[\"readme\"])} {shlex.quote(c[\"run\"])}")
-'
+    echo 'skipped() { printf "%-4s %5s   README line %s: %s (%s)\n" skip - "$1" "$2" "$3" >> "$STEPS"; }'
+    echo 'if [ -f .venv/bin/activate ]; then source .venv/bin/activate; fi'
 } > "$runner"
+python3 "$src/scripts/readme_blocks.py" "$clone/README.md" --size "$size" --bash >> "$runner" || exit 1
 
 export STEPS="$tmp/steps.log"
 : > "$STEPS"
@@ -72,7 +64,8 @@ mkdir -p "$(dirname "$log")"
     echo "# bash scripts/readme_check.sh: README.md of commit $commit, README_CHECK_SIZE=$size, $(date -u +%Y-%m-%dT%H:%MZ), $((SECONDS - start)) s"
     echo "# machine: $(nproc) cores, $(uname -sm); venv reused from: ${venv:-none (installed by scripts/setup.sh)}"
     cat "$STEPS"
-    if [ $rc = 0 ]; then
+    if [ $rc = 0 ] && ! grep -q '^ok' "$STEPS"; then rc=1; echo "RESULT: FAIL (no command ran)"
+    elif [ $rc = 0 ]; then
         echo "RESULT: pass ($(grep -c '^ok' "$STEPS") commands ok, $(grep -c '^skip' "$STEPS") skipped, 0 failed)"
     else
         echo "RESULT: FAIL (exit code $rc); the last 40 lines of its output:"
