@@ -34,9 +34,12 @@ def _report(args) -> int:
 
 
 def _demo(args) -> int:
-    from .demo import DemoConfig, run_demo
+    from .demo import QUICK, DemoConfig, run_demo
 
-    page = run_demo(DemoConfig(out=args.out, seed=args.seed, train_steps=args.train_steps))
+    sizes = dict(QUICK) if args.quick else {}
+    if args.train_steps is not None:
+        sizes["train_steps"] = args.train_steps
+    page = run_demo(DemoConfig(out=args.out, seed=args.seed, **sizes))
     print(page)
     return 0
 
@@ -71,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="reports/demo", help="folder for data, model and report")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--train-steps", type=int, default=None, help="override the demo's training steps")
+    d.add_argument("--quick", action="store_true", help="toy sizes (tests/test_demo.py's): about a minute")
     d.set_defaults(func=_demo)
     return p
 

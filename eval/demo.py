@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-__all__ = ["DemoConfig", "run_demo"]
+__all__ = ["DemoConfig", "QUICK", "run_demo"]
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,12 @@ class DemoConfig:
     """DDIM samples per control step (median); 5 lifted the band reward by 0.06-0.14 over 1 in the study."""
     offline_windows: int = 256
     """Held-out windows for the offline methods."""
+
+
+QUICK = dict(train_runs=24, train_plants=2, steps=12, train_steps=12, batch_size=16, episodes=2, plants=1, T=8,
+             offline_windows=16)
+"""``python -m eval demo --quick``: the sizes of tests/test_demo.py, every stage in about a minute (numbers
+that mean nothing; for checking that the pipeline runs, e.g. scripts/readme_check.sh)."""
 
 
 def run_demo(cfg: DemoConfig = DemoConfig(), progress=print) -> Path:

@@ -36,7 +36,7 @@ TOY = {
 """Toy sizes: per command, option -> ("cap", m): min(value, m); ("div", d): max(2, value // d) (training
 steps keep their order, so a ``--resume`` to a larger step count still continues)."""
 
-TOY_APPEND = {"python -m eval bench": "--quick", "bash scripts/demo.sh": "--train-steps 20",
+TOY_APPEND = {"python -m eval bench": "--quick", "bash scripts/demo.sh": "--quick",
               "scripts/study.py": "--plants 1 --episodes 2 --T 10 --set data.runs=32 --set data.plants=4 "
                                   "--set data.steps=20 --set ctl.samples=1 --work runs/readme_check_study"}
 """Toy: options added to a command that lacks them."""

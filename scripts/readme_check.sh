@@ -8,7 +8,7 @@
 #   README_CHECK_SIZE  toy (default) | full. toy caps the size options of each command (scripts/readme_blocks.py,
 #                      TOY*): datagen --runs <= 32, --steps <= 20, --plants <= 4; train --steps / 25; sample
 #                      --steps <= 10, --limit <= 64, --count <= 16; eval report --episodes <= 2, --plants 1, --T <= 10,
-#                      --samples 1, --offline-windows <= 16; eval bench --quick; demo --train-steps 20; study.py at
+#                      --samples 1, --offline-windows <= 16; eval bench --quick; demo --quick; study.py at
 #                      toy data sizes; cartpole --timesteps <= 2000, --episodes <= 2; scripts/test.sh runs only
 #                      tests/test_schema.py (the whole suite is CI's job).
 #   README_CHECK_VENV  a virtual environment whose packages the clone's .venv reuses through a .pth file, so the
