@@ -108,8 +108,8 @@ def not_hdf5(tmp, b):
     return {"data": tmp / "bad.h5"}
 
 
-def schema_v2(tmp, b):
-    return {"data": _data_copy(tmp, b, lambda f: f.attrs.__setitem__("schema_version", 2))}
+def schema_v3(tmp, b):
+    return {"data": _data_copy(tmp, b, lambda f: f.attrs.__setitem__("schema_version", 3))}
 
 
 def float64_states(tmp, b):
@@ -397,7 +397,7 @@ ROWS = [
         existing_out, "unknown family 'cubic'", "unknown cell family"),
     Row("datagen-unknown-scenario", "datagen",
         ("--topology", "independent", "--policy", "setpoint", "--scenario", "ramp", *GEN), nothing,
-        "unknown scenario 'ramp'; choose one of zero, constant, varying", "unknown setpoint scenario"),
+        "unknown scenario 'ramp'; choose one of zero, constant, varying, per-cell, fast", "unknown setpoint scenario"),
     Row("datagen-unknown-policy", "datagen", ("--topology", "independent", "--policy", "lazy", *GEN), nothing,
         "unknown policy 'lazy'", "unknown excitation policy"),
     Row("datagen-out-is-folder", "datagen", ("--topology", "independent", *GEN), a_folder, "is a folder; give a file name",
@@ -422,7 +422,7 @@ ROWS = [
         "seed must be an integer in [0, 2**63 - 1]", "--seed 2**70"),
     # diffusion train: bad dataset files
     Row("train-truncated", "diffusion", TRAIN, truncated, "truncated or corrupt", "truncated HDF5 file"),
-    Row("train-schema-v2", "diffusion", TRAIN, schema_v2, "schema_version 2, this code reads 1",
+    Row("train-schema-v3", "diffusion", TRAIN, schema_v3, "schema_version 3, this code reads 1 and 2",
         "dataset of another schema version"),
     Row("train-float64", "diffusion", TRAIN, float64_states, "'states' is float64, expected float32", "wrong dtype"),
     Row("train-short-actions", "diffusion", TRAIN, short_actions,
@@ -437,9 +437,9 @@ ROWS = [
     Row("train-lr-nan", "diffusion", (*TRAIN, "--lr", "nan"), nothing, "lr must be a finite number, got nan",
         "--lr nan"),
     Row("train-schema-version-text", "diffusion", TRAIN, _attr("schema_version", "one"),
-        "schema_version 'one', this code reads 1", "schema_version attribute \"one\""),
+        "schema_version 'one', this code reads 1 and 2", "schema_version attribute \"one\""),
     Row("train-schema-version-list", "diffusion", TRAIN, _attr("schema_version", [1, 1]),
-        "schema_version [1, 1], this code reads 1", "schema_version attribute [1, 1]"),
+        "schema_version [1, 1], this code reads 1 and 2", "schema_version attribute [1, 1]"),
     Row("train-N-text", "diffusion", TRAIN, _attr("N", "eight"), "attribute N='eight' but the arrays say 8",
         "N attribute \"eight\""),
     Row("train-out-not-a-run", "diffusion", TRAIN, not_a_run_folder,
@@ -519,8 +519,8 @@ ROWS = [
     Row("report-unknown-sampler", "eval", (*REPORT, "--sampler", "euler"), nothing, "invalid choice: 'euler'",
         "unknown sampler"),
     Row("report-unknown-scenario", "eval", (*REPORT[:-1], "zero,ramp"), nothing,
-        "unknown scenario 'ramp'; scenarios are zero,constant,varying", "unknown scenario"),
-    Row("report-schema-v2", "eval", REPORT, schema_v2, "schema_version 2, this code reads 1",
+        "unknown scenario 'ramp'; scenarios are zero,constant,varying,per-cell,fast", "unknown scenario"),
+    Row("report-schema-v3", "eval", REPORT, schema_v3, "schema_version 3, this code reads 1 and 2",
         "dataset of another schema version"),
     Row("report-inf", "eval", REPORT, inf_actions, "'actions' holds NaN or Inf (run 1)", "Inf in the data"),
     Row("report-truncated-weights", "eval", REPORT, truncated_weights, "does not match the weights_sha256",
