@@ -66,7 +66,7 @@ def blocks(text: str) -> list[dict]:
                 out.append({"kind": kind, "lines": lines[i + 1:j], "line": i + 2, "skip": skip})
             skip, i = None, j + 1
             continue
-        if ln.startswith("    ") and ln.strip() and (i == 0 or not lines[i - 1].strip()):
+        if ln.startswith("    ") and ln.strip() and (i == 0 or not lines[i - 1].strip() or SKIP.search(lines[i - 1])):
             j = i
             while j < len(lines) and (lines[j].startswith("    ") or not lines[j].strip()):
                 j += 1
