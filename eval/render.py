@@ -40,6 +40,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
     "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
+    "reliability": (("data/reliability.json",), "eval.reliability:render_reliability"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 

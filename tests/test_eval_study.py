@@ -70,7 +70,9 @@ def test_study_refuses_models_trained_on_its_heldout_plants(toy, tmp_path):
         shutil.copytree(m["run_dir"], run)
         rj = json.loads((run / "run.json").read_text())
         rj["data"]["plant_hashes"].append(doc["heldout_plants"][1])  # as if it had trained on held-out plant 1
-        (run / "run.json").write_text(json.dumps(rj))
+        from diffusion.run import sign_run_json  # re-signed: run.json's own hash would refuse the edit first
+
+        (run / "run.json").write_text(json.dumps(sign_run_json(rj)))
         runs.append(str(run))
     args = ["--split", "test", *TOY, "--model", ",".join(runs), "--out", str(tmp_path / "x.json")]
     res = _study(*args)
