@@ -13,7 +13,7 @@ Examples::
 Writes ``--out`` (the root) and ``--out``.shards/ (the runs, one file per shard; schema 2, see
 ``datagen.layout``); keep or move them together. Rerunning a killed command keeps its complete shards.
 
-Exit codes: 0 ok, 2 bad input (one line on stderr, nothing written), 1 anything unexpected.
+Exit codes: 0 ok, 2 bad input (one line on stderr, nothing written), 1 a full disk or anything unexpected.
 """
 
 from __future__ import annotations
@@ -23,7 +23,8 @@ import sys
 
 from .cli_errors import run_cli
 from .cells import FAMILIES
-from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate
+from .generate import COMPRESSIONS, EXECUTORS, GenerateConfig, generate, validate
+from .outputs import claim_output
 from .policies import POLICIES
 from .setpoints import ALL_SCENARIOS
 from .topology import TOPOLOGIES
@@ -51,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, required=True, help="steps T per run (T >= 2)")
     p.add_argument("--plants", type=int, default=_D.plants, help="number of random plants P (run r uses r %% P)")
     p.add_argument("--seed", type=int, default=_D.seed, help="root seed")
-    p.add_argument("--out", required=True, help="output HDF5 file (its folder must exist)")
+    p.add_argument("--out", required=True, help="output HDF5 file (missing folders are created)")
     p.add_argument("--family", default=_D.family, metavar="{" + ",".join(FAMILIES) + "}", help="cell family")
     p.add_argument("--max-order", type=int, default=_D.max_order, help="random family: largest cell order")
     p.add_argument("--gain-range", type=float, nargs=2, default=_D.gain_range, metavar=("LOW", "HIGH"),
@@ -125,8 +126,10 @@ def _main(argv: list[str] | None) -> int:
             bar = tqdm(total=cfg.runs, unit="run", desc="datagen", file=sys.stderr)
         bar.update(n)
 
+    validate(cfg)  # before anything is created
     try:
-        summary = generate(cfg, progress=None if args.no_progress else progress)
+        with claim_output(cfg.out):  # one writer per output: a second one is refused (exit 2)
+            summary = generate(cfg, progress=None if args.no_progress else progress)
     finally:
         if bar is not None:
             bar.close()

@@ -33,6 +33,7 @@ import dataclasses
 import errno
 import json
 import os
+import resource
 import shutil
 import time
 from dataclasses import dataclass
@@ -40,12 +41,14 @@ from pathlib import Path
 from typing import Callable
 
 import h5py
+import numpy as np
 
 from .cells import FAMILIES
 from .layout import (array_shapes, remove_stale, shard_folder, shard_name, shard_target, write_plant, write_root,
                      write_single_file)
 from .plant import Plant, check_block
 from .policies import POLICIES
+from .outputs import check_output_parent, make_parents, write_failure
 from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA, InputError, atomic_path
 from .setpoints import ALL_SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
@@ -155,16 +158,35 @@ def validate(cfg: GenerateConfig) -> None:
                           feedthrough=cfg.feedthrough)
         if cfg.topology == "mimo":
             raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
-    if not cfg.dt > 0 or cfg.noise < 0 or not cfg.smooth_sigma > 0:
-        raise InputError("dt and smooth_sigma must be > 0 and noise >= 0")
+    _check_ranges(cfg)
     out = Path(cfg.out)
     if out.is_dir():
         raise InputError(f"output {cfg.out!r} is a folder; give a file name")
-    atomic_path(out)  # raises when the folder is missing or not writable
+    check_output_parent(out)  # the folder exists or can be created, and is writable
     if out.exists() and not cfg.overwrite:
         raise InputError(f"output {cfg.out!r} exists; pass --overwrite to replace it")
     if shard_folder(out).exists() and not shard_folder(out).is_dir():
         raise InputError(f"{str(shard_folder(out))!r} is not a folder; the shards of {cfg.out!r} go there")
+
+
+RANGES = {"noise": (0.0, 10.0), "smooth_sigma": (1e-3, 1e3), "dt": (1e-6, 100.0), "coupling": (-1e3, 1e3)}
+"""Closed ranges of the float fields (``coupling`` None: the topology's default). Actions are clipped to
+[-1, 1], so noise beyond 10 is meaningless; the cells' time constants are about a second."""
+
+SEED_MAX = 2**63 - 1
+"""Seeds are stored as an int64 HDF5 attribute."""
+
+
+def _check_ranges(cfg: GenerateConfig) -> None:
+    """Every float field finite and within ``RANGES``; the seed a non-negative int64."""
+    for name, (lo, hi) in RANGES.items():
+        v = getattr(cfg, name)
+        if v is None and name == "coupling":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo <= v <= hi:
+            raise InputError(f"{name.replace('_', '-')} must be a finite number in [{lo:g}, {hi:g}], got {v!r}")
+    if isinstance(cfg.seed, bool) or not isinstance(cfg.seed, (int, np.integer)) or not 0 <= cfg.seed <= SEED_MAX:
+        raise InputError(f"seed must be an integer in [0, 2**63 - 1], got {cfg.seed!r}")
 
 
 def shard_size(cfg: GenerateConfig) -> int:
@@ -211,13 +233,18 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
     plants = [build_plant(cfgd, p) for p in range(cfg.plants)]  # an unstable grid fails here, before any file
     R, T, N, n_x = cfg.runs, cfg.steps, cfg.grid, plants[0].n_x
     out = Path(cfg.out)
+    make_parents(out)
     folder = shard_folder(out)
     tmp = atomic_path(out)
     need = estimated_bytes(cfg, plants) * (2 if cfg.single_file else 1)  # shards, and the copy of --single-file
     free = shutil.disk_usage(tmp.parent).free
-    if free < need:  # refuse up front: HDF5 may crash when the disk fills while it writes (h5py issue 914)
-        raise InputError(f"output folder {str(tmp.parent)!r} has {free / 2**20:.1f} MiB free; the dataset needs "
-                         f"about {need / 2**20:.1f} MiB")
+    if free < need:  # refuse up front (exit 1, like a disk that fills while writing)
+        raise OSError(errno.ENOSPC, f"output folder has {free / 2**20:.1f} MiB free; the dataset needs about "
+                      f"{need / 2**20:.1f} MiB; no file was written", str(out))
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and limit < need:
+        raise OSError(errno.EFBIG, f"the file-size limit (ulimit -f) is {limit / 2**20:.1f} MiB; the dataset needs "
+                      f"about {need / 2**20:.1f} MiB; no file was written", str(out))
     ranges = list(shard_ranges(R, shard_size(cfg)))
     target = shard_target(cfgd, out, shard_size(cfg), n_x)
     runner = ShardRunner(cfgd, workers=cfg.workers, executor=cfg.executor, scheduler=cfg.scheduler,
@@ -251,11 +278,9 @@ def generate(cfg: GenerateConfig, progress: Callable[[int], None] | None = None)
             remove_stale(folder, len(ranges))
     except (OSError, RuntimeError) as exc:  # h5py reports a failed flush as RuntimeError, with errno in the text
         _drop_if_empty(folder)
-        code = getattr(exc, "errno", None) or next((e for e in (errno.ENOSPC, errno.EDQUOT)
-                                                    if f"errno = {e}," in str(exc)), None)
-        if code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
-            raise OSError(code, f"{os.strerror(code)}; no file was written (complete shards are kept for a "
-                                f"rerun)", str(out)) from None
+        err = write_failure(exc, out, need, "no file was written (complete shards are kept for a rerun)")
+        if err is not exc:
+            raise err from None
         raise
     except BaseException:
         _drop_if_empty(folder)

@@ -40,6 +40,7 @@ from typing import Iterator
 import h5py
 import numpy as np
 
+from .outputs import FailSafeFile
 from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA, atomic_path, git_commit, provenance
 
 __all__ = ["PER_RUN", "KEY_EXCLUDES", "ShardTarget", "shard_folder", "shard_name", "shard_key", "shard_target",
@@ -167,14 +168,21 @@ def atomic_h5(final: str | os.PathLike) -> Iterator[h5py.File]:
     final = Path(final)
     tmp = atomic_path(final)
     try:
-        f = h5py.File(tmp, "w")
+        raw = FailSafeFile(tmp)  # HDF5 never sees a failed write: it would crash at exit (datagen.outputs)
+        f = h5py.File(raw, "w")
         try:
             yield f
-            f.flush()  # a full disk fails here, while the file is still open (see _abandon)
+            f.flush()
+            if raw.failed is not None:
+                raise raw.failed
         except BaseException:
             _abandon(f, tmp)
+            raw.close()
             raise
         f.close()
+        raw.close()
+        if raw.failed is not None:
+            raise raw.failed
         os.replace(tmp, final)
     except BaseException:
         tmp.unlink(missing_ok=True)

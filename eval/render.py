@@ -52,6 +52,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "distill_closedloop": (("data/results/distill_closedloop.json",), "diffusion.distill_report:render_distill_closedloop"),
     "distill_bench": (("data/bench/bench_student.json",), "diffusion.distill_report:render_distill_bench"),
     "train_variants": (("data/bench/bench_train_variants.json",), "diffusion.distill_report:render_train_variants"),
+    "reliability": (("data/reliability.json",), "eval.reliability:render_reliability"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 

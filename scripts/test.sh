@@ -8,4 +8,6 @@ if ! command -v chromium >/dev/null 2>&1; then
     (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) || echo "chromium not installed; report render test will skip"
 fi
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
-exec .venv/bin/python -m pytest -q "$@"
+# -v prints each test's name when it starts, so a test that runs for minutes (demo, sample quality) is seen to be
+# alive; -rfE repeats failures and errors at the end; --durations=10 names the slowest tests.
+exec .venv/bin/python -m pytest -v -rfE --durations=10 "$@"

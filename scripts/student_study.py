@@ -1,0 +1,45 @@
+"""Headline study under the protocol with the one-pass distilled student (issues 11 and 13).
+
+    nice -n 5 python scripts/student_study.py --seed S        # one training seed: data -> teacher -> student
+    python -m eval study --split test --model <student0>,<student1>,<student2> ...   # then the test split
+
+Recipe, declared before this run (the `distill` study's recipe, never tuned on a split): the study's data recipe
+(independent `gain` N = 8, setpoint policy, varying setpoints, noise 0.3, 512 runs x 50 steps on 16 plants, data
+seed per training seed as `eval study` makes it), teacher `tiny` fixed-target with hindsight `s_next`, 1000
+steps at lr 1e-3; student `diffusion distill` of the teacher's median of 5 DDIM-10 samples, 2048 labelled
+windows, 1000 steps at lr 1e-3. Prints the student's run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--seed", type=int, required=True)
+    p.add_argument("--work", type=Path, default=ROOT / "runs" / "student_study")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    from diffusion.distill import DistillConfig, distill
+    from eval.study import StudyConfig, _data_recipe, _hash, _make_model
+
+    cfg = StudyConfig(work=str(args.work), train_steps=1000, out=str(args.work / "unused.json"))
+    teacher = _make_model(cfg, args.seed, print)
+    data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
+    student = args.work / "students" / f"seed{args.seed}"
+    if not (student / "run.json").exists():
+        distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
+                              teacher_steps=10, teacher_samples=5, seed=args.seed, checkpoint_every=500,
+                              val_every=250, progress=False, device="cpu"))
+    print(student)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
