@@ -1,9 +1,14 @@
 """Cell families: random stable subsystems as python-control objects, discretised with ZOH (DESIGN §2).
 
-Every subsystem is built as a continuous-time ``control.StateSpace`` from parameters drawn with an explicit
-``numpy.random.Generator`` (python-control's ``rss``/``drss`` cannot be seeded), then discretised with
-``control.c2d(..., method="zoh")``. Subsystems are strictly proper (D = 0), so the coupled grid has no
-algebraic loop.
+Every subsystem is a continuous-time state-space cell whose parameters are drawn with an explicit
+``numpy.random.Generator`` (python-control's ``rss``/``drss`` cannot be seeded), discretised with zero-order
+hold (ZOH). All K cells of a grid are discretised at once (``cell_matrices``): in closed form for the
+first-order families (``A_d = e^{-p dt}``, ``B_d = g (1 - e^{-p dt})``) and with one batched
+``scipy.linalg.expm`` over the stacked ``[[A, B], [0, 0]] dt`` matrices otherwise (``zoh``). python-control's
+per-cell ``control.c2d(..., method="zoh")`` is the reference (``reference_cell_systems``; equal to 1e-12 in
+``tests/test_datagen_plant.py``): it costs ~0.3 ms per cell with one BLAS thread and up to ~8 ms with a
+default multi-threaded BLAS pool on a busy 2-core machine, i.e. seconds at N = 32. Subsystems are strictly
+proper (D = 0), so the coupled grid has no algebraic loop.
 
 Families (continuous-time transfer functions, DC gain ``g``):
 
@@ -18,9 +23,8 @@ does not identify a gain still holds for its magnitude.
 
 Example::
 
-    rng = np.random.default_rng(0)
-    systems = cell_systems("first-order", 16, dt=0.1, rng=rng)   # 16 discrete control.StateSpace
-    A, B, C, D = stack_cells(systems)                             # (16,1,1) each
+    A, B, C, D = cell_matrices("first-order", 16, dt=0.1, rng=np.random.default_rng(0))  # (16, 1, 1) each
+    systems = cell_systems("first-order", 16, dt=0.1, rng=np.random.default_rng(0))       # same, as control.ss
 """
 
 from __future__ import annotations
@@ -44,7 +48,12 @@ __all__ = [
     "smooth_field",
     "cell_parameters",
     "continuous_cell",
+    "continuous_cells",
+    "zoh",
+    "cell_matrices",
     "cell_systems",
+    "reference_cell_systems",
+    "mimo_matrices",
     "mimo_system",
     "stack_cells",
 ]
@@ -127,13 +136,95 @@ def continuous_cell(family: str, params: dict[str, np.ndarray], k: int) -> contr
     return control.ss([[0.0, 1.0], [-w * w, -2.0 * z * w]], [[0.0], [1.0]], [[g * w * w, 0.0]], [[0.0]])
 
 
+def continuous_cells(family: str, params: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+    """All cells of a family as stacked continuous-time matrices (the realisation of ``continuous_cell``).
+
+    Returns
+    -------
+    A (K, n, n), B (K, n, 1), C (K, 1, n), D (K, 1, 1) : float64, n = 1 (first-order families) or 2.
+    """
+    g = np.asarray(params["g"], dtype=float)
+    K = g.shape[0]
+    if family in ("first-order", "gain"):
+        p = np.asarray(params["p"], dtype=float)
+        return (-p.reshape(K, 1, 1), (p * g).reshape(K, 1, 1), np.ones((K, 1, 1)), np.zeros((K, 1, 1)))
+    z, w = np.asarray(params["z"], dtype=float), np.asarray(params["w"], dtype=float)
+    A = np.zeros((K, 2, 2))
+    A[:, 0, 1], A[:, 1, 0], A[:, 1, 1] = 1.0, -w * w, -2.0 * z * w
+    B = np.zeros((K, 2, 1))
+    B[:, 1, 0] = 1.0
+    C = np.zeros((K, 1, 2))
+    C[:, 0, 0] = g * w * w
+    return A, B, C, np.zeros((K, 1, 1))
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation of a stack of continuous systems, one batched matrix exponential.
+
+    ``expm([[A, B], [0, 0]] dt) = [[A_d, B_d], [0, I]]`` (the block formula ``control.c2d(method="zoh")``
+    and ``scipy.signal.cont2discrete`` use, per system); ``C`` and ``D`` are unchanged by ZOH.
+
+    Parameters
+    ----------
+    A : (K, n, n), B : (K, n, m) float64 continuous-time matrices of K systems of one size.
+    dt : float, sampling time in seconds.
+
+    Returns
+    -------
+    A_d (K, n, n), B_d (K, n, m) : float64.
+    """
+    from scipy.linalg import expm
+
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    K, n, m = B.shape
+    M = np.zeros((K, n + m, n + m))
+    M[:, :n, :n], M[:, :n, n:] = A * dt, B * dt
+    E = expm(M)  # batched over the leading axis (scipy >= 1.9)
+    return np.ascontiguousarray(E[:, :n, :n]), np.ascontiguousarray(E[:, :n, n:])
+
+
+def cell_matrices(family: str, K: int, dt: float, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """``K`` random stable SISO cells of ``family``, ZOH-discretised at ``dt``, as stacked matrices.
+
+    The same draws as ``cell_systems`` and ``reference_cell_systems``. The first-order families use the
+    closed form of their ZOH (``A_d = e^{-p dt}``, ``B_d = g (1 - e^{-p dt})``); others one batched
+    ``expm`` (``zoh``), which any family given as stacked continuous (A, B, C, D) can use.
+
+    Returns
+    -------
+    A (K, n, n), B (K, n, 1), C (K, 1, n), D (K, 1, 1) : float64 discrete matrices; cell k at row
+        ``k // sqrt(K)``, column ``k % sqrt(K)`` of the subsystem grid.
+    """
+    if family not in FAMILIES:
+        raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    params = cell_parameters(family, K, rng)
+    if family in ("first-order", "gain"):
+        decay = np.exp(-params["p"] * dt)
+        return (decay.reshape(K, 1, 1), (params["g"] * -np.expm1(-params["p"] * dt)).reshape(K, 1, 1),
+                np.ones((K, 1, 1)), np.zeros((K, 1, 1)))
+    A, B, C, D = continuous_cells(family, params)
+    Ad, Bd = zoh(A, B, dt)
+    return Ad, Bd, C, D
+
+
 def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> list[control.StateSpace]:
     """``K`` random stable SISO cells of ``family``, discretised with ZOH at sampling time ``dt``.
 
     Returns
     -------
     systems : list of K discrete ``control.StateSpace`` (1 input, 1 output, D = 0), cell k at row
-        ``k // sqrt(K)``, column ``k % sqrt(K)`` of the subsystem grid.
+        ``k // sqrt(K)``, column ``k % sqrt(K)`` of the subsystem grid; the matrices of ``cell_matrices``.
+    """
+    import control
+
+    A, B, C, D = cell_matrices(family, K, dt, rng)
+    return [control.ss(A[k], B[k], C[k], D[k], dt) for k in range(K)]
+
+
+def reference_cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> list[control.StateSpace]:
+    """The same cells as ``cell_systems``, built the slow reference way: ``control.c2d`` of each cell.
+
+    For tests and the benchmark (``datagen.bench``): one python-control system and one ``c2d`` per cell.
     """
     import control
 
@@ -143,7 +234,7 @@ def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> li
     return [control.c2d(continuous_cell(family, params, k), dt, method="zoh") for k in range(K)]
 
 
-def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random.Generator) -> control.StateSpace:
+def mimo_matrices(family: str, n_io: int, n_states: int, dt: float, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """One random stable MIMO system with ``n_io`` inputs and outputs and ``n_states`` states (D = 0).
 
     The continuous state matrix is ``A = V Λ V^T`` with ``V`` a random orthogonal matrix (a well
@@ -155,10 +246,8 @@ def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random
 
     Returns
     -------
-    system : discrete ``control.StateSpace`` with ``n_io`` inputs, ``n_io`` outputs, ``n_states`` states.
+    A (1, n, n), B (1, n, n_io), C (1, n_io, n), D (1, n_io, n_io) : float64, stacked as one cell.
     """
-    import control
-
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
     if family == "second-order":
@@ -177,11 +266,19 @@ def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random
     C = rng.standard_normal((n_io, n_states))
     dc = C @ np.linalg.solve(-A, B)
     C *= np.mean(GAIN_RANGE) / np.median(np.abs(dc).sum(axis=1))
-    # ZOH is linear in B: Bd = (int_0^dt e^{A s} ds) B. So c2d the n-input system (A, I, C) (an expm of
+    # ZOH is linear in B: Bd = (int_0^dt e^{A s} ds) B. So discretise the n-input system (A, I) (an expm of
     # size 2n, not n + n_io: 1 s -> 10 ms at N = 32) and apply the integral to B; same matrices as
     # c2d(ss(A, B, C, 0)) up to rounding (tests/test_datagen_plant.py checks it).
-    unit = control.c2d(control.ss(A, np.eye(n_states), C, np.zeros((n_io, n_states))), dt, method="zoh")
-    return control.ss(unit.A, np.asarray(unit.B) @ B, unit.C, np.zeros((n_io, n_io)), dt)
+    Ad, unit_B = zoh(A[None], np.eye(n_states)[None], dt)
+    return Ad, unit_B @ B, C[None], np.zeros((1, n_io, n_io))
+
+
+def mimo_system(family: str, n_io: int, n_states: int, dt: float, rng: np.random.Generator) -> control.StateSpace:
+    """``mimo_matrices`` as one discrete ``control.StateSpace`` with ``n_io`` inputs and outputs."""
+    import control
+
+    A, B, C, D = mimo_matrices(family, n_io, n_states, dt, rng)
+    return control.ss(A[0], B[0], C[0], D[0], dt)
 
 
 def stack_cells(systems: list[control.StateSpace]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

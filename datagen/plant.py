@@ -28,8 +28,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .cells import FAMILIES, cell_systems, mimo_system, stack_cells
+from .cells import FAMILIES, cell_matrices, mimo_matrices, stack_cells
 from .schema import InputError
+from .threads import one_blas_thread
 from .topology import BOUNDARIES, DEFAULT_COUPLING, TOPOLOGIES, coupling_matrix, spectral_radius, stabilise
 
 if TYPE_CHECKING:
@@ -100,14 +101,21 @@ class Plant:
     n_x : int, total state size ``K·n``.
     coupling, boundary : coupling gain used and diffusion boundary.
     radius : spectral radius of ``Abar``; ``stability`` says whether the coupling was rescaled.
-    systems : list of the K discrete python-control cell systems.
+    systems : list of the K discrete python-control cell systems (built on first use from the cell matrices).
+
+    The cells are given either as ``cells=(A, B, C, D)``, stacked discrete matrices (what ``make_plant``
+    passes), or as ``systems=``, a list of discrete python-control systems of one size.
     """
 
-    def __init__(self, *, N, topology, family, dt, block, systems, W, coupling=0.0, boundary="periodic",
-                 radius=None, stability=""):
+    def __init__(self, *, N, topology, family, dt, block, W, cells=None, systems=None, coupling=0.0,
+                 boundary="periodic", radius=None, stability=""):
         self.N, self.topology, self.family, self.dt, self.block = int(N), topology, family, float(dt), int(block)
-        self.systems = list(systems)
-        self.cell_A, self.cell_B, self.cell_C, self.cell_D = stack_cells(self.systems)
+        if (cells is None) == (systems is None):
+            raise TypeError("give exactly one of cells=(A, B, C, D) or systems=[...]")
+        if systems is not None:
+            self.__dict__["systems"] = list(systems)  # the cached_property's slot
+            cells = stack_cells(self.systems)
+        self.cell_A, self.cell_B, self.cell_C, self.cell_D = (np.asarray(m, dtype=float) for m in cells)
         assert np.all(self.cell_D == 0), "subsystems must be strictly proper"
         self.W = sp.csr_matrix(W)
         self.coupling, self.boundary = float(coupling), boundary
@@ -123,6 +131,14 @@ class Plant:
     def __repr__(self) -> str:
         return (f"Plant(topology={self.topology!r}, family={self.family!r}, N={self.N}, block={self.block}, "
                 f"K={self.K}, n_x={self.n_x}, dt={self.dt}, coupling={self.coupling:g}, radius={self.radius:.4f})")
+
+    @cached_property
+    def systems(self) -> list["control.StateSpace"]:
+        """The K discrete cells as python-control systems (D = 0), in cell order."""
+        import control
+
+        return [control.ss(self.cell_A[k], self.cell_B[k], self.cell_C[k], self.cell_D[k], self.dt)
+                for k in range(self.K)]
 
     @property
     def K(self) -> int:
@@ -248,11 +264,32 @@ def make_plant(
     -------
     Plant
 
+    The build runs with one BLAS thread (``datagen.threads.one_blas_thread``): its matrices are small or
+    sparse, and a default BLAS pool only adds hand-offs (seconds instead of ~0.1 s at N = 32 on 2 busy cores).
+
     Raises
     ------
     InputError
         Unknown topology, family or boundary; N < 2; bad block; unstable coupling without rescaling.
     """
+    with one_blas_thread():
+        return _make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
+                           rescale_coupling=rescale_coupling, mimo_states=mimo_states, rng=rng)
+
+
+def _make_plant(
+    topology: str,
+    N: int,
+    family: str = "first-order",
+    *,
+    block: int = 1,
+    dt: float = 0.1,
+    coupling: float | None = None,
+    boundary: str = "periodic",
+    rescale_coupling: bool = False,
+    mimo_states: int | None = None,
+    rng=None,
+) -> Plant:
     if topology not in TOPOLOGIES:
         raise InputError(f"unknown topology {topology!r}; choose one of {', '.join(TOPOLOGIES)}")
     if family not in FAMILIES:
@@ -270,14 +307,14 @@ def make_plant(
     coupling = DEFAULT_COUPLING[topology] if coupling is None else float(coupling)
     if topology == "mimo":
         n_states = mimo_states or max(2, min(4 * N, side * side) // 2 * 2)
-        systems = [mimo_system(family, side * side, int(n_states), dt, rng)]
+        cells = mimo_matrices(family, side * side, int(n_states), dt, rng)
         W = coupling_matrix("mimo", 1, 0.0, rng, n_io=side * side)
-        radius = float(np.abs(np.linalg.eigvals(np.asarray(systems[0].A))).max())  # stable by construction
-        return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=W, radius=radius,
+        radius = float(np.abs(np.linalg.eigvals(cells[0][0])).max())  # stable by construction
+        return Plant(N=N, topology=topology, family=family, dt=dt, block=b, cells=cells, W=W, radius=radius,
                      stability=f"stable (spectral radius {radius:.4f})")
-    systems = cell_systems(family, side * side, dt, rng)
+    cells = cell_matrices(family, side * side, dt, rng)
     W_unit = coupling_matrix(topology, side, 1.0, rng, boundary=boundary)
-    cell_A, cell_B, cell_C, _ = stack_cells(systems)
+    cell_A, cell_B, cell_C, _ = cells
     if topology == "independent":
         radius = float(np.abs(np.linalg.eigvals(cell_A)).max())  # block diagonal: exact per cell
         used, note = 0.0, f"stable (spectral radius {radius:.4f})"
@@ -286,5 +323,5 @@ def make_plant(
             return spectral_radius(assemble(cell_A, cell_B, cell_C, c * W_unit, N, b)[0])
 
         used, radius, note = stabilise(radius_at, coupling, rescale=rescale_coupling)
-    return Plant(N=N, topology=topology, family=family, dt=dt, block=b, systems=systems, W=used * W_unit,
+    return Plant(N=N, topology=topology, family=family, dt=dt, block=b, cells=cells, W=used * W_unit,
                  coupling=used, boundary=boundary, radius=radius, stability=note)

@@ -24,6 +24,7 @@ import numpy as np
 from .plant import Plant, make_plant
 from .policies import draw_episode, rollout
 from .schema import InputError
+from .threads import one_blas_thread
 
 __all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "ShardRunner"]
 
@@ -69,7 +70,14 @@ def simulate_shard(cfg: dict, start: int, stop: int) -> dict[str, np.ndarray | i
         ``start`` (int); ``states`` (n, T+1, N, N), ``actions`` (n, T, N, N), ``setpoints``
         (n, T+1, N, N, only for the ``setpoint`` policy), ``x0`` (n, n_x), all float32;
         ``run_plant`` (n,) int32; n = stop - start.
+
+    Runs with one BLAS thread (``datagen.threads``): the products are sparse or small.
     """
+    with one_blas_thread():
+        return _simulate_shard(cfg, start, stop)
+
+
+def _simulate_shard(cfg: dict, start: int, stop: int) -> dict[str, np.ndarray | int]:
     T, N, P = cfg["steps"], cfg["grid"], cfg["plants"]
     runs = np.arange(start, stop)
     n = runs.size

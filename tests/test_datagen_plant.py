@@ -149,3 +149,39 @@ def test_mimo_zoh_equals_c2d_of_full_system():
     np.testing.assert_allclose(sys_d.A, ref.A, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(sys_d.B, ref.B, rtol=1e-10, atol=1e-13)
     assert sys_d.dt == 0.1 and not np.any(sys_d.D)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_vectorised_cells_equal_per_cell_c2d(family):
+    """cell_matrices (closed form / one batched expm) = python-control's c2d of every cell, to 1e-12."""
+    from datagen.cells import cell_matrices, reference_cell_systems, stack_cells
+
+    fast = cell_matrices(family, 64, 0.1, np.random.default_rng(7))
+    ref = stack_cells(reference_cell_systems(family, 64, 0.1, np.random.default_rng(7)))
+    for ours, theirs in zip(fast, ref):
+        assert ours.shape == theirs.shape
+        np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-12)
+    assert np.abs(np.linalg.eigvals(fast[0])).max() < 1  # stable cells
+
+
+def test_batched_zoh_of_any_stacked_systems_equals_c2d():
+    """cells.zoh works for any stack of continuous (A, B) (e.g. a new cell family), orders and inputs > 1."""
+    from datagen.cells import zoh
+
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((5, 3, 3)) - 2 * np.eye(3)
+    B = rng.standard_normal((5, 3, 2))
+    Ad, Bd = zoh(A, B, 0.05)
+    for k in range(5):
+        ref = control.c2d(control.ss(A[k], B[k], np.eye(3), np.zeros((3, 2))), 0.05, method="zoh")
+        np.testing.assert_allclose(Ad[k], ref.A, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Bd[k], ref.B, rtol=0, atol=1e-12)
+
+
+def test_plant_systems_are_its_cell_matrices():
+    """Plant.systems (built on first use) holds the same discrete cells as the stacked arrays."""
+    plant = make_plant("diffusion", 4, "second-order", rng=2)
+    assert len(plant.systems) == plant.K == 16
+    np.testing.assert_array_equal(plant.systems[5].A, plant.cell_A[5])
+    np.testing.assert_array_equal(plant.systems[5].B, plant.cell_B[5])
+    assert plant.systems[5].dt == plant.dt
