@@ -7,10 +7,13 @@ Two kinds of work, two rules:
   are tiny (2×2 cells) or sparse, so a thread pool only adds hand-offs: on a busy 2-core machine a
   default OpenBLAS pool made one ``control.c2d`` of a 2×2 cell 25× slower (8 ms vs 0.33 ms).
 - **torch** (UNet training and sampling): ``torch_threads_for(elements)`` threads, where ``elements`` is the
-  number of pixels one UNet call processes (batch × N × N). One thread below ``PARALLEL_ELEMENTS`` (a
-  controller at B = 1..16 on N = 8..16, where a second thread costs more in hand-offs than it gains),
-  else every available core up to ``MAX_TORCH_THREADS``. ``torch_threads(n)`` applies a count for a block
-  of work and restores the previous one.
+  number of pixels one UNet call processes (batch × N × N): one thread below ``PARALLEL_ELEMENTS``, else
+  half the available cores (at least 1, at most ``MAX_TORCH_THREADS``), so one thread on a 2-core
+  machine. Measured on this project's 2 shared cores under load (tiny UNet, one forward): 2 threads were
+  3-70× *slower* than 1 at every size from B = 1 at N = 8 to B = 160 at N = 16 (an oversubscribed OpenMP
+  pool spins), while on a quiet machine a second of 2 cores gains at most 2×; leaving half the cores free
+  keeps the worst case bounded. ``torch_threads(n)`` applies a count for a block of work and restores the
+  previous one (about 10 µs).
 
 The user stays in charge: an explicit count (``threads=`` in ``DiffusionController``, ``--threads`` in
 ``diffusion train``) wins, and an ``OMP_NUM_THREADS`` the user set caps the automatic choice.
@@ -19,7 +22,7 @@ Example::
 
     with one_blas_thread():
         plant = make_plant("diffusion", 32, "second-order", rng=0)
-    n = torch_threads_for(64 * 16 * 16)        # 2 on a 2-core machine
+    n = torch_threads_for(64 * 32 * 32)        # 1 on a 2-core machine, 4 on an 8-core one
     with torch_threads(n):
         ...
 """
@@ -33,7 +36,7 @@ from typing import Iterator
 __all__ = ["PARALLEL_ELEMENTS", "MAX_TORCH_THREADS", "available_cores", "one_blas_thread", "torch_threads_for",
            "resolve_threads", "torch_threads", "thread_settings"]
 
-PARALLEL_ELEMENTS: int = 8192
+PARALLEL_ELEMENTS: int = 16384
 """Pixels per UNet call (batch × N × N) from which torch gets more than one thread."""
 
 MAX_TORCH_THREADS: int = 8
@@ -77,10 +80,10 @@ def one_blas_thread() -> Iterator[None]:
 def torch_threads_for(elements: int) -> int:
     """The automatic torch thread count for UNet calls on ``elements`` pixels (batch × N × N) each.
 
-    1 below ``PARALLEL_ELEMENTS``, else ``min(available_cores(), MAX_TORCH_THREADS)``; never above an
-    ``OMP_NUM_THREADS`` the user set.
+    1 below ``PARALLEL_ELEMENTS``, else ``available_cores() // 2`` clipped to [1, ``MAX_TORCH_THREADS``];
+    never above an ``OMP_NUM_THREADS`` the user set.
     """
-    n = 1 if int(elements) < PARALLEL_ELEMENTS else min(available_cores(), MAX_TORCH_THREADS)
+    n = 1 if int(elements) < PARALLEL_ELEMENTS else max(1, min(available_cores() // 2, MAX_TORCH_THREADS))
     cap = _env_cap()
     return max(1, min(n, cap)) if cap else n
 

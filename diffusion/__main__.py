@@ -32,7 +32,7 @@ class OneLineParser(argparse.ArgumentParser):
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
                  "val_fraction", "target", "history", "seed", "device", "num_workers", "lr_warmup_steps",
                  "num_train_timesteps", "beta_schedule", "ema_decay", "grad_clip", "noisy_target_max_ratio",
-                 "mixed_precision", "in_memory", "log_every")
+                 "mixed_precision", "in_memory", "log_every", "threads")
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
@@ -66,6 +66,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--grad-clip", type=float, help="gradient norm clip (default 1.0; 0 off)")
     p.add_argument("--noisy-target-max-ratio", type=float, help="noisy-target r ~ U(0, this) (default 0.5)")
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tensorboard")
+    p.add_argument("--threads", type=int, help="torch threads on CPU (default: the toolkit's choice, printed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_train_command)
     return p
@@ -92,7 +93,8 @@ def _train_command(args) -> int:
         return 0
     fmt = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
     print(f"{r.run_dir}: {cfg.mode} {cfg.preset}, steps {r.start_step}->{r.step}, train loss {fmt(r.train_loss)}, "
-          f"val loss {fmt(r.val_loss)} (x0 from noise {fmt(r.val_x0_mse)}), {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%")
+          f"val loss {fmt(r.val_loss)} (x0 from noise {fmt(r.val_x0_mse)}), {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%"
+          + (f", {r.threads} torch thread{'s' if r.threads != 1 else ''}" if r.threads else ""))
     return 0
 
 

@@ -11,17 +11,33 @@ The setpoint goes into the ``s_next`` channel; the known channels are every mode
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
 import torch
 
 from datagen.schema import InputError
+from datagen.threads import resolve_threads, torch_threads
 
 from .run import load_run
 from .sample import SamplerConfig, make_scheduler, resolve_conditioning, sample
 
 __all__ = ["DiffusionController"]
+
+
+def _with_threads(act):
+    """Run ``act`` with the controller's torch thread count for k × B × N² pixels per UNet call (CPU only)."""
+
+    @functools.wraps(act)
+    def wrapped(self, s_prev, *args, **kwargs):
+        if self.device.type != "cpu":
+            return act(self, s_prev, *args, **kwargs)
+        pixels = self.samples * int(np.shape(s_prev)[0]) * self.grid * self.grid
+        with torch_threads(resolve_threads(self.threads, pixels)):
+            return act(self, s_prev, *args, **kwargs)
+
+    return wrapped
 
 
 class DiffusionController:
@@ -46,6 +62,10 @@ class DiffusionController:
         toward the setpoint no larger than the training data's 95th-percentile one-step change.
     device : str
     eta, jump_length, resample, unet_dtype : see ``SamplerConfig`` (``unet_dtype="bfloat16"`` for speed).
+    threads : int or "auto"
+        torch threads while sampling on CPU; ``"auto"``: ``datagen.threads.torch_threads_for`` of the pixels
+        of one UNet call (k × B × N²), one thread for the batches of a closed-loop evaluation on 2 cores.
+        The previous thread count is restored after each call.
     """
 
     def __init__(
@@ -63,8 +83,11 @@ class DiffusionController:
         jump_length: int = 1,
         resample: int = 1,
         unet_dtype: str = "float32",
+        threads: int | str = "auto",
     ):
         cfg = run.config
+        self.threads = threads
+        resolve_threads(threads, 1)  # bad values fail here, not at the first act()
         self.run = run
         self.channels = tuple(cfg["channels"])
         if "a" not in self.channels or "s_next" not in self.channels:
@@ -181,6 +204,7 @@ class DiffusionController:
             del self._past[: -self.history]
         return out
 
+    @_with_threads
     def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
         """The action a_t, (B, N, N) float32 in [-1, 1], for s_{t-1}, a_{t-1}, s_t and the setpoint sp_{t+1}.
 

@@ -15,6 +15,7 @@ AdamW, gradient clipping, diffusers ``EMAModel``; the run directory holds the EM
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -27,6 +28,7 @@ import numpy as np
 import torch
 
 from datagen.schema import InputError, git_commit, package_versions
+from datagen.threads import resolve_threads, torch_threads
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import TARGETS, StepBatchSampler, WindowData, load_data, stack_batch
@@ -100,10 +102,13 @@ class TrainConfig:
     """Show a tqdm progress bar."""
     resume: bool = False
     """Continue the run in ``out`` from its checkpoint (see ``resume_config``)."""
+    threads: int | None = None
+    """torch threads on CPU; None: the toolkit's choice for ``batch_size × N²`` pixels per step
+    (``datagen.threads.torch_threads_for``: one thread on a 2-core machine)."""
 
 
 RESUMABLE_CHANGES = {"steps", "checkpoint_every", "val_every", "log_every", "device", "num_workers", "in_memory",
-                     "tensorboard", "progress", "resume", "mixed_precision"}
+                     "tensorboard", "progress", "resume", "mixed_precision", "threads"}
 """Fields a resumed run may change; the others must equal those the run was started with."""
 
 
@@ -127,6 +132,7 @@ class TrainResult:
     data_wait_share: float
     seconds: float
     main_process: bool = True
+    threads: int | None = None
 
 
 def _config_from_dict(d: dict) -> TrainConfig:
@@ -167,6 +173,8 @@ def _check_config(cfg: TrainConfig) -> None:
             raise InputError(f"{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     if not cfg.lr > 0:
         raise InputError(f"lr must be > 0, got {cfg.lr}")
+    if cfg.threads is not None and cfg.threads < 1:
+        raise InputError(f"threads must be >= 1, got {cfg.threads}")
     for name in ("num_workers", "val_every", "lr_warmup_steps", "grad_clip", "weight_decay", "history"):
         if getattr(cfg, name) < 0:
             raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
@@ -273,8 +281,15 @@ def _trim_metrics(path: Path, step: int) -> None:
 def train(cfg: TrainConfig) -> TrainResult:
     """Train (or with ``cfg.resume`` continue) a run; writes ``cfg.out`` and returns a ``TrainResult``.
 
+    On CPU the loop runs with ``cfg.threads`` torch threads (None: ``datagen.threads.torch_threads_for``
+    of the step's pixels); the previous thread count is restored afterwards.
     Raises ``InputError`` for bad input and ``NonFiniteLoss`` (an InputError) when the loss turns NaN/Inf.
     """
+    with contextlib.ExitStack() as stack:
+        return _train(cfg, stack)
+
+
+def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> TrainResult:
     from accelerate import Accelerator
     from diffusers import DDPMScheduler
     from diffusers.training_utils import EMAModel
@@ -313,6 +328,10 @@ def train(cfg: TrainConfig) -> TrainResult:
                       "for N CPU processes use: accelerate launch --multi_gpu --num_processes N", stacklevel=2)
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction,
                      seed=cfg.seed, in_memory={"auto": "auto", "yes": True, "no": False}[cfg.in_memory])
+    threads = None
+    if device.type == "cpu":
+        threads = resolve_threads(cfg.threads, cfg.batch_size * data.grid * data.grid)
+        stack.enter_context(torch_threads(threads))
     known = tuple(cfg.known) if cfg.known is not None else tuple(c for c in data.channels if c != "a")
     kmask = known_mask(data.channels, known)
     lmask = loss_mask(kmask, cfg.mode)
@@ -441,5 +460,5 @@ def train(cfg: TrainConfig) -> TrainResult:
         step_seconds_median=float(np.median(timed)) if timed else float("nan"),
         step_cpu_seconds_median=float(np.median(step_cpu[1:] or step_cpu)) if step_cpu else float("nan"),
         data_wait_share=float(np.sum(waits[1:] or waits) / max(np.sum(timed), 1e-12)) if timed else 0.0,
-        seconds=seconds0 + loop, main_process=accelerator.is_main_process,
+        seconds=seconds0 + loop, main_process=accelerator.is_main_process, threads=threads,
     )

@@ -7,5 +7,5 @@ if ! command -v chromium >/dev/null 2>&1; then
     # headless Chromium renders the HTML report in tests/test_report.py
     (apt-get update -qq && apt-get install -y -qq chromium >/dev/null) || echo "chromium not installed; report render test will skip"
 fi
-export OMP_NUM_THREADS="${OMP_NUM_THREADS:-2}"
+# tests/conftest.py runs every test with one torch/BLAS thread and prints the CPU time of the run at the end
 exec .venv/bin/python -m pytest -q "$@"

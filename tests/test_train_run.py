@@ -162,11 +162,13 @@ def test_nan_loss_stops_with_exit_2_and_keeps_the_last_good_checkpoint(tmp_path,
 
 def test_command_line_trains_and_prints_a_summary(tmp_path, data, capsys):
     out = tmp_path / "cli"
+    before = torch.get_num_threads()
     code = main(["train", "--data", str(data), "--out", str(out), "--mode", "full", "--steps", "3",
-                 "--batch-size", "16", "--no-progress"])
+                 "--batch-size", "16", "--no-progress", "--threads", "2"])
     printed = capsys.readouterr().out
     assert code == 0
     assert f"{out}: full tiny, steps 0->3, train loss" in printed and "steps/s" in printed
+    assert printed.rstrip().endswith(", 2 torch threads") and torch.get_num_threads() == before
     rj = json.loads((out / "run.json").read_text())
     assert rj["mode"] == "full" and np.isfinite(rj["train_loss"])
 
