@@ -2,7 +2,7 @@
 
     python -m eval report --model runs/x --data data/y.h5 --out reports/x   # report.html + metrics.json
     python -m eval demo [--out reports/demo]       # generate -> train tiny -> evaluate -> report (README's main command)
-    python -m eval bench [--quick] [--only datagen,train,control,closedloop] [--out bench.json]
+    python -m eval bench [--quick] [--only build,datagen,train,control,closedloop] [--out bench.json]
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
     b.add_argument("--quick", action="store_true", help="small sizes, under two minutes on 2 cores")
-    b.add_argument("--only", default=None, help="comma-separated stages: datagen,train,control,closedloop")
+    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
     b.add_argument("--out", default=None, help="write the JSON here")
     b.set_defaults(func=_bench)
 

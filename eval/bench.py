@@ -1,8 +1,11 @@
 """``python -m eval bench``: every benchmark of DESIGN §7 in one process run, JSON plus a printed table.
 
-Each stage owns its benchmark (``datagen.bench``, ``diffusion.bench_train``, ``diffusion.bench_control``)
-and returns a dict whose ``rows`` is a list of flat dicts; this module runs them, records the machine, and
-prints one table per stage. Every stage measures its reference (python-control, a bare diffusers loop) in
+Each stage owns its benchmark (``datagen.bench_build``, ``datagen.bench``, ``diffusion.bench_train``,
+``diffusion.bench_control``, ``eval.bench_closedloop``) and returns a dict whose ``rows`` is a list of flat
+dicts; this module runs them, records the machine and its thread settings (environment variables, cores,
+torch and BLAS pools: ``machine.threads``), and prints one table per stage. Every stage runs with the
+toolkit's own thread choices (``datagen.threads``), as a user gets them with no environment variable set;
+rows with ``threads: "default"`` give the same work in torch's default thread count where that differs. Every stage measures its reference (python-control, a bare diffusers loop) in
 the same run, so the ratios are comparable even on a noisy machine.
 """
 
@@ -20,6 +23,7 @@ from datagen.schema import InputError, atomic_path, package_versions
 __all__ = ["STAGES", "machine_info", "run_all", "format_table"]
 
 STAGES = {
+    "build": "datagen.bench_build",
     "datagen": "datagen.bench",
     "train": "diffusion.bench_train",
     "control": "diffusion.bench_control",
@@ -30,8 +34,10 @@ STAGES = {
 
 def machine_info() -> dict:
     """Where the numbers were measured: CPU, cores, torch device that accelerate would pick."""
+    from datagen.threads import thread_settings
+
     info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "versions": package_versions()}
+            "cpu_count": os.cpu_count(), "versions": package_versions(), "threads": thread_settings()}
     try:
         import torch
 
@@ -80,6 +86,9 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         result["stages"][stage] = res
         print(f"\n== {stage} ({res['wall_seconds']:.1f} s) ==")
         print(format_table(res.get("rows", [])))
+        for key, val in res.items():  # further tables of a stage (e.g. default-environment rows)
+            if key != "rows" and isinstance(val, list) and val and all(isinstance(v, dict) for v in val):
+                print(f"-- {key} --\n{format_table(val)}")
         for note in res.get("notes", []):
             print(f"note: {note}")
     if out:
