@@ -11,7 +11,9 @@ loop, the conditioning and the normalisation add. Full-schedule DDPM runs of the
 minutes, so except for tiny at B = 1 they are timed over ``ddpm_measured_steps`` steps (default 100 at
 B = 1, 20 at B = 64) and scaled to 1000 (``extrapolated`` = True; the per-step cost is the same at every
 step). DDIM at B = 64 uses at most 3 repeats. Target: tiny, B = 1, DDIM-10 <= 100 ms. These machines are
-noisy: read medians and ratios, and the thread count.
+noisy: read medians and ratios, and the thread count. Every row runs with the controller's own thread choice
+(``threads="auto"``, the bare calls with the same count); where torch's default count differs, one more
+DDIM-10 fp32 row per batch (``thread_choice: "torch default"``) gives what a user got before.
 """
 
 from __future__ import annotations
@@ -68,10 +70,13 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
     """Time one control step per preset, batch and sampler; returns ``{"rows": [...], "notes": [...], ...}``."""
     from datagen.schema import package_versions
 
+    from datagen.threads import resolve_threads, torch_threads, torch_threads_for
+
     from .bench_train import bench_device
     from .controller import DiffusionController
 
     device = bench_device()
+    default_threads = torch.get_num_threads()
 
     presets = presets or (("tiny",) if quick else ("tiny", "small", "paper"))
     repeats = repeats or (3 if quick else 7)
@@ -82,45 +87,53 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
             run = _random_run(Path(tmp) / preset, preset, GRID)
             for B in batches:
                 obs = [rng.normal(0, 0.3, (B, GRID, GRID)).astype(np.float32) for _ in range(4)]
-                for sampler, steps, dtype in (("ddim", 10, "float32"), ("ddim", 10, "bfloat16"), ("ddpm", 1000, "float32")):
+                configs = [("ddim", 10, "float32", "auto"), ("ddim", 10, "bfloat16", "auto"), ("ddpm", 1000, "float32", "auto")]
+                if device.type == "cpu" and torch_threads_for(B * GRID * GRID) != default_threads:
+                    configs.append(("ddim", 10, "float32", default_threads))  # what a user got before: torch's default
+                for sampler, steps, dtype, threads in configs:
                     measured = steps
                     if sampler == "ddpm":
                         full = preset == "tiny" and not quick and B == 1
                         measured = 1000 if full else (ddpm_measured_steps or (20 if quick or B > 1 else 100))
                     ctrl = DiffusionController.from_pretrained(run, sampler=sampler, steps=measured, unet_dtype=dtype,
-                                                               device=str(device))
+                                                               device=str(device), threads=threads)
+                    n_threads = resolve_threads(threads, B * GRID * GRID)
                     ctrl.act(*obs)  # warm-up
                     reps = 1 if sampler == "ddpm" else (repeats if B == 1 else max(1, min(repeats, 3)))
                     act_s, act_min = _time(lambda: ctrl.act(*obs), reps, device)
                     x = torch.randn(B, 5, GRID, GRID, device=device)
                     t = torch.tensor(500, device=device)
-                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"), \
+                            torch_threads(n_threads):  # the bare calls with the controller's thread count
                         bare_s, _ = _time(lambda: [ctrl.unet(x, t) for _ in range(measured)], reps, device)
                     scale = steps / measured
                     rows.append({
                         "preset": preset, "N": GRID, "B": B, "sampler": sampler, "steps": steps, "dtype": dtype,
+                        "threads": n_threads if device.type == "cpu" else None,
+                        "thread_choice": "toolkit" if threads == "auto" else "torch default",
                         "ms_per_control_step": 1e3 * act_s * scale, "min_ms": 1e3 * act_min * scale,
                         "bare_unet_ms": 1e3 * bare_s * scale, "overhead": act_s / bare_s - 1,
                         "us_per_cell": 1e6 * act_s * scale / (B * GRID * GRID), "repeats": reps,
                         "extrapolated": measured != steps,
                     })
     for r in rows:
-        if r["preset"] == "tiny" and r["B"] == 1 and r["sampler"] == "ddim":
+        if r["preset"] == "tiny" and r["B"] == 1 and r["sampler"] == "ddim" and r["thread_choice"] == "toolkit":
             ms = r["ms_per_control_step"]
             notes.append(f"tiny, B=1, DDIM-10, {r['dtype']}: median {ms:.1f} ms, min {r['min_ms']:.1f} ms per control "
                          f"step (target <= {TARGET_MS:.0f} ms: {'met' if ms <= TARGET_MS else 'missed'})")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     notes.append(f"1-min load average at the end {load:.1f} on {os.cpu_count()} CPUs" if load is not None else "")
-    return {"grid": GRID, "threads": torch.get_num_threads(), "device": str(device), "repeats": repeats,
+    return {"grid": GRID, "threads": "per row (toolkit choice; 'torch default' rows: torch's own count)",
+            "torch_default_threads": default_threads, "device": str(device), "repeats": repeats,
             "load_average": load, "cpu_count": os.cpu_count(), "versions": package_versions(), "rows": rows,
             "notes": [n for n in notes if n]}
 
 
 def _table(res: dict) -> str:
-    lines = [f"N={res['grid']}, {res['threads']} torch threads, medians over {res['repeats']} repeats (DDPM: 1)",
-             "preset  B    sampler    dtype     ms/step (median)  min ms   bare UNet ms  overhead  extrapolated"]
+    lines = [f"N={res['grid']}, torch default {res['torch_default_threads']} threads, medians over {res['repeats']} repeats (DDPM: 1)",
+             "preset  B    sampler    dtype     threads  ms/step (median)  min ms   bare UNet ms  overhead  extrapolated"]
     for r in res["rows"]:
-        lines.append(f"{r['preset']:<7} {r['B']:<4} {r['sampler']}-{r['steps']:<5} {r['dtype']:<9} "
+        lines.append(f"{r['preset']:<7} {r['B']:<4} {r['sampler']}-{r['steps']:<5} {r['dtype']:<9} {str(r['threads']):<8} "
                      f"{r['ms_per_control_step']:>16.1f} {r['min_ms']:>8.1f} {r['bare_unet_ms']:>13.1f} "
                      f"{100 * r['overhead']:>8.1f}%  {r['extrapolated']}")
     return "\n".join(lines + [f"note: {n}" for n in res["notes"]])

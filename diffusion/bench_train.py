@@ -19,6 +19,7 @@ flat dict per preset) and ``notes`` for ``python -m eval bench``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import tempfile
 import time
@@ -84,6 +85,8 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
     from datagen.generate import GenerateConfig, generate
     from datagen.schema import package_versions
 
+    from datagen.threads import resolve_threads, torch_threads
+
     from .data import load_data
     from .train import TrainConfig, train
 
@@ -91,7 +94,9 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
     steps = steps or (8 if quick else 30)
     repeats = repeats or (1 if quick else 3)
     device = bench_device()
-    out = {"threads": torch.get_num_threads(), "device": str(device), "batch_size": batch_size, "steps": steps,
+    default_threads = torch.get_num_threads()
+    out = {"threads": "per row (toolkit choice; '(torch default)' rows: torch's own count)",
+           "torch_default_threads": default_threads, "device": str(device), "batch_size": batch_size, "steps": steps,
            "repeats": repeats, "mode": "fixed-target", "versions": package_versions(), "presets": {}}
     with tempfile.TemporaryDirectory(prefix="bench_train_") as tmp:
         tmp = Path(tmp)
@@ -105,28 +110,35 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
             x = data.train.__getitems__(np.arange(len(data.train)))
             x = (x - torch.tensor(data.mean, dtype=torch.float32).view(1, -1, 1, 1)) / torch.tensor(
                 data.std, dtype=torch.float32).view(1, -1, 1, 1)
-            proj, bare, loop_rate, waits, ratios, cpu_ratios = [], [], [], [], [], []
-            for r in range(repeats):
-                wall_s, cpu_s = bare_loop(preset, grid, x, batch_size, steps, device=device)
-                bare.append(float(np.median(wall_s[1:])))
-                bare_cpu = float(np.median(cpu_s[1:]))
-                res = train(TrainConfig(data=str(path), out=str(tmp / f"{preset}_{r}"), preset=preset, steps=steps,
-                                        batch_size=batch_size, checkpoint_every=steps, val_every=0, progress=False,
-                                        val_windows=batch_size))
-                proj.append(res.step_seconds_median)
-                ratios.append(proj[-1] / bare[-1])
-                cpu_ratios.append(res.step_cpu_seconds_median / bare_cpu)
-                loop_rate.append(res.steps_per_s)
-                waits.append(res.data_wait_share)
-            p, b = float(np.median(proj)), float(np.median(bare))
-            out["presets"][preset] = {
-                "grid": grid, "project_step_s": p, "bare_step_s": b, "project_steps_per_s": 1 / p,
-                "bare_steps_per_s": 1 / b, "overhead": float(np.median(ratios)) - 1,
-                "overhead_per_repeat": [q - 1 for q in ratios],
-                "cpu_overhead": float(np.median(cpu_ratios)) - 1, "cpu_overhead_per_repeat": [q - 1 for q in cpu_ratios], "project_loop_steps_per_s": float(np.median(loop_rate)),
-                "data_wait_share": float(np.median(waits)),
-            }
-    out["rows"] = [{"preset": name, "N": r["grid"], "batch": batch_size, "project_steps_per_s": r["project_steps_per_s"],
+            auto = resolve_threads(None, batch_size * grid * grid) if device.type == "cpu" else None
+            choices = [("toolkit", auto)]
+            if auto is not None and auto != default_threads:
+                choices.append(("torch default", default_threads))  # what a user got before the toolkit chose
+            for choice, n_threads in choices:
+                proj, bare, loop_rate, waits, ratios, cpu_ratios = [], [], [], [], [], []
+                for r in range(repeats):
+                    with torch_threads(n_threads) if n_threads else contextlib.nullcontext():
+                        wall_s, cpu_s = bare_loop(preset, grid, x, batch_size, steps, device=device)
+                    bare.append(float(np.median(wall_s[1:])))
+                    bare_cpu = float(np.median(cpu_s[1:]))
+                    res = train(TrainConfig(data=str(path), out=str(tmp / f"{preset}_{r}_{n_threads}"), preset=preset, steps=steps,
+                                            batch_size=batch_size, checkpoint_every=steps, val_every=0, progress=False,
+                                            val_windows=batch_size, threads=n_threads))
+                    proj.append(res.step_seconds_median)
+                    ratios.append(proj[-1] / bare[-1])
+                    cpu_ratios.append(res.step_cpu_seconds_median / bare_cpu)
+                    loop_rate.append(res.steps_per_s)
+                    waits.append(res.data_wait_share)
+                p, b = float(np.median(proj)), float(np.median(bare))
+                out["presets"][preset if choice == "toolkit" else f"{preset} ({choice})"] = {
+                    "grid": grid, "threads": n_threads, "thread_choice": choice, "project_step_s": p, "bare_step_s": b, "project_steps_per_s": 1 / p,
+                    "bare_steps_per_s": 1 / b, "overhead": float(np.median(ratios)) - 1,
+                    "overhead_per_repeat": [q - 1 for q in ratios],
+                    "cpu_overhead": float(np.median(cpu_ratios)) - 1, "cpu_overhead_per_repeat": [q - 1 for q in cpu_ratios], "project_loop_steps_per_s": float(np.median(loop_rate)),
+                    "data_wait_share": float(np.median(waits)),
+                }
+    out["rows"] = [{"preset": name, "N": r["grid"], "batch": batch_size, "threads": r["threads"],
+                    "project_steps_per_s": r["project_steps_per_s"],
                     "bare_steps_per_s": r["bare_steps_per_s"], "overhead_pct": 100 * r["overhead"],
                     "cpu_overhead_pct": 100 * r["cpu_overhead"],
                     "loop_steps_per_s": r["project_loop_steps_per_s"], "data_wait_pct": 100 * r["data_wait_share"]}
@@ -139,7 +151,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
 
 
 def _table(res: dict) -> str:
-    rows = [f"threads {res['threads']}, batch {res['batch_size']}, {res['steps']} steps x {res['repeats']} repeats, "
+    rows = [f"torch default threads {res['torch_default_threads']}, batch {res['batch_size']}, {res['steps']} steps x {res['repeats']} repeats, "
             f"mode {res['mode']}",
             "preset  N   project steps/s  bare steps/s  overhead  cpu overhead  loop steps/s  data wait"]
     for name, r in res["presets"].items():

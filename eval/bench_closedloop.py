@@ -18,6 +18,9 @@ __all__ = ["run_bench"]
 
 def run_bench(quick: bool = False) -> dict:
     """Returns ``{"rows": [...], "notes": [...]}`` for ``eval.bench``."""
+    import torch
+
+    from datagen.threads import torch_threads_for
     from diffusion import DiffusionController
     from diffusion.bench_control import _random_run
 
@@ -34,10 +37,17 @@ def run_bench(quick: bool = False) -> dict:
             "pid": PIDController(kp=16.0, ki=8.0),
             "ddpm tiny ddim-10": DiffusionController.from_pretrained(run_dir, sampler="ddim", steps=10),
         }
+        default = torch.get_num_threads()
+        threads = {"ddpm tiny ddim-10": torch_threads_for(B * N * N)}
+        if threads["ddpm tiny ddim-10"] != default:  # what a user got before the toolkit chose its threads
+            controllers["ddpm tiny ddim-10 (torch default threads)"] = DiffusionController.from_pretrained(
+                run_dir, sampler="ddim", steps=10, threads=default)
+            threads["ddpm tiny ddim-10 (torch default threads)"] = default
         for name, ctl in controllers.items():
             res = run_closed_loop(ctl, plants, "varying", episodes=B, T=T, seed=0, name=name)
             steps = T - 1  # a_0 is the shared probe step
-            rows.append({"controller": name, "N": N, "B": B, "T": T, "seconds": res.seconds,
+            rows.append({"controller": name, "N": N, "B": B, "T": T, "torch_threads": threads.get(name),
+                         "seconds": res.seconds,
                          "control_steps_per_s": steps / res.seconds,
                          "cell_steps_per_s": steps * B * N * N / res.seconds})
     oracle = rows[0]["control_steps_per_s"]

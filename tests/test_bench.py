@@ -17,6 +17,8 @@ def test_bench_quick_writes_json_with_positive_ratios(tmp_path, capsys):
     assert main(["bench", "--quick", "--only", "datagen,closedloop", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["quick"] is True and res["machine"]["cpu_count"] >= 1
+    threads = res["machine"]["threads"]  # what decided the thread counts: environment, cores, pools
+    assert threads["env"]["OMP_NUM_THREADS"] == "1" and threads["available_cores"] >= 1 and threads["blas_pools"]
     dg = res["stages"]["datagen"]["rows"]
     assert {r["topology"] for r in dg} == {"mimo", "independent", "diffusion", "random"}
     cl = res["stages"]["closedloop"]["rows"]
@@ -31,4 +33,21 @@ def test_bench_quick_writes_json_with_positive_ratios(tmp_path, capsys):
 def test_bench_quick_all_stages(tmp_path):
     out = tmp_path / "bench.json"
     assert main(["bench", "--quick", "--out", str(out)]) == 0
-    assert set(json.loads(out.read_text())["stages"]) == {"datagen", "train", "control", "closedloop"}
+    res = json.loads(out.read_text())
+    assert set(res["stages"]) == {"build", "datagen", "train", "control", "closedloop"}
+    build = res["stages"]["build"]
+    assert len(build["rows"]) == 12 and build["newcomer"]["returncode"] == 0
+
+
+def test_build_table_reads_its_numbers():
+    """render_bench_build: one row per family x topology, the reading counts the rows within the target."""
+    from datagen.bench_build import render_bench_build
+
+    rows = [{"family": "gain", "topology": t, "N": 32, "make_plant_s": s, "control_cells_s": None if t == "mimo" else 2.0,
+             "control_extrapolated": False} for t, s in (("mimo", 0.1), ("diffusion", 0.2), ("random", 0.5))]
+    data = {"N": 32, "repeats": 3, "rows": rows, "load_average": 1.0, "threads": {"env": {"OMP_NUM_THREADS": None},
+            "available_cores": 2}, "newcomer": {"command": "python -m datagen x", "seconds": 2.5, "target_s": 3.0}}
+    md = render_bench_build({"stages": {"build": data}})
+    assert "| `gain` | diffusion | 0.200 | 2.00 | 10× |" in md
+    assert "n/a: one MIMO system" in md and "nan" not in md
+    assert "within 0.3 s in 2 of 3" in md and "no thread environment variable set" in md
