@@ -24,9 +24,10 @@ import numpy as np
 from datagen.schema import InputError, provenance
 
 from . import figures
+from .progress import callback, controller_weight, stage_bar
 from .report import write_report
 
-__all__ = ["ReportConfig", "add_report_arguments", "build_report", "evaluate"]
+__all__ = ["ReportConfig", "add_report_arguments", "build_report", "evaluate", "headline"]
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,8 @@ class ReportConfig:
     """Baselines beside the oracle."""
     seed: int = 0
     """Seed of plants, episodes, sampling."""
+    progress: bool = True
+    """Show a progress bar with an ETA per stage (offline, closed loop, generalisation) on stderr."""
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "ReportConfig":
@@ -70,7 +73,8 @@ class ReportConfig:
         return cls(models=models, data=args.data, out=args.out, episodes=args.episodes, T=args.T, plants=args.plants,
                    scenarios=tuple(args.scenarios.split(",")), sampler=args.sampler, steps=args.steps,
                    samples=args.samples, governor=args.governor, offline_windows=args.offline_windows,
-                   generalisation=args.generalisation, seed=args.seed)
+                   generalisation=args.generalisation, seed=args.seed,
+                   progress=not getattr(args, "no_progress", False))
 
 
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
@@ -91,6 +95,7 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
                    help="held-out windows for the offline methods (0: skip)")
     p.add_argument("--generalisation", action="store_true", help="also run closed loop on every topology")
     p.add_argument("--seed", type=int, default=0, help="seed of plants, episodes and sampling")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (one per stage, with an ETA)")
 
 
 def _data_info(path: str) -> dict:
@@ -139,8 +144,12 @@ def _controllers(cfg: ReportConfig, runs: dict, names: dict[str, str]) -> dict:
             for m, run in runs.items()}
 
 
-def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
-    """Run every evaluation of ``cfg``; returns ``(metrics, figures)`` (JSON-ready dict, name -> PNG bytes)."""
+def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
+    """Run every evaluation of ``cfg``; returns ``(metrics, figures)`` (JSON-ready dict, name -> PNG bytes).
+
+    ``cfg.progress`` shows one bar per stage with an ETA (``eval.progress``); ``progress``, if given, is also
+    called with a one-line message after each step (the demo prints them).
+    """
     from .closedloop import ClosedLoopConfig, compare, heldout_plants
     from .tables import TOPOLOGIES, baseline_controllers, run_generalisation
 
@@ -183,15 +192,20 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
         from .offline import offline_evaluation
 
         metrics["offline"] = {}
-        for m, name in names.items():
-            progress(f"offline: {name}")
-            res = offline_evaluation(runs[m], cfg.data, windows=cfg.offline_windows, sampler=cfg.sampler, steps=cfg.steps,
-                                     seed=cfg.seed)
-            channels = res.pop("channels")
-            metrics["offline"][name] = {k: v for k, v in res.items() if isinstance(v, dict)}
-            for method, r in metrics["offline"][name].items():
-                key = "corr_structure" if method == "complete" else "corr"
-                figs[f"corr-{name}-{method}"] = figures.correlation_heatmap_png(r[key], channels, f"{name}: {method}")
+        with stage_bar("offline methods", len(names), cfg.progress) as bar:
+            for m, name in names.items():
+                res = offline_evaluation(runs[m], cfg.data, windows=cfg.offline_windows, sampler=cfg.sampler,
+                                         steps=cfg.steps, seed=cfg.seed)
+                bar.advance(1, name)
+                if progress:
+                    progress(f"offline: {name}")
+                channels = res.pop("channels")
+                metrics["offline"][name] = {k: v for k, v in res.items() if isinstance(v, dict)}
+                for method, r in metrics["offline"][name].items():
+                    key = "corr_structure" if method == "complete" else "corr"
+                    figs[f"corr-{name}-{method}"] = figures.correlation_heatmap_png(
+                        r[key], channels, figures.correlation_title(name, method),
+                        **figures.correlation_axes(method))
 
     baselines, tunings = baseline_controllers(info["family"], info["topology"], info["N"], seed=cfg.seed)
     baselines = {k: v for k, v in baselines.items() if k in cfg.baselines or k == "oracle"}
@@ -201,46 +215,88 @@ def evaluate(cfg: ReportConfig, progress=print) -> tuple[dict, dict]:
     cl_cfg = ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed, keep_traces=True)
     plants = heldout_plants(info["topology"], info["N"], info["family"], n=cfg.plants, seed=cfg.seed,
                             **info["plant_kwargs"])
-    cmp = compare(ctls, plants, cl_cfg, progress=lambda s: progress(f"closed loop: {s}"))
+    weights = [controller_weight(c) for _ in cfg.scenarios for c in ctls.values()]
+    with stage_bar("closed loop", sum(weights), cfg.progress) as bar:
+        cmp = compare(ctls, plants, cl_cfg, progress=callback(
+            bar, weights, (lambda s: progress(f"closed loop: {s}")) if progress else None))
     set_name = f"{info['topology']}/{info['family']}"
     metrics["closed_loop"] = {set_name: cmp.to_dict()}
+    metrics["headline"] = headline(cmp, list(ddpm), seed=cfg.seed)
+    metrics["headline"]["plant_set"] = set_name
     figs["band-reward"] = figures.band_reward_boxplot_png(cmp.rewards())
-    figs["traces"], figs["snapshots"] = _episode_figures(cmp, next(iter(ddpm)) if ddpm else "oracle")
+    shown = [c for c in (metrics["headline"].get("best_ddpm"), "pid", "oracle") if c and c in cmp.controllers]
+    metrics["figures_show"] = shown
+    figs["traces"], figs["snapshots"] = _episode_figures(cmp, shown)
 
     if cfg.generalisation:
         metrics["generalisation"] = {}
-        for name, ctl in ddpm.items():
-            gen = run_generalisation({name: ctl, "oracle": baselines["oracle"]}, info["family"], info["N"],
-                                     trained_on=info["topology"], topologies=TOPOLOGIES, n_plants=cfg.plants,
-                                     seed=cfg.seed, config=ClosedLoopConfig(scenarios=cfg.scenarios,
-                                                                            episodes=cfg.episodes, T=cfg.T,
-                                                                            seed=cfg.seed),
-                                     progress=lambda s: progress(f"generalisation: {s}"))
-            metrics["generalisation"][name] = {topo: {sc: {k: v for k, v in d[name].items() if k != "band_rewards"}
-                                                      for sc, d in c.to_dict().items()} for topo, c in gen.items()}
+        weights = [w for ctl in ddpm.values() for _ in TOPOLOGIES for _ in cfg.scenarios
+                   for w in (controller_weight(ctl), 1.0)]
+        with stage_bar("generalisation", sum(weights), cfg.progress) as bar:
+            report = callback(bar, weights, (lambda s: progress(f"generalisation: {s}")) if progress else None)
+            for name, ctl in ddpm.items():
+                gen = run_generalisation({name: ctl, "oracle": baselines["oracle"]}, info["family"], info["N"],
+                                         trained_on=info["topology"], topologies=TOPOLOGIES, n_plants=cfg.plants,
+                                         seed=cfg.seed, config=ClosedLoopConfig(scenarios=cfg.scenarios,
+                                                                                episodes=cfg.episodes, T=cfg.T,
+                                                                                seed=cfg.seed),
+                                         progress=report)
+                metrics["generalisation"][name] = {topo: {sc: {k: v for k, v in d[name].items() if k != "band_rewards"}
+                                                          for sc, d in c.to_dict().items()} for topo, c in gen.items()}
     return metrics, figs
 
 
-def _episode_figures(cmp, controller: str) -> tuple[bytes, bytes]:
-    """Tracking traces of three cells of episode 0 (varying scenario if run) and grid snapshots of one controller."""
+def _episode_figures(cmp, shown: list[str]) -> tuple[bytes, bytes]:
+    """Tracking traces of three cells of episode 0 (varying scenario if run) and grid snapshots at the
+    middle step, for the controllers ``shown`` side by side (best DDPM, PID, oracle)."""
     scenario = "varying" if "varying" in cmp.results else cmp.scenarios[-1]
     by = cmp.results[scenario]
-    tr = by[controller].traces
+    tr = by[shown[0]].traces
     N = tr["s"].shape[-1]
     cells = [(0, 0), (N // 2, N // 3), (N - 1, N - 1)]
-    traces = {c: {"s": [r.traces["s"][0, :, i, j].tolist() for i, j in cells],
-                  "sp": [r.traces["sp"][0, :, i, j].tolist() for i, j in cells]} for c, r in by.items()
-              if c in (controller, "oracle", "pid", "bang-bang")}
-    T = tr["a"].shape[1]
-    times = sorted({1, T // 4, T // 2, T - 1})
-    s, a, sp = tr["s"][0], tr["a"][0], tr["sp"][0]
-    frames = {"s": [s[t] for t in times], f"a ({controller})": [a[t] for t in times],
-              "setpoint": [sp[t] for t in times], "error s - sp": [s[t] - sp[t] for t in times]}
-    return (figures.tracking_traces_png(traces, [f"{i},{j}" for i, j in cells]),
-            figures.grid_snapshots_png(frames, times))
+    traces = {c: {"s": [by[c].traces["s"][0, :, i, j].tolist() for i, j in cells],
+                  "sp": [by[c].traces["sp"][0, :, i, j].tolist() for i, j in cells]} for c in shown}
+    t = tr["a"].shape[1] // 2
+    sp = tr["sp"][0, t]
+    frames = {c: {"s": by[c].traces["s"][0, t], "a": by[c].traces["a"][0, t], "error": by[c].traces["s"][0, t] - sp}
+              for c in shown}
+    return (figures.tracking_traces_png(traces, [f"row {i}, column {j}" for i, j in cells]),
+            figures.controller_snapshots_png(sp, frames, t))
 
 
-def build_report(cfg: ReportConfig, progress=print) -> Path:
+def headline(cmp, ddpm: list[str], *, seed: int = 0, n_boot: int = 2000) -> dict:
+    """Who wins each scenario: the best controller other than the oracle, and the best DDPM controller.
+
+    Returns ``{"scenarios": {scenario: {"best": name, "best_ddpm": name, <name>: {median_band_reward,
+    ratio_to_oracle, ratio_ci95}}}, "best_ddpm": name}``: ratios are median band reward over the oracle's
+    median on the same episodes, the interval a 95% percentile bootstrap over episodes (paired: the same
+    resampled episodes for the controller and the oracle). ``best_ddpm`` overall: highest mean ratio over
+    scenarios (the model the traces and snapshots show).
+    """
+    from .metrics import ratio_interval
+
+    out: dict = {"scenarios": {}, "n_boot": n_boot, "episodes": None}
+    for scenario, by in cmp.results.items():
+        oracle = by[cmp.oracle].band
+        out["episodes"] = int(oracle.size)
+        entry: dict = {}
+        others = [c for c in by if c != cmp.oracle]
+        if not others:
+            continue
+        best = max(others, key=lambda c: by[c].median_band_reward)
+        best_d = max(ddpm, key=lambda c: by[c].median_band_reward) if ddpm else None
+        for c in {best, best_d} - {None}:
+            lo, hi = ratio_interval(by[c].band, oracle, n_boot=n_boot, seed=seed)
+            entry[c] = {"median_band_reward": by[c].median_band_reward, "ratio_to_oracle": cmp.ratio(scenario, c),
+                        "ratio_ci95": [lo, hi]}
+        entry["best"], entry["best_ddpm"] = best, best_d
+        out["scenarios"][scenario] = entry
+    if ddpm:
+        out["best_ddpm"] = max(ddpm, key=lambda c: float(np.mean([cmp.ratio(s, c) for s in cmp.scenarios])))
+    return out
+
+
+def build_report(cfg: ReportConfig, progress=None) -> Path:
     """Evaluate as ``cfg`` says and write ``report.html`` + ``metrics.json`` to ``cfg.out``; returns the page."""
     out = Path(cfg.out)
     if not out.parent.is_dir() and str(out.parent):

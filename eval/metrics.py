@@ -25,6 +25,7 @@ __all__ = [
     "band_reward",
     "median_band_reward",
     "tracking_nrmse",
+    "ratio_interval",
 ]
 
 BAND_FRACTION: float = 0.05
@@ -194,3 +195,21 @@ def tracking_nrmse(s_next, sp_next, reach) -> np.ndarray:
     s, sp, r = _episodes(s_next, sp_next, reach)
     e = (s - sp) / (2.0 * r)
     return np.sqrt((e**2).reshape(s.shape[0], -1).mean(axis=1))
+
+
+def ratio_interval(rewards, oracle_rewards, *, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``median(rewards) / median(oracle_rewards)`` over paired episodes.
+
+    Episode i of both arrays is the same plant, initial state and setpoints, so each resample draws the same
+    episode indices for both. Returns ``(low, high)`` at ``level`` (default 95%); NaN where the oracle's
+    resampled median is 0.
+    """
+    r = np.asarray(rewards, dtype=np.float64).ravel()
+    o = np.asarray(oracle_rewards, dtype=np.float64).ravel()
+    if r.shape != o.shape or r.size == 0:
+        raise ValueError(f"need paired, non-empty per-episode rewards, got {r.shape} and {o.shape}")
+    idx = np.random.default_rng([int(seed), 0xB007]).integers(0, r.size, (int(n_boot), r.size))
+    num, den = np.median(r[idx], axis=1), np.median(o[idx], axis=1)
+    ratios = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+    lo, hi = np.nanpercentile(ratios, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)

@@ -91,3 +91,38 @@ def test_band_reward_per_episode_reach_and_errors():
         band_reward(s, sp, np.zeros((2, 2)))
     with pytest.raises(ValueError, match="broadcast"):
         band_reward(s, sp, np.ones((3, 3)))
+
+
+def test_ratio_interval_is_paired_and_brackets_the_ratio():
+    from eval.metrics import ratio_interval
+
+    rng = np.random.default_rng(0)
+    oracle = rng.uniform(0.5, 1.0, 32)
+    assert ratio_interval(0.5 * oracle, oracle) == pytest.approx((0.5, 0.5))  # paired: no spread at all
+    ctl = np.clip(oracle - rng.uniform(0, 0.2, 32), 0.1, 1)
+    lo, hi = ratio_interval(ctl, oracle, seed=3)
+    ratio = np.median(ctl) / np.median(oracle)
+    assert lo < ratio < hi and hi - lo < 0.3
+    assert ratio_interval(ctl, oracle, seed=3) == (lo, hi)  # seeded
+    with pytest.raises(ValueError, match="paired"):
+        ratio_interval(ctl[:3], oracle)
+
+
+def test_progress_bar_advances_by_weight_and_shows_an_eta(capsys):
+    from eval.progress import callback, controller_weight, stage_bar
+
+    class Ddpm:
+        samples = 5
+
+        class sampler_config:
+            steps = 10
+
+    assert controller_weight(Ddpm()) == 50 and controller_weight(object()) == 1
+    seen = []
+    with stage_bar("closed loop", 51, enabled=True) as bar:
+        report = callback(bar, [50, 1], also=seen.append)
+        report("constant ddpm 0.9")
+        assert bar.bar.n == 50
+        report("constant pid 0.95")
+    err = capsys.readouterr().err
+    assert "closed loop: 100%" in err and "ETA" in err and seen == ["constant ddpm 0.9", "constant pid 0.95"]

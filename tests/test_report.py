@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from eval import figures
-from eval.report import NUMBER_FORMAT, lookup, write_report
+from eval.report import NOT_AVAILABLE, fmt_number, lookup, write_report
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -28,8 +28,16 @@ def _synthetic(tmp_path):
                 for sc, per in rewards.items()
             }
         },
-        "offline": {"fixed-target": {m: {"action_precision": 0.5, "sign_precision": 0.9, "action_corr": float("nan")}
+        "offline": {"fixed-target": {m: {"action_precision": float("nan") if m == "complete" else 0.5,
+                                         "sign_precision": 0.9, "action_corr": float("nan")}
                                      for m in ("complete", "partial-a", "pure-setpoint")}},
+        "headline": {"plant_set": "independent/gain", "episodes": 12, "scenarios": {
+            "zero": {"best": "pid", "best_ddpm": "ddpm", "pid": {"median_band_reward": 0.9, "ratio_to_oracle": 0.99,
+                                                              "ratio_ci95": [0.95, 1.01]},
+                     "ddpm": {"median_band_reward": 0.8, "ratio_to_oracle": 0.88, "ratio_ci95": [0.8, 0.93]}},
+            "varying": {"best": "ddpm", "best_ddpm": "ddpm",
+                        "ddpm": {"median_band_reward": 0.7, "ratio_to_oracle": 1.02, "ratio_ci95": [0.97, 1.1]}}}},
+        "figures_show": ["ddpm", "pid", "oracle"],
     }
     corr = np.corrcoef(rng.normal(size=(5, 50)))
     figs = {
@@ -46,12 +54,16 @@ def test_report_numbers_equal_metrics_json(tmp_path):
     page, metrics, _ = _synthetic(tmp_path)
     text = page.read_text()
     stored = json.loads((page.parent / "metrics.json").read_text())
-    cells = re.findall(r'data-key="([^"]+)">([^<]+)<', text)
+    cells = re.findall(r'<td class="num" data-key="([^"]+)">([^<]+)<', text)
     assert len(cells) == 3 * 3 * 4 + 3 * 3
     for key, shown in cells:
         value = lookup(stored, key)
-        expected = "nan" if value != value else NUMBER_FORMAT.format(value)
-        assert shown == expected, key
+        if key.startswith("offline.") and ".complete." in key and value != value:
+            assert shown == "n/a: nothing known", key  # complete generation: nothing known, no precision
+        else:
+            assert shown == fmt_number(value), key
+    assert not re.search(r"\bnan\b", re.sub(r'src="data:[^"]+"', "", text), re.I)  # no nan a reader sees
+    assert NOT_AVAILABLE in text
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (scripts/test.sh installs it)")
@@ -73,3 +85,50 @@ def test_every_figure_renders_in_headless_chromium(tmp_path):
     assert m, out.stderr[-2000:]
     assert int(m.group(2)) == nfig
     assert int(m.group(1)) == nfig
+
+
+def _headline_claims(page_text: str) -> list[tuple[str, str]]:
+    """(metrics key, text shown) of every controller name and number in the opening paragraph."""
+    para = re.search(r'<p id="headline">(.*?)</p>', page_text, re.S)
+    assert para, "no opening paragraph"
+    names = re.findall(r'data-name-key="([^"]+)">([^<]+)<', para.group(1))
+    nums = re.findall(r'data-key="([^"]+)">([^<]+)<', para.group(1))
+    return names + nums
+
+
+def _check_headline(page_text: str, metrics: dict) -> None:
+    claims = _headline_claims(page_text)
+    assert claims
+    for key, shown in claims:
+        value = lookup(metrics, key)
+        assert shown == (value if isinstance(value, str) else fmt_number(value)), key
+    for scenario, entry in metrics["headline"]["scenarios"].items():
+        assert f"headline.scenarios.{scenario}.best" in dict(claims)  # every scenario names its winner
+        best = entry["best"]
+        assert f"headline.scenarios.{scenario}.{best}.ratio_ci95.1" in dict(claims)  # with its interval
+
+
+def test_opening_paragraph_names_the_winner_with_ratio_and_interval(tmp_path):
+    page, _, _ = _synthetic(tmp_path)
+    text = page.read_text()
+    stored = json.loads((page.parent / "metrics.json").read_text())
+    _check_headline(text, stored)
+    head = text.index('id="headline"')
+    assert head < text.index("<h2>") and head < text.index('id="definitions"') < text.index("<h2>")
+    assert "Band reward:" in text and "Ratio:" in text and "NRMSE:" in text
+    assert text.index('id="provenance"') > text.index("<h2>Provenance</h2>")
+    assert "<th>seed</th><td>0</td>" in text
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (scripts/test.sh installs it)")
+def test_opening_paragraph_in_the_browser_matches_metrics_json(tmp_path):
+    """What a reader sees first, rendered by headless Chromium: every name and number equals metrics.json."""
+    page, _, _ = _synthetic(tmp_path)
+    out = subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}",
+         "--virtual-time-budget=3000", "--dump-dom", page.as_uri()],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert '<p id="headline">' in out.stdout, out.stderr[-2000:]
+    _check_headline(out.stdout, json.loads((page.parent / "metrics.json").read_text()))
