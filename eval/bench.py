@@ -20,7 +20,7 @@ from pathlib import Path
 
 from datagen.schema import InputError, atomic_path, package_versions
 
-__all__ = ["STAGES", "machine_info", "run_all", "format_table"]
+__all__ = ["STAGES", "machine_info", "run_all", "format_table", "render_bench_quick"]
 
 STAGES = {
     "build": "datagen.bench_build",
@@ -95,3 +95,21 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         Path(tmp).write_text(json.dumps(result, indent=1))
         os.replace(tmp, out)
     return result
+
+
+def render_bench_quick(data: dict) -> str:
+    """One line per stage of an ``eval bench --quick`` JSON: wall seconds and thread settings, and the total
+    against the README's two-minute promise."""
+    stages = data.get("stages", {})
+    th = data.get("machine", {}).get("threads", {})
+    env = [f"{k}={v}" for k, v in th.get("env", {}).items() if v]
+    total = sum(float(s.get("wall_seconds", 0.0)) for s in stages.values())
+    lines = ["| stage | wall s |", "|---|---|"]
+    lines += [f"| {name} | {float(s.get('wall_seconds', 0.0)):.1f} |" for name, s in stages.items()]
+    load = data.get("stages", {}).get("build", {}).get("load_average")
+    lines += ["", f"`python -m eval bench{' --quick' if data.get('quick') else ''}` took {total:.0f} s in all "
+                  f"({'within' if total <= 120 else 'over'} the 2-minute target) with "
+                  f"{', '.join(env) if env else 'no thread environment variable set'}, "
+                  f"{th.get('available_cores', '?')} cores, torch's default {th.get('torch_default_threads', '?')} "
+                  f"threads" + (f", load average {load:.1f}" if load is not None else "") + "."]
+    return "\n".join(lines)

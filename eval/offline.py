@@ -44,10 +44,13 @@ def heldout_windows(data_path, history: int, windows: int, seed: int) -> np.ndar
 def _generate(run, true: np.ndarray, known: tuple[str, ...], *, sampler: str, steps: int | None, seed: int) -> np.ndarray:
     """Raw generated windows (M, C, N, N) for ``true`` with ``known`` channels (conditioning as trained, else
     by replacement), actions clipped to [-1, 1]."""
+    from datagen.threads import torch_threads, torch_threads_for
     from diffusion.sample import SamplerConfig, generate_windows
 
-    return generate_windows(run, true if known else None, known, config=SamplerConfig(sampler=sampler, steps=steps),
-                            seed=seed, count=len(true))
+    batch = min(len(true), 256)  # generate_windows' batch size
+    with torch_threads(torch_threads_for(batch * true.shape[-1] * true.shape[-2])):  # the toolkit's thread choice
+        return generate_windows(run, true if known else None, known, config=SamplerConfig(sampler=sampler, steps=steps),
+                                seed=seed, count=len(true))
 
 
 def _action_scores(a_hat: np.ndarray, a: np.ndarray) -> dict:
