@@ -48,7 +48,7 @@ _KEYS = ("median_band_reward", "ratio_to_oracle", "median_nrmse")
 
 
 def _fmt(v: float) -> str:
-    return "nan" if v is None or not np.isfinite(v) else f"{v:.3f}"
+    return "n/a" if v is None or not np.isfinite(v) else f"{v:.3f}"  # no nan in a user-facing table
 
 
 @dataclass(frozen=True)
