@@ -285,7 +285,7 @@ def headline(cmp, ddpm: list[str], *, seed: int = 0, n_boot: int = 2000) -> dict
             continue
         best = max(others, key=lambda c: by[c].median_band_reward)
         best_d = max(ddpm, key=lambda c: by[c].median_band_reward) if ddpm else None
-        for c in {best, best_d} - {None}:
+        for c in dict.fromkeys(c for c in (best, best_d) if c):  # ordered: same seed, same bytes
             lo, hi = ratio_interval(by[c].band, oracle, n_boot=n_boot, seed=seed)
             entry[c] = {"median_band_reward": by[c].median_band_reward, "ratio_to_oracle": cmp.ratio(scenario, c),
                         "ratio_ci95": [lo, hi]}
