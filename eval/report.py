@@ -135,7 +135,8 @@ def headline_html(metrics: Mapping[str, Any]) -> str:
         sentences.append(text + ".")
     where = html.escape(str(head.get("plant_set", "held-out plants")))
     intro = (f"Who wins on fresh {where} plants (ratio = median band reward over the one-step oracle's on the same "
-             f"{n} episodes; interval: bootstrap over episodes). ")
+             f"{n} episodes; 95% interval: paired bootstrap over these episodes, which does not cover the spread "
+             f"between plants or training seeds that eval.protocol's intervals include). ")
     return '<p id="headline">' + intro + " ".join(sentences) + "</p>"
 
 
