@@ -113,7 +113,7 @@ def headline_html(metrics: Mapping[str, Any]) -> str:
     each with its ratio to the oracle and 95% interval; every name and number carries its metrics.json path."""
     head = metrics.get("headline")
     if not head or not head.get("scenarios"):
-        return '<p id="headline">No closed-loop comparison was run.</p>'
+        return '<div id="headline"><p>No closed-loop comparison was run.</p></div>'
     n = head.get("episodes")
     sentences = []
     for sc, entry in head["scenarios"].items():
@@ -127,7 +127,8 @@ def headline_html(metrics: Mapping[str, Any]) -> str:
                     f'{_span(metrics, k + ".median_band_reward")})')
 
         best, best_d = entry["best"], entry.get("best_ddpm")
-        text = f'<span class="scenario" data-scenario="{html.escape(sc)}">{html.escape(sc)} setpoints</span>: best is {said(best, "best")}'
+        text = (f'<span class="scenario" data-scenario="{html.escape(sc)}">{html.escape(sc.capitalize())} setpoints'
+                f'</span>: best is {said(best, "best")}')
         if best_d and best_d != best:
             text += f"; best DDPM controller {said(best_d, 'best_ddpm')}"
         elif best_d:
@@ -137,7 +138,8 @@ def headline_html(metrics: Mapping[str, Any]) -> str:
     intro = (f"Who wins on fresh {where} plants (ratio = median band reward over the one-step oracle's on the same "
              f"{n} episodes; 95% interval: paired bootstrap over these episodes, which does not cover the spread "
              f"between plants or training seeds that eval.protocol's intervals include). ")
-    return '<p id="headline">' + intro + " ".join(sentences) + "</p>"
+    items = "".join(f"<li>{t}</li>" for t in sentences)
+    return f'<div id="headline"><p>{intro}</p><ul>{items}</ul></div>'
 
 
 def _provenance_table(prov: Mapping[str, Any]) -> str:

@@ -89,7 +89,7 @@ def test_every_figure_renders_in_headless_chromium(tmp_path):
 
 def _headline_claims(page_text: str) -> list[tuple[str, str]]:
     """(metrics key, text shown) of every controller name and number in the opening paragraph."""
-    para = re.search(r'<p id="headline">(.*?)</p>', page_text, re.S)
+    para = re.search(r'<div id="headline">(.*?)</div>', page_text, re.S)
     assert para, "no opening paragraph"
     names = re.findall(r'data-name-key="([^"]+)">([^<]+)<', para.group(1))
     nums = re.findall(r'data-key="([^"]+)">([^<]+)<', para.group(1))
@@ -130,5 +130,5 @@ def test_opening_paragraph_in_the_browser_matches_metrics_json(tmp_path):
          "--virtual-time-budget=3000", "--dump-dom", page.as_uri()],
         capture_output=True, text=True, timeout=120,
     )
-    assert '<p id="headline">' in out.stdout, out.stderr[-2000:]
+    assert '<div id="headline">' in out.stdout, out.stderr[-2000:]
     _check_headline(out.stdout, json.loads((page.parent / "metrics.json").read_text()))
