@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
 
     b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
-    b.add_argument("--quick", action="store_true", help="small sizes, under two minutes on 2 cores")
+    b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
     b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
     b.add_argument("--out", default=None, help="write the JSON here")
     b.set_defaults(func=_bench)
