@@ -109,7 +109,8 @@ def render_bench_quick(data: dict) -> str:
     load = data.get("stages", {}).get("build", {}).get("load_average")
     lines += ["", f"`python -m eval bench{' --quick' if data.get('quick') else ''}` took {total:.0f} s in all "
                   f"({'within' if total <= 120 else 'over'} the 2-minute target) with "
-                  f"{', '.join(env) if env else 'no thread environment variable set'}, "
-                  f"{th.get('available_cores', '?')} cores, torch's default {th.get('torch_default_threads', '?')} "
-                  f"threads" + (f", load average {load:.1f}" if load is not None else "") + "."]
+                  + ((f"{', '.join(env) if env else 'no thread environment variable set'}, "
+                      f"{th.get('available_cores', '?')} cores, torch's default {th.get('torch_default_threads', '?')} "
+                      f"threads") if th else "thread settings not recorded (a JSON from before the bench recorded them)")
+                  + (f", load average {load:.1f}" if load is not None else "") + "."]
     return "\n".join(lines)
