@@ -51,3 +51,16 @@ def test_build_table_reads_its_numbers():
     assert "| `gain` | diffusion | 0.200 | 2.00 | 10× |" in md
     assert "n/a: one MIMO system" in md and "nan" not in md
     assert "within 0.3 s in 2 of 3" in md and "no thread environment variable set" in md
+
+
+def test_quick_bench_line_says_what_was_measured():
+    from eval.bench import render_bench_quick
+
+    data = {"quick": True, "machine": {"threads": {"env": {"OMP_NUM_THREADS": None}, "available_cores": 2,
+                                                   "torch_default_threads": 2}},
+            "stages": {"datagen": {"wall_seconds": 50.0}, "control": {"wall_seconds": 100.0}}}
+    md = render_bench_quick(data)
+    assert "| control | 100.0 |" in md and "took 150 s in all (over the 2-minute target)" in md
+    assert "no thread environment variable set, 2 cores" in md
+    del data["machine"]["threads"]
+    assert "thread settings not recorded" in render_bench_quick(data)
