@@ -18,7 +18,12 @@ Families (continuous-time transfer functions, DC gain ``g``):
 - ``second-order``: ``g w^2 / (s^2 + 2 z w s + w^2)``, damping ``z ~ U(0.3, 1.2)``, natural frequency
   ``w ~ U(1, 5)`` rad/s, ``g ~ U(0.5, 2)``.
 
-Gains are positive by design, so a cell's sign is the same everywhere; the DESIGN §8 remark that a start
+- ``random``: random stable SISO systems of order 1-3 with real and complex poles, DC gain of either sign
+  over a wide log-uniform range, optional feedthrough (``datagen.random_cells``, its own module; its
+  docstring defines what windows mean when D != 0).
+
+Gains of the first three families are positive by design, so a cell's sign is the same everywhere (not so in
+``random``, whose sign every gain-aware baseline reads off the plant); the DESIGN §8 remark that a start
 does not identify a gain still holds for its magnitude.
 
 Example::
@@ -58,8 +63,8 @@ __all__ = [
     "stack_cells",
 ]
 
-FAMILIES: tuple[str, ...] = ("first-order", "gain", "second-order")
-"""Cell families every SISO topology accepts."""
+FAMILIES: tuple[str, ...] = ("first-order", "gain", "second-order", "random")
+"""Cell families every SISO topology accepts (``random``: ``datagen.random_cells``, SISO topologies only)."""
 
 GAIN_RANGE: tuple[float, float] = (0.5, 2.0)
 """Range of the DC gain ``g`` of a cell."""
@@ -183,7 +188,7 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
     return np.ascontiguousarray(E[:, :n, :n]), np.ascontiguousarray(E[:, :n, n:])
 
 
-def cell_matrices(family: str, K: int, dt: float, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+def cell_matrices(family: str, K: int, dt: float, rng: np.random.Generator, options=None) -> tuple[np.ndarray, ...]:
     """``K`` random stable SISO cells of ``family``, ZOH-discretised at ``dt``, as stacked matrices.
 
     The same draws as ``cell_systems`` and ``reference_cell_systems``. The first-order families use the
@@ -197,6 +202,10 @@ def cell_matrices(family: str, K: int, dt: float, rng: np.random.Generator) -> t
     """
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if family == "random":  # cells of mixed order from datagen.random_cells (``options``: RandomCellOptions)
+        return stack_cells(cell_systems(family, K, dt, rng, options))
+    if options:
+        raise InputError(f"cell options {sorted(options)} apply to the random family only, not {family!r}")
     params = cell_parameters(family, K, rng)
     if family in ("first-order", "gain"):
         decay = np.exp(-params["p"] * dt)
@@ -207,8 +216,11 @@ def cell_matrices(family: str, K: int, dt: float, rng: np.random.Generator) -> t
     return Ad, Bd, C, D
 
 
-def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> list[control.StateSpace]:
+def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator, options=None) -> list[control.StateSpace]:
     """``K`` random stable SISO cells of ``family``, discretised with ZOH at sampling time ``dt``.
+
+    ``options`` (a ``datagen.random_cells.RandomCellOptions`` or a dict of its fields) applies to the
+    ``random`` family only, whose cells come from ``datagen.random_cells``.
 
     Returns
     -------
@@ -217,7 +229,12 @@ def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> li
     """
     import control
 
-    A, B, C, D = cell_matrices(family, K, dt, rng)
+    if family == "random":
+        from .random_cells import RandomCellOptions, random_cell_systems
+
+        opts = options if isinstance(options, RandomCellOptions) else RandomCellOptions(**(options or {}))
+        return random_cell_systems(K, dt, rng, opts)
+    A, B, C, D = cell_matrices(family, K, dt, rng, options)
     return [control.ss(A[k], B[k], C[k], D[k], dt) for k in range(K)]
 
 
@@ -230,6 +247,13 @@ def reference_cell_systems(family: str, K: int, dt: float, rng: np.random.Genera
 
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if family == "random":
+        from .random_cells import RandomCellOptions, random_cell_systems
+
+        opts = options if isinstance(options, RandomCellOptions) else RandomCellOptions(**(options or {}))
+        return random_cell_systems(K, dt, rng, opts)
+    if options:
+        raise InputError(f"cell options {sorted(options)} apply to the random family only, not {family!r}")
     params = cell_parameters(family, K, rng)
     return [control.c2d(continuous_cell(family, params, k), dt, method="zoh") for k in range(K)]
 
@@ -250,6 +274,8 @@ def mimo_matrices(family: str, n_io: int, n_states: int, dt: float, rng: np.rand
     """
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
+    if family == "random":
+        raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     if family == "second-order":
         n_states = max(2, n_states // 2 * 2)
         z, w = rng.uniform(0.3, 1.2, n_states // 2), rng.uniform(1.0, 5.0, n_states // 2)

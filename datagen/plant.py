@@ -234,6 +234,7 @@ def make_plant(
     boundary: str = "periodic",
     rescale_coupling: bool = False,
     mimo_states: int | None = None,
+    cell_options=None,
     rng=None,
 ) -> Plant:
     """Build a random stable N×N grid plant.
@@ -257,6 +258,9 @@ def make_plant(
         If the coupled grid is unstable, scale the coupling down (with a warning) instead of raising.
     mimo_states : int, optional
         State size of the ``mimo`` system (default ``min(4 N, (N/b)²)``, even).
+    cell_options : dict or RandomCellOptions, optional
+        Options of the ``random`` family (``datagen.random_cells.RandomCellOptions``: max_order, gain_range,
+        sign, feedthrough); refused for other families.
     rng : int, numpy.random.Generator or None
         Seed or generator for every random draw.
 
@@ -274,7 +278,8 @@ def make_plant(
     """
     with one_blas_thread():
         return _make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
-                           rescale_coupling=rescale_coupling, mimo_states=mimo_states, rng=rng)
+                           rescale_coupling=rescale_coupling, mimo_states=mimo_states, cell_options=cell_options,
+                           rng=rng)
 
 
 def _make_plant(
@@ -288,6 +293,7 @@ def _make_plant(
     boundary: str = "periodic",
     rescale_coupling: bool = False,
     mimo_states: int | None = None,
+    cell_options=None,
     rng=None,
 ) -> Plant:
     if topology not in TOPOLOGIES:
@@ -305,6 +311,8 @@ def _make_plant(
     rng = np.random.default_rng(rng)
     side = N // b
     coupling = DEFAULT_COUPLING[topology] if coupling is None else float(coupling)
+    if family == "random" and topology == "mimo":
+        raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     if topology == "mimo":
         n_states = mimo_states or max(2, min(4 * N, side * side) // 2 * 2)
         cells = mimo_matrices(family, side * side, int(n_states), dt, rng)
@@ -312,7 +320,7 @@ def _make_plant(
         radius = float(np.abs(np.linalg.eigvals(cells[0][0])).max())  # stable by construction
         return Plant(N=N, topology=topology, family=family, dt=dt, block=b, cells=cells, W=W, radius=radius,
                      stability=f"stable (spectral radius {radius:.4f})")
-    cells = cell_matrices(family, side * side, dt, rng)
+    cells = cell_matrices(family, side * side, dt, rng, cell_options)
     W_unit = coupling_matrix(topology, side, 1.0, rng, boundary=boundary)
     cell_A, cell_B, cell_C, _ = cells
     if topology == "independent":

@@ -39,6 +39,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
     "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
+    "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
     "bench_build": (("data/bench/bench_build.json",), "datagen.bench_build:render_bench_build"),
     "bench_quick": (("data/bench/bench_quick.json",), "eval.bench:render_bench_quick"),
 }
