@@ -53,7 +53,7 @@ def _median_time(fn, repeats: int) -> float:
 
 def run_bench(quick: bool = False) -> dict:
     """Returns ``{"rows": [...], "newcomer": {...}, "threads": {...}, "notes": [...]}`` for ``eval.bench``."""
-    from .cells import FAMILIES, reference_cell_systems
+    from .cells import reference_cell_systems
     from .plant import make_plant
     from .threads import thread_settings
     from .topology import TOPOLOGIES
@@ -61,6 +61,7 @@ def run_bench(quick: bool = False) -> dict:
     import control  # noqa: F401  (imported before timing: a one-off cost of every process)
 
     N, repeats = 32, (1 if quick else 3)
+    FAMILIES = ("first-order", "gain", "second-order")  # the fixed families (``random`` has its own builder)
     K = N * N
     ref_cells = K // 16 if quick else K  # a square number of cells (the gain family needs one)
     control_s = {}

@@ -238,22 +238,19 @@ def cell_systems(family: str, K: int, dt: float, rng: np.random.Generator, optio
     return [control.ss(A[k], B[k], C[k], D[k], dt) for k in range(K)]
 
 
-def reference_cell_systems(family: str, K: int, dt: float, rng: np.random.Generator) -> list[control.StateSpace]:
+def reference_cell_systems(family: str, K: int, dt: float, rng: np.random.Generator,
+                           options=None) -> list[control.StateSpace]:
     """The same cells as ``cell_systems``, built the slow reference way: ``control.c2d`` of each cell.
 
-    For tests and the benchmark (``datagen.bench``): one python-control system and one ``c2d`` per cell.
+    For tests and the benchmark (``datagen.bench_build``): one python-control system and one ``c2d`` per
+    cell. The ``random`` family is built by ``datagen.random_cells`` either way (``cell_systems``).
     """
     import control
 
     if family not in FAMILIES:
         raise InputError(f"unknown cell family {family!r}; choose one of {', '.join(FAMILIES)}")
     if family == "random":
-        from .random_cells import RandomCellOptions, random_cell_systems
-
-        opts = options if isinstance(options, RandomCellOptions) else RandomCellOptions(**(options or {}))
-        return random_cell_systems(K, dt, rng, opts)
-    if options:
-        raise InputError(f"cell options {sorted(options)} apply to the random family only, not {family!r}")
+        return cell_systems(family, K, dt, rng, options)
     params = cell_parameters(family, K, rng)
     return [control.c2d(continuous_cell(family, params, k), dt, method="zoh") for k in range(K)]
 
