@@ -1,4 +1,4 @@
-"""Command line of stage 2: ``python -m diffusion {train,sample} ...`` (DESIGN §4).
+"""Command line of stage 2: ``python -m diffusion {train,sample,distill} ...`` (DESIGN §4).
 
     python -m diffusion train --data data/x.h5 --mode fixed-target --preset tiny --steps 2000 --out runs/x
     python -m diffusion train --out runs/x --steps 4000 --resume
@@ -32,6 +32,7 @@ class OneLineParser(argparse.ArgumentParser):
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
                  "val_fraction", "target", "history", "seed", "device", "num_workers", "lr_warmup_steps",
                  "num_train_timesteps", "beta_schedule", "ema_decay", "grad_clip", "noisy_target_max_ratio",
+                 "noisy_target_clean_share",
                  "mixed_precision", "in_memory", "log_every", "threads")
 
 
@@ -65,6 +66,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ema-decay", type=float, help="EMA maximum decay (default 0.9999)")
     p.add_argument("--grad-clip", type=float, help="gradient norm clip (default 1.0; 0 off)")
     p.add_argument("--noisy-target-max-ratio", type=float, help="noisy-target r ~ U(0, this) (default 0.5)")
+    p.add_argument("--noisy-target-clean-share", type=float,
+                   help="noisy-target: share of samples trained with clean known channels (default 0.5)")
     p.add_argument("--tensorboard", action="store_true", help="also log to <out>/tensorboard")
     p.add_argument("--threads", type=int, help="torch threads on CPU (default: the toolkit's choice, printed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -107,10 +110,11 @@ def parse_known(spec: str) -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="python -m diffusion", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample}", parser_class=OneLineParser)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample,distill}", parser_class=OneLineParser)
     add_train_parser(sub)
-    if importlib.util.find_spec("diffusion.sample_cli") is not None:
-        importlib.import_module("diffusion.sample_cli").add_parser(sub)
+    for name in ("diffusion.sample_cli", "diffusion.distill"):
+        if importlib.util.find_spec(name) is not None:
+            importlib.import_module(name).add_parser(sub)
     return parser
 
 
