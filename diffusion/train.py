@@ -15,6 +15,7 @@ AdamW, gradient clipping, diffusers ``EMAModel``; the run directory holds the EM
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -28,6 +29,7 @@ import torch
 
 from datagen.outputs import check_output_parent
 from datagen.schema import InputError, git_commit, package_versions
+from datagen.threads import resolve_threads, torch_threads
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import TARGETS, StepBatchSampler, WindowData, load_data, stack_batch
@@ -106,10 +108,13 @@ class TrainConfig:
     """Continue the run in ``out`` from its checkpoint (see ``resume_config``)."""
     overwrite: bool = False
     """Write into an ``out`` that exists and is not empty (a run there is replaced: its files are deleted)."""
+    threads: int | None = None
+    """torch threads on CPU; None: the toolkit's choice for ``batch_size × N²`` pixels per step
+    (``datagen.threads.torch_threads_for``: one thread on a 2-core machine)."""
 
 
 RESUMABLE_CHANGES = {"steps", "checkpoint_every", "val_every", "log_every", "device", "num_workers", "in_memory",
-                     "tensorboard", "progress", "resume", "mixed_precision", "overwrite"}
+                     "tensorboard", "progress", "resume", "mixed_precision", "overwrite", "threads"}
 """Fields a resumed run may change; the others must equal those the run was started with."""
 
 
@@ -133,6 +138,7 @@ class TrainResult:
     data_wait_share: float
     seconds: float
     main_process: bool = True
+    threads: int | None = None
 
 
 def _check_types(d: dict, where: str) -> None:
@@ -206,6 +212,8 @@ def _check_config(cfg: TrainConfig) -> None:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
     if not 0 <= cfg.val_fraction < 1:
         raise InputError(f"val-fraction must be in [0, 1), got {cfg.val_fraction}")
+    if cfg.threads is not None and cfg.threads < 1:
+        raise InputError(f"threads must be >= 1, got {cfg.threads}")
     for name in ("num_workers", "val_every", "lr_warmup_steps", "grad_clip", "weight_decay", "history"):
         if getattr(cfg, name) < 0:
             raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
@@ -348,8 +356,15 @@ def _clear_run(out: Path) -> None:
 def train(cfg: TrainConfig) -> TrainResult:
     """Train (or with ``cfg.resume`` continue) a run; writes ``cfg.out`` and returns a ``TrainResult``.
 
+    On CPU the loop runs with ``cfg.threads`` torch threads (None: ``datagen.threads.torch_threads_for``
+    of the step's pixels); the previous thread count is restored afterwards.
     Raises ``InputError`` for bad input and ``NonFiniteLoss`` (an InputError) when the loss turns NaN/Inf.
     """
+    with contextlib.ExitStack() as stack:
+        return _train(cfg, stack)
+
+
+def _train(cfg: TrainConfig, stack: contextlib.ExitStack) -> TrainResult:
     from accelerate import Accelerator
     from diffusers import DDPMScheduler
     from diffusers.training_utils import EMAModel
@@ -392,6 +407,10 @@ def train(cfg: TrainConfig) -> TrainResult:
                       "for N CPU processes use: accelerate launch --multi_gpu --num_processes N", stacklevel=2)
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction,
                      seed=cfg.seed, in_memory={"auto": "auto", "yes": True, "no": False}[cfg.in_memory])
+    threads = None
+    if device.type == "cpu":
+        threads = resolve_threads(cfg.threads, cfg.batch_size * data.grid * data.grid)
+        stack.enter_context(torch_threads(threads))
     known = tuple(cfg.known) if cfg.known is not None else tuple(c for c in data.channels if c != "a")
     kmask = known_mask(data.channels, known)
     lmask = loss_mask(kmask, cfg.mode)
@@ -531,5 +550,5 @@ def train(cfg: TrainConfig) -> TrainResult:
         step_seconds_median=float(np.median(timed)) if timed else float("nan"),
         step_cpu_seconds_median=float(np.median(step_cpu[1:] or step_cpu)) if step_cpu else float("nan"),
         data_wait_share=float(np.sum(waits[1:] or waits) / max(np.sum(timed), 1e-12)) if timed else 0.0,
-        seconds=seconds0 + loop, main_process=accelerator.is_main_process,
+        seconds=seconds0 + loop, main_process=accelerator.is_main_process, threads=threads,
     )

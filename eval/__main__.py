@@ -5,7 +5,7 @@
     python -m eval study --split {validation,test} [--seeds 0 1 2] [--plants 8] --out data/results/x.json
     python -m eval render [--check]                 # README tables from committed JSON
     python -m eval reference --N 16 --out data/eval_reference_N16.json
-    python -m eval bench [--quick] [--only datagen,train,control,closedloop] [--out bench.json]
+    python -m eval bench [--quick] [--only build,datagen,train,control,closedloop] [--out bench.json]
     python -m eval serve --controller {ddpm,rls,pid,bang-bang,zero} [--model RUN] [--gain G]   # JSON lines
 """
 
@@ -152,8 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
 
     b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
-    b.add_argument("--quick", action="store_true", help="small sizes, under two minutes on 2 cores")
-    b.add_argument("--only", default=None, help="comma-separated stages: datagen,train,control,closedloop")
+    b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
+    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
     b.add_argument("--out", default=None, help="write the JSON here")
     b.set_defaults(func=_bench)
 

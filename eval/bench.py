@@ -1,8 +1,11 @@
 """``python -m eval bench``: every benchmark of DESIGN §7 in one process run, JSON plus a printed table.
 
-Each stage owns its benchmark (``datagen.bench``, ``diffusion.bench_train``, ``diffusion.bench_control``)
-and returns a dict whose ``rows`` is a list of flat dicts; this module runs them, records the machine, and
-prints one table per stage. Every stage measures its reference (python-control, a bare diffusers loop) in
+Each stage owns its benchmark (``datagen.bench_build``, ``datagen.bench``, ``diffusion.bench_train``,
+``diffusion.bench_control``, ``eval.bench_closedloop``) and returns a dict whose ``rows`` is a list of flat
+dicts; this module runs them, records the machine and its thread settings (environment variables, cores,
+torch and BLAS pools: ``machine.threads``), and prints one table per stage. Every stage runs with the
+toolkit's own thread choices (``datagen.threads``), as a user gets them with no environment variable set;
+rows with ``threads: "default"`` give the same work in torch's default thread count where that differs. Every stage measures its reference (python-control, a bare diffusers loop) in
 the same run, so the ratios are comparable even on a noisy machine.
 """
 
@@ -18,9 +21,10 @@ from pathlib import Path
 from datagen.outputs import make_parents, write_failure
 from datagen.schema import InputError, atomic_path, package_versions
 
-__all__ = ["STAGES", "machine_info", "run_all", "format_table"]
+__all__ = ["STAGES", "machine_info", "run_all", "format_table", "render_bench_quick"]
 
 STAGES = {
+    "build": "datagen.bench_build",
     "datagen": "datagen.bench",
     "train": "diffusion.bench_train",
     "control": "diffusion.bench_control",
@@ -31,8 +35,10 @@ STAGES = {
 
 def machine_info() -> dict:
     """Where the numbers were measured: CPU, cores, torch device that accelerate would pick."""
+    from datagen.threads import thread_settings
+
     info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(), "versions": package_versions()}
+            "cpu_count": os.cpu_count(), "versions": package_versions(), "threads": thread_settings()}
     try:
         import torch
 
@@ -87,9 +93,9 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         result["stages"][stage] = res
         print(f"\n== {stage} ({res['wall_seconds']:.1f} s) ==")
         print(format_table(res.get("rows", [])))
-        for key in [k for k in res if k.endswith("_rows") and res[k]]:  # e.g. control's student_rows
-            print(f"\n-- {key} --")
-            print(format_table(res[key]))
+        for key, val in res.items():  # further tables of a stage (e.g. default-environment rows)
+            if key != "rows" and isinstance(val, list) and val and all(isinstance(v, dict) for v in val):
+                print(f"-- {key} --\n{format_table(val)}")
         for note in res.get("notes", []):
             print(f"note: {note}")
     if out:
@@ -101,6 +107,25 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
         finally:
             Path(tmp).unlink(missing_ok=True)
     return result
+
+
+def render_bench_quick(data: dict) -> str:
+    """One line per stage of an ``eval bench --quick`` JSON: wall seconds and thread settings, and the total
+    against the README's two-minute promise."""
+    stages = data.get("stages", {})
+    th = data.get("machine", {}).get("threads", {})
+    env = [f"{k}={v}" for k, v in th.get("env", {}).items() if v]
+    total = sum(float(s.get("wall_seconds", 0.0)) for s in stages.values())
+    lines = ["| stage | wall s |", "|---|---|"]
+    lines += [f"| {name} | {float(s.get('wall_seconds', 0.0)):.1f} |" for name, s in stages.items()]
+    load = data.get("stages", {}).get("build", {}).get("load_average")
+    lines += ["", f"`python -m eval bench{' --quick' if data.get('quick') else ''}` took {total:.0f} s in all "
+                  f"({'within' if total <= 120 else 'over'} the 2-minute target) with "
+                  + ((f"{', '.join(env) if env else 'no thread environment variable set'}, "
+                      f"{th.get('available_cores', '?')} cores, torch's default {th.get('torch_default_threads', '?')} "
+                      f"threads") if th else "thread settings not recorded (a JSON from before the bench recorded them)")
+                  + (f", load average {load:.1f}" if load is not None else "") + "."]
+    return "\n".join(lines)
 
 
 # -- README block (``python -m eval render``, section "performance") ------------------------------------------
@@ -199,10 +224,11 @@ def render_performance(data: dict) -> str:
             spread = [r["min_ms"], ms, r["max_ms"]] if "max_ms" in r else None
             cell = (f"~{ms:,.0f}" if r["extrapolated"] else _spread_text(spread, ms, "{:,.0f}")
                     if spread else f"{ms:,.0f} (min {r['min_ms']:,.0f})" if r["repeats"] > 1 else f"{ms:,.0f}")
-            out.append(f"| {r['preset']} | {r['B']} | {r['sampler'].upper()}-{r['steps']} | {r['dtype']} | {cell} | "
+            dtype = r["dtype"] + (" (torch's default threads)" if r.get("thread_choice") == "torch default" else "")
+            out.append(f"| {r['preset']} | {r['B']} | {r['sampler'].upper()}-{r['steps']} | {dtype} | {cell} | "
                        f"{r['repeats']} | {100 * r['overhead']:+.0f}% |")
         tiny = next((r for r in rows if r["preset"] == "tiny" and r["B"] == 1 and r["sampler"] == "ddim"
-                     and r["dtype"] == "float32"), None)
+                     and r["dtype"] == "float32" and r.get("thread_choice", "toolkit") == "toolkit"), None)
         if tiny:
             spread = [tiny["min_ms"], tiny["ms_per_control_step"], tiny["max_ms"]] if "max_ms" in tiny else None
             verdict = _target(spread, tiny["ms_per_control_step"], lambda x: x <= 100.0)

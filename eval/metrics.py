@@ -30,6 +30,7 @@ __all__ = [
     "recovery_times",
     "median_recovery",
     "band_reward_after",
+    "ratio_interval",
 ]
 
 BAND_FRACTION: float = 0.05
@@ -296,3 +297,21 @@ def band_reward_after(s_after, sp_after, reach, mask=None, window: int = AFTER_S
         raise ValueError("mask selects no cell in some episode")
     per_cell = score.mean(axis=1)  # (E, N, N)
     return (per_cell * m).reshape(m.shape[0], -1).sum(axis=1) / (counts * 1.0)
+
+
+def ratio_interval(rewards, oracle_rewards, *, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of ``median(rewards) / median(oracle_rewards)`` over paired episodes.
+
+    Episode i of both arrays is the same plant, initial state and setpoints, so each resample draws the same
+    episode indices for both. Returns ``(low, high)`` at ``level`` (default 95%); NaN where the oracle's
+    resampled median is 0.
+    """
+    r = np.asarray(rewards, dtype=np.float64).ravel()
+    o = np.asarray(oracle_rewards, dtype=np.float64).ravel()
+    if r.shape != o.shape or r.size == 0:
+        raise ValueError(f"need paired, non-empty per-episode rewards, got {r.shape} and {o.shape}")
+    idx = np.random.default_rng([int(seed), 0xB007]).integers(0, r.size, (int(n_boot), r.size))
+    num, den = np.median(r[idx], axis=1), np.median(o[idx], axis=1)
+    ratios = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+    lo, hi = np.nanpercentile(ratios, [50 * (1 - level), 50 * (1 + level)])
+    return float(lo), float(hi)

@@ -53,6 +53,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "distill_bench": (("data/bench/bench_student.json",), "diffusion.distill_report:render_distill_bench"),
     "train_variants": (("data/bench/bench_train_variants.json",), "diffusion.distill_report:render_train_variants"),
     "reliability": (("data/reliability.json",), "eval.reliability:render_reliability"),
+    "bench_build": (("data/bench/bench_build.json",), "datagen.bench_build:render_bench_build"),
+    "bench_quick": (("data/bench/bench_quick.json",), "eval.bench:render_bench_quick"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 
