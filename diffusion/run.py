@@ -373,9 +373,9 @@ def _check_scheduler(run_dir: Path, scheduler) -> None:
     if c.get("beta_schedule") not in BETA_SCHEDULES:
         raise InputError(f"{where}: unknown beta_schedule {c.get('beta_schedule')!r}; schedules are "
                          f"{','.join(BETA_SCHEDULES)}")
-    if c.get("prediction_type", "epsilon") != "epsilon":
-        raise InputError(f"{where}: prediction_type {c.get('prediction_type')!r}; this toolkit trains and samples "
-                         f"epsilon prediction")
+    if c.get("prediction_type", "epsilon") not in ("epsilon", "sample"):
+        raise InputError(f"{where}: prediction_type {c.get('prediction_type')!r}; this toolkit trains epsilon "
+                         f"prediction and distils students that predict the sample (x0)")
     if not (_finite(c.get("beta_start")) and _finite(c.get("beta_end")) and 0 < c["beta_start"] < c["beta_end"] < 1):
         raise InputError(f"{where}: beta_start {c.get('beta_start')!r}, beta_end {c.get('beta_end')!r} must satisfy "
                          f"0 < beta_start < beta_end < 1")

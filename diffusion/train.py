@@ -149,6 +149,8 @@ def _check_types(d: dict, where: str) -> None:
         v, default = d[f.name], f.default
         if f.name == "known":
             ok = v is None or (isinstance(v, (list, tuple)) and all(isinstance(c, str) for c in v))
+        elif f.name == "threads":
+            ok = v is None or (isinstance(v, int) and not isinstance(v, bool))
         elif isinstance(default, bool):
             ok = isinstance(v, bool)
         elif isinstance(default, int):
