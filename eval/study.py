@@ -462,12 +462,17 @@ def render_results(doc: dict) -> str:
         lines.append(f"- ratios above 1 ({', '.join(sorted(set(beyond)))}): the one-step oracle is greedy, not "
                      f"optimal, when the setpoint moves every step.")
     lines.append("")
-    lines.append(f"Recipe: `{cfg['policy']}` policy data ({cfg['data_scenario']} setpoints, noise {cfg['noise']}, "
-                 f"{cfg['data_runs']} runs × {cfg['data_steps']} steps on {cfg['data_plants']} plants per training "
-                 f"seed), `{cfg['mode']}` `{cfg['preset']}`, channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
-                 f"steps at lr {cfg['lr']:g}, batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
-                 f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){', governor' if cfg['governor'] else ''}. "
-                 f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")
+    if cfg.get("models"):  # trained elsewhere: the data and training fields of the config were not used
+        lines.append(f"Models: {len(cfg['models'])} run folders given to the study (`--model`, one per training "
+                     f"seed); controller {cfg['sampler'].upper()}-{cfg['sampler_steps']}, {cfg['samples']} "
+                     f"sample(s). How they were made and chosen: {doc.get('recipe_choice') or 'not recorded'}.")
+    else:
+        lines.append(f"Recipe: `{cfg['policy']}` policy data ({cfg['data_scenario']} setpoints, noise {cfg['noise']}, "
+                     f"{cfg['data_runs']} runs × {cfg['data_steps']} steps on {cfg['data_plants']} plants per training "
+                     f"seed), `{cfg['mode']}` `{cfg['preset']}`, channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
+                     f"steps at lr {cfg['lr']:g}, batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
+                     f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){', governor' if cfg['governor'] else ''}. "
+                     f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")
     status = "complete" if doc.get("complete") else "INCOMPLETE (a run was cut short)"
     short = proto.get("shortfalls") or []
     lines.append(f"Run: {status}; {doc.get('seconds', 0) / 60:.0f} min wall, {doc.get('cpu_seconds', 0) / 60:.0f} "
