@@ -223,6 +223,7 @@ class Plant:
                                     outlist=[f"s[{i}]" for i in range(NN)], name=f"{self.topology}-grid")
 
 
+@one_blas_thread()
 def make_plant(
     topology: str,
     N: int,
@@ -276,26 +277,6 @@ def make_plant(
     InputError
         Unknown topology, family or boundary; N < 2; bad block; unstable coupling without rescaling.
     """
-    with one_blas_thread():
-        return _make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
-                           rescale_coupling=rescale_coupling, mimo_states=mimo_states, cell_options=cell_options,
-                           rng=rng)
-
-
-def _make_plant(
-    topology: str,
-    N: int,
-    family: str = "first-order",
-    *,
-    block: int = 1,
-    dt: float = 0.1,
-    coupling: float | None = None,
-    boundary: str = "periodic",
-    rescale_coupling: bool = False,
-    mimo_states: int | None = None,
-    cell_options=None,
-    rng=None,
-) -> Plant:
     if topology not in TOPOLOGIES:
         raise InputError(f"unknown topology {topology!r}; choose one of {', '.join(TOPOLOGIES)}")
     if family not in FAMILIES:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 import signal
-from contextlib import contextmanager
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from functools import lru_cache
 from multiprocessing import get_all_start_methods, get_context
@@ -44,28 +43,12 @@ def run_seed(seed: int, r: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed, spawn_key=(1, r))
 
 
-@contextmanager
-def _one_blas_thread() -> Iterator[None]:
-    """One BLAS thread in the block. OpenBLAS's dense products round an edge column differently with another
-    thread count, and dask workers run with one thread (its nanny sets OMP_NUM_THREADS=1) while a plain
-    process uses every core: plants and shards are computed with one thread everywhere, so the arrays are
-    the same whoever computes them."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # a dependency of scikit-learn; without it, thread counts are left alone
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
 @lru_cache(maxsize=8)
 def _cached_plant(spec: tuple, p: int) -> Plant:
     (topology, N, family, block, dt, coupling, boundary, rescale, seed, options) = spec
-    with _one_blas_thread():
-        return make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
-                          rescale_coupling=rescale, cell_options=dict(options) if options else None,
-                          rng=np.random.default_rng(plant_seed(seed, p)))
+    return make_plant(topology, N, family, block=block, dt=dt, coupling=coupling, boundary=boundary,
+                      rescale_coupling=rescale, cell_options=dict(options) if options else None,
+                      rng=np.random.default_rng(plant_seed(seed, p)))  # make_plant runs with one BLAS thread
 
 
 def build_plant(cfg: dict, p: int) -> Plant:
@@ -160,8 +143,7 @@ def make_shard(cfg: dict, k: int, start: int, stop: int, target: ShardTarget) ->
     path = os.path.join(target.folder, shard_name(k))
     if shard_is_complete(path, cfg, target.key, start, stop, target.n_x):
         return {"k": k, "start": start, "stop": stop, "bytes": os.path.getsize(path), "computed": False}
-    with _one_blas_thread():
-        shard = simulate_shard(cfg, start, stop)
+    shard = simulate_shard(cfg, start, stop)  # one BLAS thread inside
     nbytes = write_shard(target, k, shard, cfg)
     return {"k": k, "start": start, "stop": stop, "bytes": nbytes, "computed": True}
 

@@ -66,7 +66,9 @@ def one_blas_thread() -> Iterator[None]:
     """Run the block with one BLAS thread (``threadpoolctl.threadpool_limits(1, user_api="blas")``), then restore.
 
     Only BLAS pools (OpenBLAS, MKL) are limited, not OpenMP, so torch's own thread count is untouched.
-    Costs about a millisecond; use it around whole builds or shards, not single products.
+    Costs about a millisecond; use it around whole builds or shards, not single products. It also keeps the
+    arrays the same whoever computes them: OpenBLAS rounds a dense product differently with another thread
+    count, and dask workers run one thread (their nanny sets ``OMP_NUM_THREADS=1``).
     """
     try:
         from threadpoolctl import threadpool_limits
