@@ -8,6 +8,16 @@ from the eq. 4 variables ``(a_{t-1}, s_{t-1}, s_t, sp_{t+1})`` the controller is
   probe action ``+amplitude`` on the first call after ``reset``, then hands over to ``inner``, which sees the
   cell's response to the probe in its ``a_{t-1}, s_{t-1}, s_t`` (and history) channels. Used around the DDPM
   controller, whose history channels carry the identification.
+- ``GainEstimator``: a per-cell running estimate of the signed DC gain, from the stream of
+  ``(a_{t-1}, s_{t-1}, s_t)`` alone (recursive least squares on an ARX(2, 2) model, no forgetting; the
+  estimate is ``(b1 + b2) / (1 - a1 - a2)``, clipped into ``gain_range``). ``FixedGain(g)`` is the informed
+  stand-in (known gains) for tests and diagnostics.
+- ``NormalisedController(inner, estimator)``: per-cell normalisation for a model trained on normalised windows
+  (issue 18). At each call the estimator's signed gain ``g_hat`` turns the cell into a positive unit-gain one:
+  the inner controller sees ``s / g_hat`` (states, setpoint and its own history channels) and raw actions, so a
+  cell of any sign and size looks like a DC gain of about +1 and a reach of about 1. The first ``probe_steps``
+  calls apply ``+amplitude`` (the episode-start probe) while the estimator learns. Training windows are
+  normalised by the same estimator run on the training runs (``normalised_windows``), so train and test match.
 - ``RLSController``: a model-free adaptive one-step inverse (the classical self-tuning regulator). Per cell, a
   recursive-least-squares ARX model ``s_{t+1} = th . [s_t, s_{t-1}, a_t, a_{t-1}, 1]`` (forgetting factor
   ``lam``) is updated from each new observation; the action solves that model for ``sp_{t+1}``, clipped to
@@ -24,7 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ProbeController", "RLSController"]
+__all__ = ["ProbeController", "RLSController", "GainEstimator", "FixedGain", "NormalisedController",
+           "normalised_windows"]
 
 
 class ProbeController:
@@ -134,3 +145,192 @@ class RLSController:
         a = np.clip(a, -1.0, 1.0)
         self._prev = self._phi(s, s_prev, a, a_prev)
         return a.reshape(shape).astype(np.float32)
+
+
+class GainEstimator:
+    """Per-cell signed DC gain from the cell's own steps: RLS on ``s_t = a1 s_{t-1} + a2 s_{t-2} + b1 a_{t-1} + b2 a_{t-2}``.
+
+    Call ``update(s_prev, a_prev, s)`` once per step, from the episode's first call on (any array shape, one
+    estimate per element), then ``gain()``. The first equation needs ``s_{t-2}``, so it comes at the second
+    call; before it (and wherever ``1 - a1 - a2`` is not clear of 0) the estimate is the fallback
+    ``+max(|s_0|, |s_1|)``. Outputs are divided by a per-cell unit fixed at the first call (that same maximum),
+    so the estimate scales with the cell: ``gain`` of the cell ``k * s`` is ``k`` times that of ``s``, sign
+    included. ``|g_hat|`` is clipped into ``gain_range`` (the family's declared range, not the plant's).
+
+    Parameters
+    ----------
+    gain_range : (float, float)
+        Bounds of ``|g_hat|``, in output units per unit action.
+    p0 : float
+        Initial covariance scale (large: trust the data, an almost exact least-squares fit).
+    lam : float
+        Forgetting factor in (0, 1] (1: the cells are time-invariant).
+    """
+
+    def __init__(self, gain_range=(0.05, 30.0), p0: float = 1e6, lam: float = 1.0):
+        lo, hi = (float(v) for v in gain_range)
+        if not 0 < lo <= hi:
+            raise ValueError(f"gain range must be 0 < low <= high, got {gain_range}")
+        if not 0 < lam <= 1:
+            raise ValueError(f"forgetting factor must be in (0, 1], got {lam}")
+        self.gain_range, self.p0, self.lam = (lo, hi), float(p0), float(lam)
+        self.reset()
+
+    def reset(self) -> None:
+        self._theta = None
+
+    def update(self, s_prev, a_prev, s) -> None:
+        s = np.asarray(s, np.float64)
+        s_prev = np.asarray(s_prev, np.float64).reshape(s.shape)
+        a_prev = np.asarray(a_prev, np.float64).reshape(s.shape)
+        self._shape = s.shape
+        s, s_prev, a_prev = s.ravel(), s_prev.ravel(), a_prev.ravel()
+        if self._theta is None or self._theta.shape[0] != s.size:
+            M = s.size
+            self._theta = np.zeros((M, 4))
+            self._P = np.broadcast_to(self.p0 * np.eye(4), (M, 4, 4)).copy()
+            unit = np.maximum(np.abs(s), np.abs(s_prev))
+            self._unit = np.where(unit > 0, unit, 1.0)
+            self._n = 0
+        else:
+            u = self._unit
+            phi = np.stack([s_prev / u, self._s2 / u, a_prev, self._a2], axis=-1)
+            Pphi = np.einsum("mij,mj->mi", self._P, phi)
+            k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
+            err = s / u - np.einsum("mi,mi->m", self._theta, phi)
+            self._theta = self._theta + k * err[:, None]
+            self._P = (self._P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
+            self._n += 1
+        self._s2, self._a2 = s_prev, a_prev
+
+    def gain(self) -> np.ndarray:
+        """Signed estimate per cell, the shape of the last ``s``, float64, ``|g| in gain_range``."""
+        if self._theta is None:
+            raise RuntimeError("GainEstimator.gain() before any update()")
+        th = self._theta
+        den = 1.0 - th[:, 0] - th[:, 1]
+        ok = (self._n > 0) & (np.abs(den) > 1e-3)
+        g = np.where(ok, self._unit * (th[:, 2] + th[:, 3]) / np.where(ok, den, 1.0), self._unit)
+        g = np.where(np.isfinite(g) & (g != 0), g, self._unit)
+        lo, hi = self.gain_range
+        return (np.sign(g) * np.clip(np.abs(g), lo, hi)).reshape(self._shape)
+
+
+class FixedGain:
+    """Known per-cell gains (informed: for tests and diagnostics, not a plant-blind estimator)."""
+
+    def __init__(self, gain):
+        self.value = np.asarray(gain, np.float64)
+        if np.any(self.value == 0) or not np.all(np.isfinite(self.value)):
+            raise ValueError("fixed gains must be finite and non-zero")
+
+    def reset(self) -> None:
+        self._shape = None
+
+    def update(self, s_prev, a_prev, s) -> None:
+        self._shape = np.shape(s)
+
+    def gain(self) -> np.ndarray:
+        return np.broadcast_to(self.value, self._shape).astype(np.float64)
+
+
+class NormalisedController:
+    """Run ``inner`` on per-cell normalised inputs: ``s / g_hat`` with ``g_hat`` from ``estimator``.
+
+    At each call ``act(s_prev, a_prev, s, setpoint)`` the estimator is updated with ``(s_prev, a_prev, s)``;
+    the first ``probe_steps`` calls after ``reset`` return ``+amplitude``; later calls return
+    ``inner.act(s_prev / g, a_prev, s / g, setpoint / g)`` with ``g = estimator.gain()`` (signed, per cell).
+    Actions are not scaled: dividing by a signed ``g`` makes every cell one of positive gain about 1, whose
+    actions are the raw ones. A DDPM inner with history channels (``DiffusionController``, ``history`` > 0)
+    gets them from this wrapper, every past state divided by the *current* ``g`` (its buffer is refilled
+    before each call, probe calls included), which is how ``normalised_windows`` builds training windows.
+
+    Parameters
+    ----------
+    inner : controller
+        Plant-blind, trained on windows normalised by the same estimator (``normalised_windows``).
+    estimator : GainEstimator, FixedGain or anything with ``reset``, ``update`` and ``gain``
+        Default ``GainEstimator()``.
+    probe_steps : int >= 0
+        Calls answered with the probe before ``inner`` takes over.
+    amplitude : float
+        Probe action, non-zero, in [-1, 1].
+    """
+
+    def __init__(self, inner, estimator=None, probe_steps: int = 1, amplitude: float = 0.5, name: str | None = None):
+        if int(probe_steps) < 0:
+            raise ValueError(f"probe steps must be >= 0, got {probe_steps}")
+        if not -1.0 <= amplitude <= 1.0 or amplitude == 0:
+            raise ValueError(f"probe amplitude must be non-zero and in [-1, 1], got {amplitude}")
+        self.inner = inner
+        self.estimator = estimator if estimator is not None else GainEstimator()
+        self.probe_steps, self.amplitude = int(probe_steps), float(amplitude)
+        self.history = int(getattr(inner, "history", 0) or 0)
+        self.name = name or f"normalised+{getattr(inner, 'name', type(inner).__name__)}"
+        self.reset()
+
+    def reset(self, batch: int | None = None) -> None:
+        self.estimator.reset()
+        self._calls = 0
+        self._past: list[tuple[np.ndarray, np.ndarray]] = []  # raw (s_prev, a_prev) of earlier calls
+        if callable(getattr(self.inner, "reset", None)):
+            self.inner.reset(batch)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        self._calls += 1
+        self.estimator.update(s_prev, a_prev, s)
+        raw = (np.asarray(s_prev, np.float64), np.asarray(a_prev, np.float32))
+        past = self._past
+        self._past = (past + [raw])[-max(self.history, 1):]
+        if self._calls <= self.probe_steps:
+            return np.full(np.shape(s), self.amplitude, dtype=np.float32)
+        g = self.estimator.gain()
+        if self.history and hasattr(self.inner, "_past"):
+            # the DDPM's history buffer, newest last, in the current units (DiffusionController.window)
+            self.inner._past = [((ps / g).astype(np.float32), pa) for ps, pa in past[-self.history:]]
+        f = lambda x: (np.asarray(x, np.float64) / g).astype(np.float32)  # noqa: E731
+        return self.inner.act(f(s_prev), np.asarray(a_prev, np.float32), f(s), f(setpoint))
+
+
+def normalised_windows(states, actions, history: int, estimator=None, gain=None):
+    """Training runs in the units ``NormalisedController`` feeds its inner model: one short run per window.
+
+    Parameters
+    ----------
+    states : (R, T+1, N, N) array, actions : (R, T, N, N) array
+        Raw runs (a dataset's ``states`` / ``actions``; ``a_0`` is the episode-start step).
+    history : int
+        History steps H of the model to train.
+    estimator : GainEstimator, optional
+        Run along each run exactly as the controller runs it (``update(s_{t-1}, a_{t-1}, s_t)`` at t = 1 …);
+        the window at step t is divided by its estimate after step t.
+    gain : (R, N, N) array, optional
+        Known gains instead of an estimator (informed; one unit per run and cell).
+
+    Returns
+    -------
+    states (R', H+3, N, N), actions (R', H+2, N, N) float32: R' = R (T - 1 - H) short runs, each holding
+    ``s_{t-1-H} … s_{t+1}`` and ``a_{t-1-H} … a_t`` of one window at step t = 1+H … T-1, states divided by
+    that window's unit; a dataset of them has exactly one window per run (``diffusion.data``).
+    """
+    S = np.asarray(states, np.float64)
+    A = np.asarray(actions, np.float64)
+    R, T1 = S.shape[:2]
+    T, H = T1 - 1, int(history)
+    if (estimator is None) == (gain is None):
+        raise ValueError("give exactly one of estimator and gain")
+    if gain is not None:
+        units = np.broadcast_to(np.asarray(gain, np.float64)[:, None], S.shape)
+    else:
+        units = np.empty_like(S)
+        estimator.reset()
+        for t in range(1, T):
+            estimator.update(S[:, t - 1], A[:, t - 1], S[:, t])
+            units[:, t] = estimator.gain()
+    ts = np.arange(1 + H, T)
+    out_s = np.empty((R, len(ts), H + 3) + S.shape[2:], np.float32)
+    out_a = np.empty((R, len(ts), H + 2) + S.shape[2:], np.float32)
+    for j, t in enumerate(ts):
+        out_s[:, j] = S[:, t - 1 - H:t + 2] / units[:, t][:, None]
+        out_a[:, j] = A[:, t - 1 - H:t + 1]
+    return out_s.reshape((-1,) + out_s.shape[2:]), out_a.reshape((-1,) + out_a.shape[2:])

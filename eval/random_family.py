@@ -42,7 +42,18 @@ def render_random_family(data: dict) -> str:
         if rls:
             above = [c for c in cols if scen[c][_DDPM]["mean"] >= scen[c][rls]["mean"]]
             reads.append(f"DDPM at least as good as the model-free RLS baseline in {len(above)} of {len(cols)}.")
-    setting = (f"{prot['split']} split (plant seed {prot['plant_seed']}, episode seed {prot['episode_seed']}), "
+    if _DDPM in names and pid:
+        target = [c for c in ("zero", "constant", "varying") if c in cols]
+        ok = len(target) == 3 and prot["split"] == "test" and all(
+            scen[c][_DDPM]["ratio"] >= 0.9 and scen[c][_DDPM]["mean"] >= scen[c][pid]["mean"] for c in target)
+        reads.append(f"Issue 18's target (>= 0.9x oracle and >= PID in zero, constant and varying, test split): "
+                     f"{'met' if ok else 'not met'}.")
+    norm = data.get("setting", {}).get("normalisation", {}).get("norm", "none")
+    split = prot["split"] if prot["split"] == "test" else f"{prot['split'].upper()} (not test)"
+    setting = (f"{split} split (plant seed {prot['plant_seed']}, episode seed {prot['episode_seed']}), "
                f"{prot['plants']} plants x {prot['episodes']} episodes, T = {prot['T']}, "
-               f"{prot['training_seeds']} DDPM training seeds.")
+               f"{prot['training_seeds']} DDPM training seeds; per-cell normalisation: {norm}.")
+    short = [s for s in prot.get("not_met", []) if "plants x" in s or "training seed" in s]
+    if short:
+        setting += " Below the protocol: " + "; ".join(short) + "."
     return "\n".join(lines) + "\n\n" + setting + " " + " ".join(reads) + "\n"

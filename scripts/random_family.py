@@ -2,18 +2,31 @@
 the one-step oracle, PID / bang-bang given the gain's sign and the model-free RLS baseline, on held-out cells.
 
     export OMP_NUM_THREADS=1
-    nice -n 10 python scripts/random_family.py --seeds 0 1 2 --steps 600      # ~14 CPU-min
-    python -c "import json; from eval.random_family import render_random_family as r; \\
-               print(r(json.load(open('data/results/random_family.json'))))"
+    nice -n 10 python scripts/random_family.py --split validation --seeds 0 --plants 4 --episodes 8 \\
+        --out runs/random_family/validation.json                                  # choose the recipe here
+    nice -n 10 python scripts/random_family.py --split test --seeds 0 1 2         # then report it
+    python -m eval render                    # README block ``random_family`` (eval.random_family)
 
 Declared setting (affordable on 2 shared cores): N = 8, independent topology, ``random`` family (order <= 3,
 |gain| log-uniform 0.07-20, mixed sign, feedthrough share 1/6, dt 0.1); data = the ``setpoint`` policy
 (oracle + noise 0.3, varying setpoints; 512 runs x 50 steps on 16 training plants, seed 0); tiny preset,
 ``fixed-target``, hindsight ``s_next`` target, history 2, ``--steps`` training steps at lr 1e-3, one model per
-training seed; controller DDIM-10, 1 sample, the episode-start probe (``eval.adaptive.ProbeController``).
-Test split of issue 11: held-out plants seed 2, episode seed 2, T = 50. PID gains are tuned on training
-plants (``eval.tuning.tune_pid``, validation protocol: training-plant seed 1); PID and bang-bang read the sign
-(and PID the reach) of each cell's gain off the plant; the DDPM and RLS read nothing.
+training seed; controller DDIM-10, ``--samples`` samples.
+
+``--norm`` (issue 18's per-cell normalisation, ``eval.adaptive``):
+
+- ``estimator`` (default): the model is trained on windows normalised by ``GainEstimator`` run along each
+  training run (``normalised_windows``: states divided by the running estimate of the cell's signed DC gain,
+  one short run per window), and controls through ``NormalisedController`` (the same estimator, from the
+  cell's own ``(a_{t-1}, s_{t-1}, s_t)``; ``--probe-steps`` probe calls of +0.5 first). No plant knowledge.
+- ``true``: trained on windows divided by the true DC gains; controlled with the *estimator* (so still
+  plant-blind at test time; the train/test mismatch is what this variant measures).
+- ``none``: raw windows, the episode-start probe (``ProbeController``): the earlier recipe.
+
+``--split validation`` (plant seed 1, episode seed 1) is where variants are compared; ``--split test``
+(plant seed 2, episode seed 2) is what the README reports (issue 11's protocol). PID gains are tuned on
+training plants (``eval.tuning.tune_pid``, training-plant seed 1); PID and bang-bang read the sign (and PID the
+reach) of each cell's gain off the plant; the DDPM and RLS read nothing.
 """
 
 from __future__ import annotations
@@ -33,7 +46,10 @@ DATA = dict(topology="independent", grid=8, family="random", runs=512, plants=16
             scenario="varying", noise=0.3, dt=0.1, max_order=3, gain_range=(0.07, 20.0), sign="mixed",
             feedthrough=1 / 6)
 TRAIN = dict(mode="fixed-target", preset="tiny", lr=1e-3, batch_size=64, target="s_next", history=2)
-TEST_SEED = 2
+DISTILL = dict(pool=1024, teacher_steps=10, teacher_samples=5)
+SPLITS = {"validation": 1, "test": 2}
+NORMS = ("estimator", "true", "none")
+DDPM = "ddpm (no plant knowledge)"
 
 
 def bootstrap(per_seed: list[np.ndarray], oracle: list[np.ndarray], n: int = 1000, seed: int = 0) -> dict:
@@ -58,14 +74,71 @@ def bootstrap(per_seed: list[np.ndarray], oracle: list[np.ndarray], n: int = 100
             "per_seed": [float(np.median(b)) for b in per_seed]}
 
 
+def cell_gains(f) -> np.ndarray:
+    """True DC gain of every cell of every run of an open dataset file (independent grids), (R, N, N)."""
+    gains = []
+    for p in range(len(f["plants"])):
+        g = f[f"plants/{p}"]
+        A, B, C = g["cell_A"][...], g["cell_B"][...], g["cell_C"][...]
+        gains.append(np.einsum("kij,kjl->kil", C, np.linalg.solve(np.eye(A.shape[1]) - A, B))[:, 0, 0])
+    N = f["states"].shape[-1]
+    return np.stack(gains)[f["run_plant"][...]].reshape(-1, N, N)
+
+
+def write_normalised(src: Path, dst: Path, norm: str, history: int) -> dict:
+    """A dataset of normalised windows (``eval.adaptive.normalised_windows``) for ``diffusion.train``."""
+    import h5py
+
+    from datagen.schema import atomic_path
+    from eval.adaptive import GainEstimator, normalised_windows
+
+    with h5py.File(src, "r") as f:
+        S, A, attrs = f["states"][...], f["actions"][...], dict(f.attrs)
+        gain = cell_gains(f)
+    if norm == "true":
+        s, a = normalised_windows(S, A, history, gain=gain)
+    else:
+        s, a = normalised_windows(S, A, history, estimator=GainEstimator())
+    w = np.stack([s[:, :-2], a[:, :-1], s[:, 1:-1], a[:, 1:], s[:, 2:]], axis=2)
+    tmp = atomic_path(dst)
+    with h5py.File(tmp, "w") as f:
+        f.attrs.update(attrs)
+        f.attrs["T"] = a.shape[1]
+        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": src.name})
+        f.create_dataset("states", data=s)
+        f.create_dataset("actions", data=a)
+        f.create_dataset("windows", data=w.reshape((-1,) + w.shape[2:]))
+    os.replace(tmp, dst)
+    # how far the estimator's units are from the true gains on the training runs (the train/test gap of "true")
+    from eval.adaptive import GainEstimator as _G
+
+    est, ratio = _G(), []
+    for t in range(1, A.shape[1]):
+        est.update(S[:, t - 1], A[:, t - 1], S[:, t])
+        ratio.append(est.gain() / gain)
+    ratio = np.stack(ratio, axis=1)  # (R, T-1, N, N), estimate / truth after step t = 1 ...
+    return {"estimate_over_true_gain_on_training_runs": {
+        f"t={t}": {"sign_right": float(np.mean(ratio[:, t - 1] > 0)),
+                   "within_1.5x": float(np.mean((ratio[:, t - 1] > 1 / 1.5) & (ratio[:, t - 1] < 1.5)))}
+        for t in (2, 3, 5, 10, 20, 49)}}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default=str(ROOT / "data/results/random_family.json"))
     p.add_argument("--work", default=str(ROOT / "runs/random_family"))
+    p.add_argument("--split", choices=sorted(SPLITS), default="test")
+    p.add_argument("--norm", choices=NORMS, default="estimator")
+    p.add_argument("--probe-steps", type=int, default=1)
+    p.add_argument("--samples", type=int, default=1)
+    p.add_argument("--governor", action="store_true")
+    p.add_argument("--distill", type=int, default=0, metavar="STEPS",
+                   help="control with a one-pass student distilled for STEPS steps from each DDPM (0: the DDPM)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=600, help="training steps per model")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
     args = p.parse_args(argv)
 
     import torch
@@ -74,78 +147,117 @@ def main(argv=None) -> int:
     from datagen.schema import atomic_path, provenance
     from diffusion import DiffusionController
     from diffusion.train import TrainConfig, train
-    from eval.adaptive import ProbeController, RLSController
+    from eval.adaptive import GainEstimator, NormalisedController, ProbeController, RLSController
     from eval.baselines import BangBangController, OracleController, ZeroController
     from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
     from eval.tuning import tune_pid
 
     torch.set_num_threads(1)
-    # provenance taken now, at the start: the commit whose code this run imported
-    prov = provenance(0, {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds})
+    t_start, c_start = time.perf_counter(), time.process_time()
+    settings = {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds, "norm": args.norm,
+                "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
+                "split": args.split, "distill": args.distill}
+    prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
     log = lambda m: print(f"[{time.perf_counter() - t_start:6.0f} s] {m}", flush=True)  # noqa: E731
 
     data = work / "train.h5"
     if not data.exists():
-        generate(GenerateConfig(out=str(data), seed=0, overwrite=True, **DATA))
-    log(f"data {data}")
+        generate(GenerateConfig(out=str(data), seed=0, overwrite=True, single_file=True, **DATA))
+    estimator_check = None
+    if args.norm != "none":
+        train_data = work / f"train_{args.norm}_h{TRAIN['history']}.h5"
+        estimator_check = write_normalised(data, train_data, args.norm, TRAIN["history"]) if not train_data.exists() \
+            else None
+    else:
+        train_data = data
+    log(f"data {train_data}")
     runs = []
     for s in args.seeds:
-        out = work / f"ddpm_seed{s}"
+        out = work / f"ddpm_{args.norm}_steps{args.steps}_seed{s}"
         if not (out / "run.json").exists():
-            train(TrainConfig(data=str(data), out=str(out), seed=s, steps=args.steps, val_every=max(1, args.steps // 4),
+            train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**9,
                               checkpoint_every=10**9, progress=False, device="cpu", **TRAIN))
+        if args.distill:
+            from diffusion.distill import DistillConfig, distill
+
+            student = out.parent / f"{out.name}_student{args.distill}"
+            if not (student / "run.json").exists():
+                distill(DistillConfig(model=str(out), data=str(train_data), out=str(student), steps=args.distill,
+                                      lr=1e-3, pool=DISTILL["pool"], teacher_steps=DISTILL["teacher_steps"],
+                                      teacher_samples=DISTILL["teacher_samples"], seed=s,
+                                      checkpoint_every=10**9, val_every=10**9, progress=False, device="cpu"))
+            out = student
         runs.append(out)
         log(f"trained {out}")
     pid = tune_pid("random", "independent", 8, seed=1, plant_kwargs={"cell_options": CELL_OPTIONS})
     log(f"pid tuned {pid.params} (training plants, score {pid.score:.3f})")
 
-    plants = heldout_plants("independent", 8, "random", n=args.plants, seed=TEST_SEED, cell_options=CELL_OPTIONS)
-    cfg = ClosedLoopConfig(episodes=args.episodes, T=50, seed=TEST_SEED)
+    seed = SPLITS[args.split]
+    plants = heldout_plants("independent", 8, "random", n=args.plants, seed=seed, cell_options=CELL_OPTIONS)
+    cfg = ClosedLoopConfig(episodes=args.episodes, T=50, seed=seed)
     baselines = {"zero": ZeroController(), "bang-bang (sign given)": BangBangController(),
                  "pid (sign, reach given)": pid.controller(), "rls (model-free)": RLSController(),
                  "oracle": OracleController()}
     base = compare(baselines, plants, cfg, progress=log)
     ddpm = []
     for s, run in zip(args.seeds, runs):
-        ctl = ProbeController(DiffusionController.from_pretrained(run, sampler="ddim", steps=10, samples=1, seed=s),
-                              amplitude=0.5, name="ddpm")
+        sampling = {} if args.distill else {"sampler": "ddim", "steps": 10, "samples": args.samples}
+        inner = DiffusionController.from_pretrained(run, seed=s, governor=args.governor, **sampling)
+        if args.norm == "none":
+            ctl = ProbeController(inner, amplitude=0.5, steps=args.probe_steps, name="ddpm")
+        else:
+            ctl = NormalisedController(inner, GainEstimator(), probe_steps=args.probe_steps, name="ddpm")
         ddpm.append(compare({"ddpm": ctl, "oracle": OracleController()}, plants, cfg, progress=log))
 
     scen = {}
     for sc in cfg.scenarios:
         orc = base.results[sc]["oracle"].band
-        rows = {"ddpm (no plant knowledge)": bootstrap([c.results[sc]["ddpm"].band for c in ddpm],
-                                                       [c.results[sc]["oracle"].band for c in ddpm])}
+        rows = {DDPM: bootstrap([c.results[sc]["ddpm"].band for c in ddpm],
+                                [c.results[sc]["oracle"].band for c in ddpm])}
         for name in baselines:
             rows[name] = bootstrap([base.results[sc][name].band], [orc])
         scen[sc] = rows
+    short = []
+    if args.plants < 8 or args.episodes < 16:
+        short.append(f"{args.plants} plants x {args.episodes} episodes (protocol: >= 8 x 16), for the CPU budget")
+    if len(args.seeds) < 3:
+        short.append(f"only {len(args.seeds)} training seed(s) (protocol: >= 3), for the CPU budget")
     result = {
         "section": "random_family",
         "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()},
                     "train": dict(TRAIN, steps=args.steps), "seeds": args.seeds,
-                    "controller": {"sampler": "ddim", "steps": 10, "samples": 1, "probe": 0.5},
+                    "normalisation": {"norm": args.norm, "estimator": "eval.adaptive.GainEstimator()",
+                                      "controller": ("eval.adaptive.NormalisedController" if args.norm != "none"
+                                                     else "eval.adaptive.ProbeController"),
+                                      "training_windows": ("eval.adaptive.normalised_windows"
+                                                           if args.norm != "none" else "raw")},
+                    "controller": ({"sampler": "ddim", "steps": 10, "samples": args.samples} if not args.distill else
+                                   {"student": "one pass (diffusion.distill)", "distill_steps": args.distill, "lr": 1e-3,
+                                    **DISTILL})
+                                  | {"probe": 0.5, "probe_steps": args.probe_steps, "governor": args.governor},
                     "pid": pid.to_dict()},
+        "estimator_check": estimator_check,
         "protocol": {
-            "split": "test", "plant_seed": TEST_SEED, "episode_seed": TEST_SEED, "plants": args.plants,
+            "split": args.split, "plant_seed": seed, "episode_seed": seed, "plants": args.plants,
             "episodes": args.episodes, "T": 50, "training_seeds": len(args.seeds),
             "statistic": "mean over training seeds of the median band reward (eq. 8, 0.1 outside the band); "
                          "ratio to the one-step oracle's median on the same episodes; 95% bootstrap over episodes",
-            "met": [f"test split (plant seed {TEST_SEED}, episode seed {TEST_SEED})",
-                    f"{args.plants} held-out plants x {args.episodes} episodes, T = 50",
-                    f"{len(args.seeds)} training seeds of the DDPM (baselines are deterministic: one run)"],
-            "not_met": ["recipe chosen without a validation sweep (one affordable recipe, declared in advance)",
-                        "tiny preset, short training and 1 DDIM-10 sample: an affordable setting, not a tuned one"]
-                       + ([f"only {len(args.seeds)} training seeds (protocol: >= 3), for the CPU budget"]
-                          if len(args.seeds) < 3 else []),
+            "recipe_choice": args.recipe_note or "not stated",
+            "met": [f"{args.split} split (plant seed {seed}, episode seed {seed})"]
+                   + ([f"{args.plants} held-out plants x {args.episodes} episodes, T = 50"] if not short else [])
+                   + ([f"{len(args.seeds)} training seeds of the DDPM (baselines are deterministic: one run)"]
+                      if len(args.seeds) >= 3 else []),
+            "not_met": short + ["tiny preset, short training: an affordable setting, not a tuned one"],
         },
         "scenarios": scen,
         "seconds": time.perf_counter() - t_start,
+        "cpu_seconds": time.process_time() - c_start,
         **prov,
     }
     out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = atomic_path(out)
     tmp.write_text(json.dumps(result, indent=1) + "\n")
     os.replace(tmp, out)

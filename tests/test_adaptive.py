@@ -64,3 +64,148 @@ def test_render_random_family_reads_the_committed_json():
         for name, v in rows.items():
             assert f"| {name} |" in md and f"{v['mean']:.3f} ({v['ratio']:.2f}" in md
     assert data["protocol"]["split"] == "test" and "git_commit" in data and "versions" in data
+
+
+# -- per-cell normalisation (issue 18: NormalisedController, GainEstimator, normalised_windows) ---------------
+
+
+def _random_ddpm_run(path, history=2):
+    """A run folder with random tiny-preset weights and history channels (what it computes is irrelevant)."""
+    import torch
+    from diffusers import DDPMScheduler
+
+    from diffusion.data import channel_names
+    from diffusion.presets import make_unet
+    from diffusion.run import save_run
+
+    channels = channel_names(history)
+    torch.manual_seed(0)
+    unet = make_unet("tiny", len(channels), 8)
+    meta = {"mode": "fixed-target", "channels": list(channels), "known": [c for c in channels if c != "a"],
+            "grid": 8, "preset": "tiny", "norm": {"mean": [0.0] * len(channels), "std": [0.5] * len(channels)},
+            "target": "s_next", "noisy_target_max_ratio": 0.5, "step_p95": 0.05, "history": history, "seed": 0,
+            "step": 0, "config": {}, "versions": {}}
+    return save_run(path, unet, DDPMScheduler(num_train_timesteps=50, beta_end=0.2), meta)
+
+
+def _stream(steps=6, B=2, seed=0):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(0, 0.4, (steps + 1, B, 8, 8)).cumsum(0).astype(np.float32)
+    a = rng.uniform(-1, 1, (steps, B, 8, 8)).astype(np.float32)
+    sp = rng.normal(0, 0.4, (B, 8, 8)).astype(np.float32)
+    return s, a, sp
+
+
+def test_normalised_path_on_a_unit_gain_cell_is_the_inner_controller(tmp_path):
+    """Gain +1: the wrapper (history refilled from its own buffer) gives the DDPM's own actions to 1e-6."""
+    from diffusion import DiffusionController
+    from eval.adaptive import FixedGain, NormalisedController
+
+    run = _random_ddpm_run(tmp_path / "h2")
+    plain = DiffusionController.from_pretrained(run, steps=3, seed=4)
+    wrapped = NormalisedController(DiffusionController.from_pretrained(run, steps=3, seed=4), FixedGain(1.0),
+                                   probe_steps=0)
+    s, a, sp = _stream()
+    plain.reset(2), wrapped.reset(2)
+    for t in range(1, 6):
+        a1 = plain.act(s[t - 1], a[t - 1], s[t], sp)
+        a2 = wrapped.act(s[t - 1], a[t - 1], s[t], sp)
+        np.testing.assert_allclose(a2, a1, atol=1e-6)
+    assert np.abs(a1).max() > 0.05  # the actions are not trivially zero
+
+
+class _Linear:
+    """Toy plant-blind inner controller: the one-step inverse of a unit-gain cell, ``clip(2 (sp - s))``."""
+
+    history = 0
+
+    def act(self, s_prev, a_prev, s, sp):
+        return np.clip(2.0 * (sp - s), -1, 1).astype(np.float32)
+
+
+def test_sign_flip_of_the_plant_flips_the_action():
+    """Same observations, gain -g instead of +g: the action is the negative one; mirrored outputs and
+    setpoints with the estimator (it sees -s): the same actions, since the estimate flips with the cell."""
+    from eval.adaptive import FixedGain, GainEstimator, NormalisedController
+
+    s, a, sp = _stream(seed=1)
+    g = np.random.default_rng(2).uniform(0.1, 10, (2, 8, 8))
+    pos, neg = (NormalisedController(_Linear(), FixedGain(k * g), probe_steps=0) for k in (1, -1))
+    for t in range(1, 6):
+        ap, an = pos.act(s[t - 1], a[t - 1], s[t], sp), neg.act(s[t - 1], a[t - 1], s[t], sp)
+        np.testing.assert_allclose(an, -ap, atol=1e-6)
+    assert np.abs(ap).max() > 0.1
+    one, mirror = NormalisedController(_Linear()), NormalisedController(_Linear())
+    for t in range(1, 6):
+        a1 = one.act(s[t - 1], a[t - 1], s[t], sp)
+        a2 = mirror.act(-s[t - 1], a[t - 1], -s[t], -sp)
+        np.testing.assert_allclose(a2, a1, atol=1e-5)
+    assert np.any(a1 != 0.5)  # past the probe
+
+
+def test_gain_estimator_recovers_the_dc_gain_of_random_cells_against_python_control():
+    """Order <= 2 cells are exactly ARX(2, 2): after 20 steps of random actions the estimate is python-control's
+    DC gain (sign and size, |g| from 0.07 to 20) to 1e-4 relative; and it scales with the outputs."""
+    import control
+
+    from datagen.random_cells import RandomCellOptions, random_cell_systems
+    from eval.adaptive import GainEstimator
+
+    opts = RandomCellOptions(max_order=2, gain_range=(0.07, 20.0), sign="mixed")
+    systems = random_cell_systems(32, 0.1, np.random.default_rng(3), opts)
+    g = np.array([float(np.squeeze(control.dcgain(sys))) for sys in systems])
+    rng = np.random.default_rng(4)
+    u = rng.uniform(-1, 1, (32, 25))
+    u[:, 0] = 0.0
+    # each cell starts at rest at the steady state of the constant action 0.3 (as plant.reset does): from zero
+    # state, the response to u - 0.3 plus the steady output g * 0.3
+    y = np.stack([control.forced_response(sys, U=u[k] - 0.3).outputs for k, sys in enumerate(systems)])
+    y = y + (g * 0.3)[:, None]
+    for k_scale in (1.0, -50.0):
+        est = GainEstimator(gain_range=(1e-3, 1e3), p0=1e10)
+        for t in range(1, 25):
+            est.update(k_scale * y[:, t - 1], u[:, t - 1], k_scale * y[:, t])
+        np.testing.assert_allclose(est.gain(), k_scale * g, rtol=1e-4)
+    assert (g < 0).any() and (g > 0).any() and np.abs(g).max() / np.abs(g).min() > 10
+
+
+def test_training_windows_are_the_windows_the_controller_feeds_its_model():
+    """``normalised_windows`` (training) and ``NormalisedController`` (closed loop) give the inner model the
+    same normalised channels, history included, on the same run."""
+    from eval.adaptive import GainEstimator, NormalisedController, normalised_windows
+
+    H = 2
+    s, a, _ = _stream(steps=8, B=3, seed=5)
+    S, A = s.transpose(1, 0, 2, 3), a.transpose(1, 0, 2, 3)  # (R, T+1, N, N), (R, T, N, N)
+    ws, wa = normalised_windows(S, A, H, estimator=GainEstimator())
+    per_run = 8 - 1 - H
+
+    class Recorder:
+        history = H
+
+        def __init__(self):
+            self._past, self.seen = [], []
+
+        def reset(self, batch=None):
+            self._past = []
+
+        def act(self, s_prev, a_prev, s_, sp):
+            self.seen.append((s_prev, a_prev, s_, sp, list(self._past)))
+            return np.zeros_like(s_)
+
+    rec = Recorder()
+    ctl = NormalisedController(rec, GainEstimator(), probe_steps=1)
+    ctl.reset(3)
+    for t in range(1, 8):
+        ctl.act(s[t - 1], a[t - 1], s[t], s[t + 1])  # setpoint = the hindsight target s_{t+1}
+    for j, t in enumerate(range(1 + H, 8)):
+        s_prev, a_prev, s_t, sp, past = rec.seen[t - 2]  # call t; the first (probe) call never reaches it
+        w_s, w_a = ws[np.arange(3) * per_run + j], wa[np.arange(3) * per_run + j]  # s_{t-3} ... s_{t+1}
+        np.testing.assert_allclose(s_prev, w_s[:, H], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(s_t, w_s[:, H + 1], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(sp, w_s[:, H + 2], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(a_prev, w_a[:, H], atol=1e-7)
+        for k in range(2, H + 2):  # history channel k: s_{t-k}, a_{t-k}, newest last in the buffer
+            ps, pa = past[-(k - 1)]
+            np.testing.assert_allclose(ps, w_s[:, H + 1 - k], rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(pa, w_a[:, H + 1 - k], atol=1e-7)
