@@ -255,9 +255,17 @@ class NormalisedController:
         Calls answered with the probe before ``inner`` takes over.
     amplitude : float
         Probe action, non-zero, in [-1, 1].
+    step_limit : float, optional
+        Reference governor in normalised units (DESIGN §8): the inner controller is asked for
+        ``s' + clip(sp' - s', -step_limit, step_limit)``, a step toward the setpoint it can take in one step
+        (``DiffusionController(governor=True)`` does the same with the training data's ``step_p95``).
     """
 
-    def __init__(self, inner, estimator=None, probe_steps: int = 1, amplitude: float = 0.5, name: str | None = None):
+    def __init__(self, inner, estimator=None, probe_steps: int = 1, amplitude: float = 0.5, name: str | None = None,
+                 step_limit: float | None = None):
+        if step_limit is not None and not step_limit > 0:
+            raise ValueError(f"step limit must be > 0, got {step_limit}")
+        self.step_limit = None if step_limit is None else float(step_limit)
         if int(probe_steps) < 0:
             raise ValueError(f"probe steps must be >= 0, got {probe_steps}")
         if not -1.0 <= amplitude <= 1.0 or amplitude == 0:
@@ -289,7 +297,10 @@ class NormalisedController:
             # the DDPM's history buffer, newest last, in the current units (DiffusionController.window)
             self.inner._past = [((ps / g).astype(np.float32), pa) for ps, pa in past[-self.history:]]
         f = lambda x: (np.asarray(x, np.float64) / g).astype(np.float32)  # noqa: E731
-        return self.inner.act(f(s_prev), np.asarray(a_prev, np.float32), f(s), f(setpoint))
+        s_n, sp_n = f(s), f(setpoint)
+        if self.step_limit is not None:
+            sp_n = s_n + np.clip(sp_n - s_n, -self.step_limit, self.step_limit)
+        return self.inner.act(f(s_prev), np.asarray(a_prev, np.float32), s_n, sp_n)
 
 
 def normalised_windows(states, actions, history: int, estimator=None, gain=None):

@@ -57,3 +57,24 @@ def render_random_family(data: dict) -> str:
     if short:
         setting += " Below the protocol: " + "; ".join(short) + "."
     return "\n".join(lines) + "\n\n" + setting + " " + " ".join(reads) + "\n"
+
+
+def render_random_family_validation(data: dict) -> str:
+    """Markdown table of the validation sweep (``data/results/random_family_validation.json``): variant, what
+    it is, episodes, and the ratio to the oracle per scenario; one line naming the best plant-blind variant."""
+    rows = data["rows"]
+    cols = list(rows[0]["ratio_to_oracle"])
+    lines = [f"| variant | what | size | {' | '.join(cols)} |", "|---|---|---|" + "---|" * len(cols)]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {r['what']} | {r['size']} | "
+                     + " | ".join(f"{r['ratio_to_oracle'][c]:.2f}" for c in cols) + " |")
+    blind = [r for r in rows if "TRUE" not in r["what"] and not r["variant"].startswith("rls")]
+    best = max(blind, key=lambda r: sum(r["ratio_to_oracle"].values()))
+    hit = [c for c in cols if best["ratio_to_oracle"][c] >= 0.9]
+    sp = data["split"]
+    return ("\n".join(lines) + f"\n\n{sp['name']} split (plant seed {sp['plant_seed']}, episode seed "
+            f"{sp['episode_seed']}), one training seed: not test results. Best plant-blind DDPM variant: "
+            f"{best['variant']} (mean ratio {sum(best['ratio_to_oracle'].values()) / len(cols):.2f}), >= 0.9x "
+            f"the oracle in {len(hit)} of {len(cols)} scenarios."
+            + (f" Chosen: {data['chosen']['variant']} ({data['chosen']['why']})." if data.get("chosen") else "")
+            + "\n")

@@ -41,6 +41,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
     "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
+    "random_family_validation": (("data/results/random_family_validation.json",),
+                                 "eval.random_family:render_random_family_validation"),
     "issue12_large_test": (("data/results/issue12_large_test.json",), "eval.render_issue12:render_issue12"),
     "issue12_n8_test": (("data/results/issue12_n8_test.json",), "eval.render_issue12:render_issue12"),
     "issue12_n8_regression_unet_test": (("data/results/issue12_n8_regression_unet_test.json",), "eval.render_issue12:render_issue12"),

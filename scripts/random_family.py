@@ -177,7 +177,7 @@ def main(argv=None) -> int:
     for s in args.seeds:
         out = work / f"ddpm_{args.norm}_steps{args.steps}_seed{s}"
         if not (out / "run.json").exists():
-            train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**9,
+            train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**6,
                               checkpoint_every=10**9, progress=False, device="cpu", **TRAIN))
         if args.distill:
             from diffusion.distill import DistillConfig, distill

@@ -209,3 +209,15 @@ def test_training_windows_are_the_windows_the_controller_feeds_its_model():
             ps, pa = past[-(k - 1)]
             np.testing.assert_allclose(ps, w_s[:, H + 1 - k], rtol=1e-5, atol=1e-6)
             np.testing.assert_allclose(pa, w_a[:, H + 1 - k], atol=1e-7)
+
+
+def test_render_random_family_validation_reads_the_committed_json():
+    from eval.random_family import render_random_family_validation
+
+    data = json.loads((ROOT / "data/results/random_family_validation.json").read_text())
+    md = render_random_family_validation(data)
+    assert data["split"]["name"] == "validation" and "not test results" in md
+    for r in data["rows"]:
+        assert f"| {r['variant']} |" in md
+        assert " | ".join(f"{v:.2f}" for v in r["ratio_to_oracle"].values()) in md
+    assert f"Chosen: {data['chosen']['variant']}" in md
