@@ -52,7 +52,10 @@ def render_random_family(data: dict) -> str:
     split = prot["split"] if prot["split"] == "test" else f"{prot['split'].upper()} (not test)"
     setting = (f"{split} split (plant seed {prot['plant_seed']}, episode seed {prot['episode_seed']}), "
                f"{prot['plants']} plants x {prot['episodes']} episodes, T = {prot['T']}, "
-               f"{prot['training_seeds']} DDPM training seeds; per-cell normalisation: {norm}.")
+               f"{prot['training_seeds']} DDPM training seeds; per-cell normalisation: "
+               + {"none": "none (raw windows, probe).",
+                  "true": "training windows in true-DC-gain units, control through GainEstimator (plant-blind).",
+                  "estimator": "GainEstimator units in training and control (plant-blind)."}.get(norm, norm + "."))
     short = [s for s in prot.get("not_met", []) if "plants x" in s or "training seed" in s]
     if short:
         setting += " Below the protocol: " + "; ".join(short) + "."
