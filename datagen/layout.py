@@ -190,7 +190,12 @@ def atomic_h5(final: str | os.PathLike) -> Iterator[h5py.File]:
 
 
 def write_plant(group: h5py.Group, plant) -> None:
-    """Store one plant as DESIGN §3: cell matrices, coupling in COO (``u[W_row] += W_val · y[W_col]``), attrs."""
+    """Store one plant as DESIGN §3: cell matrices, coupling in COO (``u[W_row] += W_val · y[W_col]``), attrs.
+
+    Attributes include ``stability`` (what decided it), ``spectral_radius_bound`` (the certified bound that
+    did, or the exact radius) and ``spectral_radius`` where the build computed it exactly
+    (``Plant.built_radius``: independent, mimo and higher-order coupled grids).
+    """
     for name in ("cell_A", "cell_B", "cell_C", "cell_D"):
         group.create_dataset(name, data=getattr(plant, name))
     W = plant.W.tocoo()
@@ -199,7 +204,9 @@ def write_plant(group: h5py.Group, plant) -> None:
     group.create_dataset("W_val", data=W.data.astype(np.float64))
     group.attrs.update({"topology": plant.topology, "family": plant.family, "dt": plant.dt, "block": plant.block,
                         "N": plant.N, "coupling": plant.coupling, "boundary": plant.boundary,
-                        "spectral_radius": plant.radius, "stability": plant.stability})
+                        "spectral_radius_bound": plant.radius_bound, "stability": plant.stability})
+    if plant.built_radius is not None:  # where the build computed it (not a later first use: same bytes)
+        group.attrs["spectral_radius"] = plant.built_radius
 
 
 def _key_config(cfg: dict) -> dict:

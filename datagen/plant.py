@@ -31,7 +31,8 @@ import scipy.sparse.linalg as spla
 from .cells import FAMILIES, cell_matrices, mimo_matrices, stack_cells
 from .schema import InputError
 from .threads import one_blas_thread
-from .topology import BOUNDARIES, DEFAULT_COUPLING, TOPOLOGIES, coupling_matrix, spectral_radius, stabilise
+from .topology import (BOUNDARIES, DEFAULT_COUPLING, TOPOLOGIES, coupling_matrix, radius_bound, spectral_radius,
+                       stabilise)
 
 if TYPE_CHECKING:
     import control  # imported lazily (slow import); see datagen.cells
@@ -100,7 +101,10 @@ class Plant:
     ops : (Abar, Bbar, Cbar) as used by ``step``: each the CSR matrix, or a dense array when over 25% full.
     n_x : int, total state size ``K·n``.
     coupling, boundary : coupling gain used and diffusion boundary.
-    radius : spectral radius of ``Abar``; ``stability`` says whether the coupling was rescaled.
+    radius : spectral radius of ``Abar`` (computed on first use when the build only needed a bound).
+    radius_bound : a certified upper bound on ``radius`` that decided stability (``radius`` itself where the
+        build computed it exactly); ``stability`` says which, and whether the coupling was rescaled.
+    built_radius : ``radius`` where the build computed (or was given) it, else None (what files store).
     systems : list of the K discrete python-control cell systems (built on first use from the cell matrices).
 
     The cells are given either as ``cells=(A, B, C, D)``, stacked discrete matrices (what ``make_plant``
@@ -108,7 +112,7 @@ class Plant:
     """
 
     def __init__(self, *, N, topology, family, dt, block, W, cells=None, systems=None, coupling=0.0,
-                 boundary="periodic", radius=None, stability=""):
+                 boundary="periodic", radius=None, radius_bound=None, stability=""):
         self.N, self.topology, self.family, self.dt, self.block = int(N), topology, family, float(dt), int(block)
         if (cells is None) == (systems is None):
             raise TypeError("give exactly one of cells=(A, B, C, D) or systems=[...]")
@@ -125,12 +129,22 @@ class Plant:
         # sparse products there
         self.ops = tuple(m.toarray() if m.nnz > 0.25 * m.shape[0] * m.shape[1] else m
                          for m in (self.Abar, self.Bbar, self.Cbar))
-        self.radius = spectral_radius(self.Abar) if radius is None else float(radius)
+        if radius is not None:
+            self.__dict__["radius"] = float(radius)  # the cached_property's slot
+        elif radius_bound is None or not stability:  # nothing certified given: compute it now, as before
+            self.__dict__["radius"] = spectral_radius(self.Abar)
+        self.built_radius = self.__dict__.get("radius")  # what the build knew exactly (None: a bound only)
+        self.radius_bound = float(self.radius if radius_bound is None else radius_bound)
         self.stability = stability or f"spectral radius {self.radius:.4f}"
 
     def __repr__(self) -> str:
         return (f"Plant(topology={self.topology!r}, family={self.family!r}, N={self.N}, block={self.block}, "
                 f"K={self.K}, n_x={self.n_x}, dt={self.dt}, coupling={self.coupling:g}, radius={self.radius:.4f})")
+
+    @cached_property
+    def radius(self) -> float:
+        """Spectral radius of ``Abar`` (exact eigenvalue solve, on first use where the build had a bound)."""
+        return spectral_radius(self.Abar)
 
     @cached_property
     def systems(self) -> list["control.StateSpace"]:
@@ -271,6 +285,9 @@ def make_plant(
 
     The build runs with one BLAS thread (``datagen.threads.one_blas_thread``): its matrices are small or
     sparse, and a default BLAS pool only adds hand-offs (seconds instead of ~0.1 s at N = 32 on 2 busy cores).
+    Stability of a coupled grid is decided by a certified bound where it is conclusive
+    (``datagen.topology.radius_bound``: first-order cells, ~1 ms), else by the exact spectral radius (ARPACK,
+    ~0.1 s at N = 32); ``Plant.radius`` is then computed on first use. Either way the plant is the same.
 
     Raises
     ------
@@ -304,13 +321,19 @@ def make_plant(
     cells = cell_matrices(family, side * side, dt, rng, cell_options)
     W_unit = coupling_matrix(topology, side, 1.0, rng, boundary=boundary)
     cell_A, cell_B, cell_C, _ = cells
+    bound = None
     if topology == "independent":
         radius = float(np.abs(np.linalg.eigvals(cell_A)).max())  # block diagonal: exact per cell
         used, note = 0.0, f"stable (spectral radius {radius:.4f})"
     else:
-        def radius_at(c: float) -> float:
-            return spectral_radius(assemble(cell_A, cell_B, cell_C, c * W_unit, N, b)[0])
+        bound = radius_bound(cell_A, cell_B, cell_C, coupling * W_unit)
+        if bound < 1.0:  # certified stable: the same coupling (so the same plant) the exact check accepts
+            used, radius, note = coupling, None, f"stable (spectral radius <= {bound:.4f}, certified bound)"
+        else:  # inconclusive (higher-order cells, or near the limit): exact radius, refuse or rescale
+            def radius_at(c: float) -> float:
+                return spectral_radius(assemble(cell_A, cell_B, cell_C, c * W_unit, N, b)[0])
 
-        used, radius, note = stabilise(radius_at, coupling, rescale=rescale_coupling)
+            used, radius, note = stabilise(radius_at, coupling, rescale=rescale_coupling)
+            bound = None
     return Plant(N=N, topology=topology, family=family, dt=dt, block=b, cells=cells, W=used * W_unit,
-                 coupling=used, boundary=boundary, radius=radius, stability=note)
+                 coupling=used, boundary=boundary, radius=radius, radius_bound=bound, stability=note)

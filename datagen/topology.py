@@ -10,8 +10,11 @@ W acts on the stacked subsystem outputs ``y`` (length K·q) and adds to the stac
 - ``random``: ``W[k, pi(k)] = ±coupling`` with a random sign, pi a random permutation without fixed points
   (a derangement), so every subsystem listens to exactly one other subsystem.
 
-The coupled grid must be stable: ``spectral_radius`` of the assembled discrete state matrix is checked
-by ``stabilise``, which refuses (``InputError`` naming the radius) or rescales the coupling when asked.
+The coupled grid must be stable. ``radius_bound`` first tries a certified upper bound on the spectral radius
+(about a millisecond; conclusive for first-order cells at ordinary couplings); when it is below 1 the grid is
+stable and no eigenvalue solve is needed. Otherwise ``spectral_radius`` of the assembled discrete state
+matrix is checked by ``stabilise``, which refuses (``InputError`` naming the radius) or rescales the
+coupling when asked.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ __all__ = [
     "coupling_matrix",
     "spectral_radius",
     "stabilise",
+    "radius_bound",
 ]
 
 TOPOLOGIES: tuple[str, ...] = ("mimo", "independent", "diffusion", "random")
@@ -198,3 +202,50 @@ def stabilise(
     note = f"rescaled coupling {coupling:g} -> {new:.4g} (spectral radius {radius:.4f} -> {radius_new:.4f})"
     warnings.warn(note, stacklevel=3)
     return new, radius_new, note
+
+
+_BOUND_MARGIN = 1e-9
+"""Added to the certified bound: covers the rounding of its few thousand floating-point operations."""
+
+
+def radius_bound(cell_A: np.ndarray, cell_B: np.ndarray, cell_C: np.ndarray, W: sp.spmatrix,
+                 iterations: int = 60) -> float:
+    """A certified upper bound on the spectral radius of ``A_blk + B_blk W C_blk``, in about a millisecond.
+
+    For first-order SISO cells (n = 1: the ``first-order`` and ``gain`` families) the coupled matrix is
+    ``Abar = diag(a) + diag(b) W diag(c)`` and, for every positive vector v (Collatz-Wielandt, with
+    ``rho(Abar) <= rho(|Abar|)``),
+
+        rho(Abar) <= rho(|Abar|) <= max_k (|Abar| v)_k / v_k.
+
+    ``v`` starts at ones (the Gershgorin row bound) and is improved by ``iterations`` power steps on
+    ``|Abar|``; the smallest bound is kept and ``_BOUND_MARGIN`` added for rounding. On the default
+    couplings it is within 1e-2 of the radius (diffusion: within 1e-3) and far below 1, so no eigenvalue
+    solve is needed to know the grid is stable.
+
+    Returns ``inf`` (inconclusive: compute the radius exactly, ``spectral_radius``) for cells of higher
+    order: there a norm bound cannot see that diffusion coupling damps (its small-gain bound exceeds 1
+    for second-order cells at the default coupling), so the exact solve is the faster way.
+    """
+    A, B, C = (np.asarray(m, dtype=float) for m in (cell_A, cell_B, cell_C))
+    K = A.shape[0]
+    if A.shape[1:] != (1, 1) or B.shape[1:] != (1, 1) or C.shape[1:] != (1, 1) or W.shape != (K, K):
+        return float("inf")
+    b, c = B[:, 0, 0], C[:, 0, 0]
+    off = sp.csr_matrix(W).tocoo()  # duplicates summed, as in Abar
+    keep = off.row != off.col
+    rows, cols = off.row[keep], off.col[keep]
+    diag = np.abs(A[:, 0, 0] + sp.csr_matrix(W).diagonal() * b * c)
+    absA = sp.csr_matrix((np.concatenate([np.abs(b[rows] * off.data[keep] * c[cols]), diag]),
+                          (np.concatenate([rows, np.arange(K)]), np.concatenate([cols, np.arange(K)]))),
+                         shape=(K, K))  # |Abar|
+    v = np.ones(K)
+    best = float("inf")
+    for _ in range(iterations + 1):
+        Av = absA @ v
+        best = min(best, float(np.max(Av / v)))
+        s = Av.max()
+        if not s > 0:  # |Abar| = 0
+            return _BOUND_MARGIN
+        v = Av / s + 1e-12  # stays positive (Collatz-Wielandt needs v > 0)
+    return best + _BOUND_MARGIN

@@ -185,3 +185,54 @@ def test_plant_systems_are_its_cell_matrices():
     np.testing.assert_array_equal(plant.systems[5].A, plant.cell_A[5])
     np.testing.assert_array_equal(plant.systems[5].B, plant.cell_B[5])
     assert plant.systems[5].dt == plant.dt
+
+
+def _exact_path(topology, N, family, **kw):
+    """make_plant with the certified bound switched off: the exact-eigenvalue decision of before."""
+    import datagen.plant as plant_mod
+
+    saved = plant_mod.radius_bound
+    plant_mod.radius_bound = lambda *a, **k: float("inf")
+    try:
+        return make_plant(topology, N, family, **kw)
+    finally:
+        plant_mod.radius_bound = saved
+
+
+@pytest.mark.parametrize("topology,N,family,kw", [
+    ("diffusion", 8, "first-order", {}), ("diffusion", 16, "gain", {"boundary": "zero-flux"}),
+    ("random", 8, "gain", {}), ("random", 16, "first-order", {"block": 2}), ("diffusion", 8, "second-order", {}),
+    ("random", 4, "first-order", {"coupling": 0.9}), ("diffusion", 4, "first-order", {"coupling": -0.05}),
+])
+def test_certified_bound_gives_the_same_plant(topology, N, family, kw):
+    """Where the bound decides, the plant is bitwise the one the exact check builds, and the bound holds."""
+    fast, exact = make_plant(topology, N, family, rng=3, **kw), _exact_path(topology, N, family, rng=3, **kw)
+    for name in ("cell_A", "cell_B", "cell_C", "Abar", "Bbar", "Cbar"):
+        a, b = getattr(fast, name), getattr(exact, name)
+        a, b = (a.toarray(), b.toarray()) if sp.issparse(a) else (a, b)
+        assert np.array_equal(a, b), name
+    assert fast.coupling == exact.coupling
+    dense = np.abs(np.linalg.eigvals(fast.Abar.toarray())).max()
+    assert fast.radius == exact.radius and dense == pytest.approx(fast.radius, abs=1e-10)
+    assert dense <= fast.radius_bound < 1.0
+    if family != "second-order" and "coupling" not in kw:  # default couplings of first-order cells: certified
+        assert "certified bound" in fast.stability and fast.built_radius is None
+        assert fast.radius_bound - dense < 0.02  # tight enough to be useful
+    elif "certified bound" not in fast.stability:  # higher-order cells, or near the limit: the exact radius
+        assert fast.built_radius == fast.radius_bound == fast.radius
+
+
+def test_bound_holds_on_random_matrices_and_defers_near_the_limit():
+    from datagen.topology import radius_bound
+
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # random scalar cells and random sparse couplings of both signs
+        K = 36
+        a, b, c = rng.uniform(-1, 1, K), rng.uniform(-1, 1, K), rng.uniform(-2, 2, K)
+        W = sp.random(K, K, density=0.1, random_state=rng, data_rvs=lambda n: rng.uniform(-1, 1, n))
+        Abar = np.diag(a) + np.diag(b) @ W.toarray() @ np.diag(c)
+        rho = np.abs(np.linalg.eigvals(Abar)).max()
+        assert radius_bound(a.reshape(K, 1, 1), b.reshape(K, 1, 1), c.reshape(K, 1, 1), W) >= rho
+    # a coupling the exact check accepts but the bound cannot certify is still accepted (by the exact path)
+    plant = make_plant("random", 4, "first-order", coupling=0.9, rng=3)  # radius 0.988
+    assert plant.radius < 1.0 and plant.built_radius == plant.radius and "certified" not in plant.stability
