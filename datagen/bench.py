@@ -67,6 +67,15 @@ def _spread(values) -> list[float] | None:
     return [min(v), statistics.median(v), max(v)] if v else None
 
 
+def _blas_pool_threads() -> int:
+    """Threads of this process's BLAS pool (what a product gets without ``one_blas_thread``)."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return 1
+    return max([p.get("num_threads") or 1 for p in threadpool_info() if p.get("user_api") == "blas"] or [1])
+
+
 def _median_time(fn, repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -247,7 +256,13 @@ def run_bench(quick: bool = False, repeats: int | None = None) -> dict:
                 B = 64
                 x0 = plant.reset(B, rng)
                 acts = np.stack([random_actions(rng, T, N) for _ in range(B)])
-                sim_s = _median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), repeats + 1)
+                from .threads import one_blas_thread
+
+                with one_blas_thread():  # as generate() runs it (datagen.shards.simulate_shard)
+                    sim_s = _median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), repeats + 1)
+                blas = _blas_pool_threads()  # a user's default pool, where the toolkit's choice differs from it
+                sim_default_s = (_median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32),
+                                              repeats + 1) if blas > 1 else None)
                 ref = control.ss(plant.Abar.toarray(), plant.Bbar.toarray(), plant.Cbar.toarray(),
                                  np.zeros((N * N, N * N)), plant.dt)
                 timepts = np.arange(T + 1) * plant.dt
@@ -269,14 +284,19 @@ def run_bench(quick: bool = False, repeats: int | None = None) -> dict:
                              "wps_lzf": wps("process", 1, "lzf"), "wps_2w": w2, "wps_2w_lzf": wps("process", 2, "lzf"),
                              "wps_dask": wd, "wps_dask_lzf": wps("dask", 2, "lzf"), "speedup_2w": w2 / w1,
                              "projected_speedup_2w": projected,
-                             "sim_wps": sim_wps, "ref_wps": ref_wps, "ratio": w1 / ref_wps, "ratio_2w": w2 / ref_wps,
+                             "sim_wps": sim_wps,
+                             "sim_wps_default_blas": None if sim_default_s is None else B * (T - 1) / sim_default_s,
+                             "default_blas_threads": blas, "ref_wps": ref_wps, "ratio": w1 / ref_wps, "ratio_2w": w2 / ref_wps,
                              "ratio_dask": None if wd is None else wd / ref_wps, "sim_ratio": sim_wps / ref_wps,
                              "same_arrays": len(digests) == 1, "ref_max_rel_err": err,
                              # [min, median, max] over the repeats: a target is met only when all of it is
                              "build_s_spread": _spread(build_runs),
                              "wps_none_spread": _spread(t["wps"] for t in t1),
                              "wps_lzf_spread": _spread(t["wps"] for t in timings[("process", 1, "lzf")]),
-                             "wps_2w_spread": _spread(t["wps"] for t in t2)})
+                             "wps_2w_spread": _spread(t["wps"] for t in t2),
+                             # per repeat (the variants of a repeat ran back to back): 2 workers / 1, ratio
+                             "speedup_2w_spread": _spread(b["wps"] / a["wps"] for a, b in zip(t1, t2)),
+                             "ratio_spread": _spread(t["wps"] / ref_wps for t in t1)})
                 print(f"{topology}: build {build_s:.2f} s, {w1:,.0f} windows/s (1 worker), {w2:,.0f} (2 workers), "
                       f"ratio {w1 / ref_wps:.0f}x / {w2 / ref_wps:.0f}x, same arrays {len(digests) == 1}",
                       file=sys.stderr, flush=True)
@@ -351,21 +371,38 @@ def render_datagen_scale(data: dict) -> str:
     diff = next((r for r in rows if r["topology"] == "diffusion"), None)
     cpu = {(s["topology"], s["executor"], s["workers"], s["compression"]): s for s in data.get("scale", [])}
     lines.append("")
+    commit = data.get("git_commit")
+    lines.append(f"- Measured at commit {f'`{commit[:10]}`' if commit else 'not recorded'}, "
+                 + (f"{data['repeats']} repeats" if data.get("repeats") else "") + "; a target is met only when "
+                 "every repeat is inside it.")
     if diff is not None:
         c1, c2 = cpu.get(("diffusion", "process", 1, "none")), cpu.get(("diffusion", "process", 2, "none"))
         cpu_note = (f" (CPU seconds of all processes: {c1['cpu_s']:.2f} with one worker, {c2['cpu_s']:.2f} with two)"
                     if c1 and c2 else "")
-        lines.append(f"- Two workers ÷ one at diffusion, wall clock: {diff['speedup_2w']:.2f}× (target ≥ 1.5×)"
-                     f"{cpu_note}; ≥ 1.5× in {len(speed_ok)} of {len(rows)} topologies.")
+        sp = diff.get("speedup_2w_spread")
+        verdict = ("not met" if diff["speedup_2w"] < 1.5 else "not established (spread of the repeats not recorded)"
+                   if sp is None else "met" if min(sp) >= 1.5 else "not met (a repeat is below it)")
+        spread = f" (repeats {sp[0]:.2f}–{sp[2]:.2f}×)" if sp and sp[0] != sp[2] else ""
+        same = "identical arrays" if diff.get("same_arrays") else "arrays DIFFER"
+        lines.append(f"- Two workers ÷ one at diffusion, wall clock: {diff['speedup_2w']:.2f}×{spread}, {same}: "
+                     f"target ≥ 1.5× {verdict}{cpu_note}; ≥ 1.5× in {len(speed_ok)} of {len(rows)} topologies.")
         if diff.get("projected_speedup_2w") is not None:
             proj = [r["topology"] for r in rows if (r.get("projected_speedup_2w") or 0) >= 1.5]
             lines.append(f"- Projected for an idle 2-core machine from those CPU seconds (main process + the busier "
                          f"worker; not a wall-clock measurement): {diff['projected_speedup_2w']:.2f}× at diffusion, "
                          f"≥ 1.5× in {len(proj)} of {len(rows)} topologies ("
                          + ", ".join(f"{r['topology']} {r['projected_speedup_2w']:.2f}×" for r in rows) + ").")
+    low = [t for t, v in best.items() if v < 100]
     lines.append(f"- End to end ≥ 100× python-control with one worker in {sum(r['ratio'] >= 100 for r in rows)} of "
                  f"{len(rows)} topologies, with the best variant in {sum(v >= 100 for v in best.values())} of "
-                 f"{len(rows)} (" + ", ".join(f"{t} {v:.0f}×" for t, v in best.items()) + ").")
+                 f"{len(rows)} (" + ", ".join(f"{t} {v:.0f}×" for t, v in best.items()) + "): target ≥ 100× for "
+                 "every topology " + ("met" if not low else f"not met ({', '.join(low)})") + ".")
+    dflt = [r for r in rows if r.get("sim_wps_default_blas") is not None]
+    if dflt:
+        lines.append("- Simulator only, the toolkit's one BLAS thread against a default "
+                     f"{dflt[0]['default_blas_threads']}-thread BLAS pool (a user's environment before issue 19): "
+                     + ", ".join(f"{r['topology']} {r['sim_wps']:,.0f} vs {r['sim_wps_default_blas']:,.0f} windows/s"
+                                 for r in dflt) + ".")
     lines.append(f"- Identical arrays for every worker count and executor in "
                  f"{sum(bool(r.get('same_arrays')) for r in rows)} of {len(rows)} topologies.")
     wm = data.get("worker_memory") or []

@@ -24,7 +24,7 @@ def _bench(args) -> int:
     from .bench import STAGES, run_all
 
     stages = args.only.split(",") if args.only else list(STAGES)
-    run_all(stages, quick=args.quick, out=args.out)
+    run_all(stages, quick=args.quick, out=args.out, merge=args.merge)
     return 0
 
 
@@ -155,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
     b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
     b.add_argument("--out", default=None, help="write the JSON here")
+    b.add_argument("--merge", action="store_true",
+                   help="keep the other stages of an existing --out JSON (each stage records its own commit)")
     b.set_defaults(func=_bench)
 
     r = sub.add_parser("report", help="evaluate models and write report.html + metrics.json")

@@ -21,7 +21,8 @@ from pathlib import Path
 from datagen.outputs import make_parents, write_failure
 from datagen.schema import InputError, atomic_path, package_versions
 
-__all__ = ["STAGES", "machine_info", "run_all", "format_table", "render_bench_quick"]
+__all__ = ["STAGES", "QUICK_TARGET_S", "machine_info", "run_all", "format_table", "render_bench_quick",
+           "render_performance"]
 
 STAGES = {
     "build": "datagen.bench_build",
@@ -72,24 +73,56 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None) -> dict:
-    """Run the named stages' benchmarks; write JSON to ``out`` (atomically) when given."""
+def _stage_provenance(machine: dict, commit: str | None) -> dict:
+    """What every stage records about itself (a merged JSON holds stages of several runs)."""
+    return {"git_commit": commit, "versions": machine.get("versions"), "threads": machine.get("threads"),
+            "measured_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load_average_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
+
+
+def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None, merge: bool = False) -> dict:
+    """Run the named stages' benchmarks; write JSON to ``out`` (atomically) when given.
+
+    Every stage records its own provenance (``git_commit``, ``versions``, ``threads``, ``measured_at``).
+    With ``merge`` the other stages of an existing ``out`` are kept as they are (a JSON of the same
+    ``quick`` mode), so a long stage need not be measured again to refresh a short one; ``merged_from``
+    lists the stages kept.
+    """
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise InputError(f"unknown benchmark stage {unknown[0]!r}; stages are {','.join(STAGES)}")
+    kept: dict = {}
     if out:  # fail on a bad path before minutes of measuring
         if Path(out).is_dir():
             raise InputError(f"--out {str(out)!r} is a folder; give a file name")
         make_parents(out)
         tmp = atomic_path(out)
+        if merge and Path(out).is_file():
+            try:
+                old = json.loads(Path(out).read_text())
+            except ValueError as exc:
+                raise InputError(f"--merge: {str(out)!r} is not JSON ({exc})") from None
+            if bool(old.get("quick")) != bool(quick):
+                raise InputError(f"--merge: {str(out)!r} is a {'quick' if old.get('quick') else 'full'} bench; "
+                                 f"run the same mode")
+            kept = {k: v for k, v in old.get("stages", {}).items() if k not in stages}
     from datagen.schema import git_commit
 
-    result = {"quick": quick, "machine": machine_info(), "git_commit": git_commit(), "stages": {}}
-    for stage in stages:
+    t_all = time.perf_counter()
+    machine, commit = machine_info(), git_commit()
+    result = {"quick": quick, "machine": machine, "git_commit": commit, "stages": {}}
+    if kept:
+        result["merged_from"] = sorted(kept)
+    for stage in [s for s in STAGES if s in stages or s in kept]:
+        if stage in kept:
+            result["stages"][stage] = kept[stage]
+            continue
         t0 = time.perf_counter()
+        prov = _stage_provenance(machine, commit)
         mod = importlib.import_module(STAGES[stage])
         res = mod.run_bench(quick=quick)
         res["wall_seconds"] = time.perf_counter() - t0
+        res.update({k: v for k, v in prov.items() if k not in res})
         result["stages"][stage] = res
         print(f"\n== {stage} ({res['wall_seconds']:.1f} s) ==")
         print(format_table(res.get("rows", [])))
@@ -98,6 +131,7 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
                 print(f"-- {key} --\n{format_table(val)}")
         for note in res.get("notes", []):
             print(f"note: {note}")
+    result["total_wall_seconds"] = time.perf_counter() - t_all
     if out:
         try:
             Path(tmp).write_text(json.dumps(result, indent=1))
@@ -109,22 +143,31 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
     return result
 
 
+QUICK_TARGET_S = 120.0
+"""``eval bench --quick`` finishes within two minutes on a quiet 2-core machine (issue 19)."""
+
+
 def render_bench_quick(data: dict) -> str:
     """One line per stage of an ``eval bench --quick`` JSON: wall seconds and thread settings, and the total
-    against the README's two-minute promise."""
+    against the README's two-minute promise (met / not met, from the JSON)."""
     stages = data.get("stages", {})
     th = data.get("machine", {}).get("threads", {})
     env = [f"{k}={v}" for k, v in th.get("env", {}).items() if v]
-    total = sum(float(s.get("wall_seconds", 0.0)) for s in stages.values())
+    total = data.get("total_wall_seconds") or sum(float(s.get("wall_seconds", 0.0)) for s in stages.values())
     lines = ["| stage | wall s |", "|---|---|"]
     lines += [f"| {name} | {float(s.get('wall_seconds', 0.0)):.1f} |" for name, s in stages.items()]
     load = data.get("stages", {}).get("build", {}).get("load_average")
-    lines += ["", f"`python -m eval bench{' --quick' if data.get('quick') else ''}` took {total:.0f} s in all "
-                  f"({'within' if total <= 120 else 'over'} the 2-minute target) with "
+    missing = [s for s in STAGES if s not in stages]
+    verdict = ("not met" if total > QUICK_TARGET_S else "met") if not missing else \
+        f"not established (stages {', '.join(missing)} not in this JSON)"
+    commit = data.get("git_commit")
+    lines += ["", f"`python -m eval bench{' --quick' if data.get('quick') else ''}` took {total:.0f} s in all: "
+                  f"2-minute target {verdict}; measured with "
                   + ((f"{', '.join(env) if env else 'no thread environment variable set'}, "
                       f"{th.get('available_cores', '?')} cores, torch's default {th.get('torch_default_threads', '?')} "
                       f"threads") if th else "thread settings not recorded (a JSON from before the bench recorded them)")
-                  + (f", load average {load:.1f}" if load is not None else "") + "."]
+                  + (f", load average {load:.1f}" if load is not None else "")
+                  + ", commit " + (f"`{commit[:10]}`" if commit else "not recorded") + "."]
     return "\n".join(lines)
 
 
@@ -161,6 +204,15 @@ def render_performance(data: dict) -> str:
            f"{m.get('accelerate_device')}; commit {commit}. Cells: "
            f"median (min–max over the repeats) where the JSON records the repeats, else the median alone. "
            f"These machines are shared: compare ratios measured in the same run."]
+    by_commit: dict = {}
+    for name, stage in st.items():
+        c = stage.get("git_commit")
+        key = (f"commit `{c[:10]}`" if c else "commit not recorded") + (
+            f", {stage['measured_at']}" if stage.get("measured_at") else "")
+        by_commit.setdefault(key, []).append(name)
+    if len(by_commit) > 1 or data.get("merged_from"):
+        out.append("Stages by run: " + "; ".join(f"{', '.join(names)}: {key}" for key, names in by_commit.items())
+                   + ".")
     g = st.get("datagen")
     if g:
         out += ["", f"**Generation**, N = {g['N']}, T = {g['T']}, {g['runs']:,} runs per timing, {g['repeats']} "

@@ -55,9 +55,15 @@ def test_build_table_reads_its_numbers():
     data = {"N": 32, "repeats": 3, "rows": rows, "load_average": 1.0, "threads": {"env": {"OMP_NUM_THREADS": None},
             "available_cores": 2}, "newcomer": {"command": "python -m datagen x", "seconds": 2.5, "target_s": 3.0}}
     md = render_bench_build({"stages": {"build": data}})
-    assert "| `gain` | diffusion | 0.200 | 2.00 | 10× |" in md
+    assert "| `gain` | diffusion | 0.200 | – | 2.00 | 10× |" in md
     assert "n/a: one MIMO system" in md and "nan" not in md
-    assert "within 0.3 s in 2 of 3" in md and "no thread environment variable set" in md
+    assert "≤ 0.3 s in every repeat in 2 of 3" in md and "no thread environment variable set" in md
+    assert "target not met" in md and "≤ 3 s met" in md and "commit not recorded" in md
+    # the verdicts come from the repeats: one slow repeat of the command is a miss
+    data.update(git_commit="0123456789abcdef", rows=rows[:2])
+    data["newcomer"].update(seconds_spread=[2.0, 2.5, 3.4], seconds_runs=[2.0, 2.5, 3.4])
+    md = render_bench_build(data)
+    assert "target met" in md and "≤ 3 s not met" in md and "max 3.40 s" in md and "`0123456789`" in md
 
 
 def test_quick_bench_line_says_what_was_measured():
@@ -67,7 +73,11 @@ def test_quick_bench_line_says_what_was_measured():
                                                    "torch_default_threads": 2}},
             "stages": {"datagen": {"wall_seconds": 50.0}, "control": {"wall_seconds": 100.0}}}
     md = render_bench_quick(data)
-    assert "| control | 100.0 |" in md and "took 150 s in all (over the 2-minute target)" in md
+    assert "| control | 100.0 |" in md and "took 150 s in all: 2-minute target not established" in md
+    data["stages"] = {s: {"wall_seconds": 20.0} for s in ("build", "datagen", "train", "control", "closedloop")}
+    assert "took 100 s in all: 2-minute target met" in render_bench_quick(data)
+    data["total_wall_seconds"] = 130.0  # the whole run, not only the stages, counts
+    assert "took 130 s in all: 2-minute target not met" in render_bench_quick(data)
     assert "no thread environment variable set, 2 cores" in md
     del data["machine"]["threads"]
     assert "thread settings not recorded" in render_bench_quick(data)
