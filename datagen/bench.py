@@ -433,8 +433,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer runs, one repeat, no dask")
     ap.add_argument("--repeats", type=int, default=None, help="timings per variant (default 2; 1 with --quick)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
+    ap.add_argument("--from-eval-bench", default=None, metavar="JSON",
+                    help="measure nothing: write the datagen stage of this `python -m eval bench` JSON to --out "
+                         "(with its commit and versions), so one run serves both README blocks")
     args = ap.parse_args(argv)
     tmp = atomic_path(args.out) if args.out else None  # a bad folder fails before minutes of measuring
+    if args.from_eval_bench:
+        from .schema import InputError
+
+        try:
+            src = json.loads(Path(args.from_eval_bench).read_text())
+            res = dict(src["stages"]["datagen"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"--from-eval-bench {args.from_eval_bench!r}: no datagen stage ({exc})") from None
+        res.setdefault("git_commit", src.get("git_commit"))
+        res.setdefault("versions", src.get("machine", {}).get("versions"))
+        res.update(command=f"python -m eval bench{' --quick' if src.get('quick') else ''} (stage datagen)",
+                   threads=res.get("threads") or src.get("machine", {}).get("threads"))
+        if tmp is None:
+            print(render_datagen_scale(res))
+            return 0
+        tmp.write_text(json.dumps(res, indent=2))
+        os.replace(tmp, Path(args.out))
+        print(f"wrote {args.out} from the datagen stage of {args.from_eval_bench}")
+        return 0
     t0 = time.perf_counter()
     res = run_bench(quick=args.quick, repeats=args.repeats)
     res["wall_seconds"] = time.perf_counter() - t0

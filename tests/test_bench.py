@@ -81,3 +81,38 @@ def test_quick_bench_line_says_what_was_measured():
     assert "no thread environment variable set, 2 cores" in md
     del data["machine"]["threads"]
     assert "thread settings not recorded" in render_bench_quick(data)
+
+
+def test_merge_keeps_other_stages_and_records_each_stages_commit(tmp_path, monkeypatch):
+    """``eval bench --merge``: a refreshed stage replaces its old self, the others are kept with their provenance;
+    ``datagen.bench --from-eval-bench`` writes the datagen stage of such a JSON with its commit."""
+    import sys
+    import types
+
+    from eval import bench
+
+    calls = []
+
+    def fake(name):
+        mod = types.ModuleType(f"_fake_{name}")
+        mod.run_bench = lambda quick: calls.append(name) or {"rows": [{"x": 1.0}], "value": len(calls)}
+        monkeypatch.setitem(sys.modules, mod.__name__, mod)
+        monkeypatch.setitem(bench.STAGES, name, mod.__name__)
+
+    for name in ("build", "datagen", "train", "control", "closedloop"):
+        fake(name)
+    out = tmp_path / "b.json"
+    out.write_text(json.dumps({"quick": False, "stages": {"train": {"rows": [], "value": "old"},
+                                                          "datagen": {"value": "old"}}}))
+    res = bench.run_all(["datagen"], quick=False, out=out, merge=True)
+    saved = json.loads(out.read_text())
+    assert calls == ["datagen"] and saved == json.loads(json.dumps(res))
+    assert saved["stages"]["train"] == {"rows": [], "value": "old"} and saved["merged_from"] == ["train"]
+    new = saved["stages"]["datagen"]
+    assert new["value"] == 1 and "measured_at" in new and "versions" in new and "git_commit" in new
+    md = bench.render_performance({**saved, "stages": {"kept": {}, "new": {"git_commit": "abcdef0123456", "measured_at": "T"}}})
+    assert "Stages by run: kept: commit not recorded; new: commit `abcdef0123`, T." in md
+    with pytest.raises(bench.InputError, match="run the same mode"):
+        bench.run_all(["datagen"], quick=True, out=out, merge=True)
+    assert main(["bench", "--only", "build", "--out", str(out)]) == 0  # without --merge: only what was run
+    assert set(json.loads(out.read_text())["stages"]) == {"build"}
