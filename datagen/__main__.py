@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state-block", type=int, default=_D.state_block, help="initial-state block (power of two)")
     p.add_argument("--compression", default=_D.compression, metavar="{" + ",".join(COMPRESSIONS) + "}",
                    help="HDF5 compression")
-    p.add_argument("--shard-runs", type=int, default=None, help="runs per shard (default: about 32 MiB)")
+    p.add_argument("--shard-runs", type=int, default=None, help="runs per shard (default: about 16 MiB)")
     p.add_argument("--workers", type=int, default=_D.workers, help="parallel workers")
     p.add_argument("--executor", default=_D.executor, metavar="{" + ",".join(EXECUTORS) + "}",
                    help="where shards run (dask: the dask extra)")

@@ -114,7 +114,7 @@ class GenerateConfig:
     compression: str = "none"
     """HDF5 compression of states/actions/setpoints: none, lzf or gzip."""
     shard_runs: int | None = None
-    """Runs per shard (None: about 32 MiB of float64 states per shard). Fixes the batches, not the workers."""
+    """Runs per shard (None: about 16 MiB of float64 states per shard). Fixes the batches, not the workers."""
     workers: int = 1
     """Parallel workers (processes, or dask workers of a LocalCluster)."""
     executor: str = "process"
@@ -190,10 +190,15 @@ def _check_ranges(cfg: GenerateConfig) -> None:
 
 
 def shard_size(cfg: GenerateConfig) -> int:
-    """Runs per shard: ``cfg.shard_runs`` or about 32 MiB of float64 states (at most 512 runs)."""
+    """Runs per shard: ``cfg.shard_runs`` or about 16 MiB of float64 states (at most 512 runs).
+
+    16 MiB (20 runs at N = 32, T = 100) costs no more CPU per run than 32 MiB (measured: 1.70 vs 1.80 CPU s for
+    600 such runs; a shard's float64 simulation stays nearer the cache) and gives twice the shards, so two or
+    more workers end closer together (600 runs: 15 + 15 shards instead of 8 + 7) and each holds half the memory.
+    """
     if cfg.shard_runs:
         return int(cfg.shard_runs)
-    return int(max(1, min(512, (32 << 20) // (8 * (cfg.steps + 1) * cfg.grid * cfg.grid))))
+    return int(max(1, min(512, (16 << 20) // (8 * (cfg.steps + 1) * cfg.grid * cfg.grid))))
 
 
 def estimated_bytes(cfg: GenerateConfig, plants: list[Plant]) -> int:
