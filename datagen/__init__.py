@@ -1,7 +1,8 @@
 """Stage 1: N×N grids of LTI subsystems, the fast batched simulator, HDF5 datasets (DESIGN §1-§3)."""
 
 from .plant import Plant, make_plant
-from .schema import CHANNELS, SCHEMA_VERSION, InputError
+from .schema import CHANNELS, SCHEMA_VERSION
+from .errors import InputError
 
 __all__ = ["CHANNELS", "SCHEMA_VERSION", "InputError", "Plant", "make_plant"]
 

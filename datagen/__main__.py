@@ -28,7 +28,7 @@ from .outputs import claim_output
 from .policies import POLICIES
 from .setpoints import ALL_SCENARIOS
 from .topology import TOPOLOGIES
-from .schema import InputError
+from .errors import InputError
 
 __all__ = ["build_parser", "config_from_args", "main"]
 

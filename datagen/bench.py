@@ -45,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .schema import atomic_path, git_commit
+from .outputs import atomic_path
+from .provenance import git_commit
 
 __all__ = ["TOPOLOGIES", "SCALE", "run_bench", "format_table", "render_datagen_scale", "main"]
 
@@ -401,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     res = run_bench(quick=args.quick, repeats=args.repeats)
     res["wall_seconds"] = time.perf_counter() - t0
-    from .schema import package_versions
+    from .provenance import package_versions
 
     res.update(versions=package_versions(), git_commit=git_commit(),
                command="python -m datagen.bench" + (" --quick" if args.quick else "")

@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from .schema import InputError
+from .errors import InputError
 
 if TYPE_CHECKING:
     import control

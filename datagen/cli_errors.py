@@ -4,7 +4,7 @@ File-system errors on the user's paths are one line too: an unusable path (permi
 system, a file where a folder is expected) is bad input (2); a full disk, a quota or a file-size limit
 (``ulimit -f``) is exit code 1, whether it is found before writing or while writing. An array that would
 be written with NaN or Inf (``datagen.outputs.NonFiniteOutput``) is one line and exit code 1. A signal that
-stopped a command after it saved its work (``datagen.schema.Interrupted``) is one line and 128 + signal.
+stopped a command after it saved its work (``datagen.errors.Interrupted``) is one line and 128 + signal.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import sys
 from typing import Callable
 
 from .outputs import DISK_ERRNOS, NonFiniteOutput
-from .schema import InputError, Interrupted
+from .errors import InputError, Interrupted
 
 __all__ = ["run_cli"]
 

@@ -52,7 +52,7 @@ import scipy.sparse as sparse
 from .cells import cell_systems
 from .plant import Plant, make_plant
 from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, band_reward, make_setpoint_cartpole
-from .schema import InputError
+from .errors import InputError
 from .setpoints import make_setpoints, reachable_range
 from .switching import check_switch, switch_plant, switched_setpoints
 

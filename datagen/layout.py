@@ -41,7 +41,9 @@ import h5py
 import numpy as np
 
 from .outputs import FailSafeFile
-from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA, atomic_path, git_commit, provenance
+from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA
+from .outputs import atomic_path
+from .provenance import git_commit, provenance
 
 __all__ = ["PER_RUN", "KEY_EXCLUDES", "ShardTarget", "shard_folder", "shard_name", "shard_key", "shard_target",
            "array_shapes", "create_arrays", "windows_layout", "atomic_h5", "write_plant", "write_shard", "shard_is_complete", "write_root",

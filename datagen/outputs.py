@@ -1,10 +1,12 @@
-"""Output paths of every command: parent folders, one writer at a time, finite arrays, write failures.
+"""Output paths of every command: temporary names, parent folders, one writer at a time, finite arrays, write failures.
 
     from datagen.outputs import claim_output, check_output_parent, check_finite
     check_output_parent("runs/x/d.h5")          # pure check: the folder exists or can be created
     with claim_output("runs/x/d.h5"):           # creates runs/x, holds runs/x/.d.h5.lock
         ...write to a temporary name, check_finite(name, array), rename...
 
+- ``atomic_path(final)`` is the temporary name in the same folder to write to and ``os.replace`` onto
+  ``final`` when whole, so a file under its final name is always complete (DESIGN §3).
 - ``claim_output(path)`` creates the missing parent folders of ``path`` (and removes them again when the
   block fails, so bad input leaves nothing behind) and holds an exclusive ``flock`` on ``.<name>.lock``
   next to ``path``: a second writer of the same output is refused with one line (``InputError``, exit 2)
@@ -30,9 +32,9 @@ from typing import Iterator
 
 import numpy as np
 
-from .schema import InputError
+from .errors import InputError
 
-__all__ = ["NonFiniteOutput", "check_output_parent", "make_parents", "claim_output", "lock_path", "check_finite",
+__all__ = ["NonFiniteOutput", "atomic_path", "check_output_parent", "make_parents", "claim_output", "lock_path", "check_finite",
            "write_failure", "FailSafeFile", "DISK_ERRNOS"]
 
 DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
@@ -41,6 +43,20 @@ DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 class NonFiniteOutput(RuntimeError):
     """An array about to be written holds NaN or Inf: nothing was written (exit code 1, one line)."""
+
+
+def atomic_path(final: str | os.PathLike) -> Path:
+    """Temporary name in the same folder as ``final``, to be renamed onto it with ``os.replace``.
+
+    Raises ``InputError`` when the folder does not exist or is not writable.
+    """
+    final = Path(final)
+    folder = final.parent if str(final.parent) else Path(".")
+    if not folder.is_dir():
+        raise InputError(f"output folder {str(folder)!r} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise InputError(f"output folder {str(folder)!r} is not writable")
+    return folder / f".{final.name}.{os.getpid()}.tmp"
 
 
 def _first_existing(folder: Path) -> Path:

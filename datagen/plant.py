@@ -29,7 +29,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .cells import FAMILIES, cell_matrices, mimo_matrices, stack_cells
-from .schema import InputError
+from .errors import InputError
 from .threads import one_blas_thread
 from .topology import BOUNDARIES, DEFAULT_COUPLING, TOPOLOGIES, coupling_matrix, spectral_radius, stabilise
 

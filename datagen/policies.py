@@ -29,7 +29,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from .plant import Plant
-from .schema import InputError
+from .errors import InputError
 from .setpoints import make_setpoints
 
 __all__ = [

@@ -52,7 +52,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .schema import InputError
+from .errors import InputError
 
 __all__ = ["SIGNS", "RandomCellOptions", "ContinuousCells", "random_continuous", "discretise",
            "random_cell_systems"]

@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .schema import InputError
+from .errors import InputError
 
 __all__ = ["SETPOINT_MODES", "band_reward", "SetpointSchedule", "random_schedule", "SetpointWrapper",
            "make_setpoint_cartpole"]

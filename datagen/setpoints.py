@@ -43,7 +43,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from .plant import Plant
-from .schema import InputError
+from .errors import InputError
 
 __all__ = ["SCENARIOS", "MORE_SCENARIOS", "ALL_SCENARIOS", "FAST_RAD_PER_STEP", "SETPOINT_FRACTION", "dc_gain", "reachable_range", "smooth_fields", "make_setpoints"]
 

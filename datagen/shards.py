@@ -27,7 +27,7 @@ import numpy as np
 from .layout import ShardTarget, shard_is_complete, shard_name, write_shard
 from .plant import Plant, make_plant
 from .policies import draw_episode, rollout
-from .schema import InputError
+from .errors import InputError
 from .threads import one_blas_thread
 
 __all__ = ["plant_seed", "run_seed", "build_plant", "shard_ranges", "simulate_shard", "make_shard", "ShardRunner"]

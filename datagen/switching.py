@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from .plant import Plant
-from .schema import InputError
+from .errors import InputError
 
 __all__ = ["SWITCHES", "check_switch", "switch_plant", "switched_setpoints"]
 

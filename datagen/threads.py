@@ -96,7 +96,7 @@ def resolve_threads(threads: int | str | None, elements: int) -> int:
         return torch_threads_for(elements)
     n = int(threads)
     if n < 1 or n != float(threads):
-        from .schema import InputError
+        from .errors import InputError
 
         raise InputError(f"threads must be an integer >= 1 or 'auto', got {threads!r}")
     return n

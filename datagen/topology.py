@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .schema import InputError
+from .errors import InputError
 
 __all__ = [
     "TOPOLOGIES",

@@ -16,7 +16,8 @@ import importlib.util
 
 from datagen.cli_errors import run_cli
 from datagen.outputs import claim_output
-from datagen.schema import InputError, parse_channels
+from datagen.schema import parse_channels
+from datagen.errors import InputError
 
 from .data import TARGETS
 from .presets import PRESETS

@@ -37,7 +37,8 @@ GRID = 32
 
 
 def _random_run(path: Path, preset: str, grid: int) -> Path:
-    from datagen.schema import CHANNELS, package_versions
+    from datagen.schema import CHANNELS
+    from datagen.provenance import package_versions
     from diffusers import DDPMScheduler
 
     from .presets import make_unet
@@ -74,7 +75,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
     With ``student`` also ``student_rows``: a distilled one-pass student (``diffusion.bench_student``) at
     N = 8, 32 (, 64 unless ``quick``), B = 1 and 64, beside one bare UNet forward of the same model.
     """
-    from datagen.schema import package_versions
+    from datagen.provenance import package_versions
 
     from datagen.threads import resolve_threads, torch_threads, torch_threads_for
 

@@ -36,7 +36,8 @@ TARGETS = {"ratio_to_bare_max": 2.5, "ms_b1_n32_max": 20.0, "cell_actions_per_ms
 
 
 def _student_run(path: Path, preset: str, grid: int) -> Path:
-    from datagen.schema import CHANNELS, package_versions
+    from datagen.schema import CHANNELS
+    from datagen.provenance import package_versions
     from diffusers import DDPMScheduler
 
     from .distill import STUDENT_SAMPLING
@@ -136,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     import json
     import os
 
-    from datagen.schema import atomic_path, git_commit, package_versions
+    from datagen.outputs import atomic_path
+    from datagen.provenance import git_commit, package_versions
 
     p = argparse.ArgumentParser(prog="python -m diffusion.bench_student", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="N = 8, 32; fp32 and bf16; fewer repeats")

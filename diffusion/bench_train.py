@@ -117,7 +117,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
     ``diffusion.bench_train_variants`` (channels-last, fused AdamW, bf16 autocast; phase profile).
     """
     from datagen.generate import GenerateConfig, generate
-    from datagen.schema import package_versions
+    from datagen.provenance import package_versions
 
     from datagen.threads import resolve_threads, torch_threads
 

@@ -86,7 +86,8 @@ def run_variants(quick: bool = False, *, configs=None, steps: int | None = None,
 
 
 def main(argv: list[str] | None = None) -> int:
-    from datagen.schema import atomic_path, git_commit, package_versions
+    from datagen.outputs import atomic_path
+    from datagen.provenance import git_commit, package_versions
     from eval.bench import format_table
 
     p = argparse.ArgumentParser(prog="python -m diffusion.bench_train_variants", description=__doc__.split("\n")[0])

@@ -20,7 +20,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from datagen.outputs import write_failure
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 from .run import _sha256, recover_dir, replace_dir
 

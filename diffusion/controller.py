@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import torch
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 from datagen.threads import resolve_threads, torch_threads
 
 from .run import load_run

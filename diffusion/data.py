@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from datagen.layout import missing_shards
-from datagen.schema import CHANNELS, SCHEMA_VERSIONS, InputError
+from datagen.schema import CHANNELS, SCHEMA_VERSIONS
+from datagen.errors import InputError
 
 __all__ = ["TARGETS", "WindowDataset", "WindowData", "StepBatchSampler", "channel_names", "load_data", "check_file",
            "stack_batch"]

@@ -55,7 +55,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datagen.schema import InputError, atomic_path, git_commit, package_versions
+from datagen.errors import InputError
+from datagen.outputs import atomic_path
+from datagen.provenance import git_commit, package_versions
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import StepBatchSampler, load_data

@@ -16,7 +16,7 @@ quarter of its width). Each down block but the last halves the grid, so N must d
 
 from __future__ import annotations
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 __all__ = ["PRESETS", "downsampling", "check_grid", "make_unet"]
 

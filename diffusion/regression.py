@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datagen.schema import InputError, git_commit, package_versions
+from datagen.errors import InputError
+from datagen.provenance import git_commit, package_versions
 
 __all__ = ["RegressionConfig", "train_regression", "RegressionController", "load_controller", "main"]
 

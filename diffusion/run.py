@@ -34,7 +34,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from datagen.schema import InputError, atomic_path
+from datagen.errors import InputError
+from datagen.outputs import atomic_path
 
 if TYPE_CHECKING:  # diffusers is imported where it is used, so the CLI starts fast
     from diffusers import DDPMScheduler, UNet2DModel

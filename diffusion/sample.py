@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 from .run import conditioning_input
 

@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from datagen.outputs import FailSafeFile, check_finite, check_output_parent, claim_output, make_parents, write_failure
-from datagen.schema import InputError, atomic_path, provenance
+from datagen.errors import InputError
+from datagen.outputs import atomic_path
+from datagen.provenance import provenance
 
 from .sample import CONDITIONINGS, SAMPLERS
 

@@ -20,7 +20,7 @@ import threading
 
 import torch
 
-from datagen.schema import Interrupted
+from datagen.errors import Interrupted
 
 __all__ = ["StopOnSignal"]
 

@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from datagen.outputs import check_output_parent
-from datagen.schema import InputError, git_commit, package_versions
+from datagen.errors import InputError
+from datagen.provenance import git_commit, package_versions
 from datagen.threads import resolve_threads, torch_threads
 
 from .checkpoint import load_checkpoint, save_checkpoint

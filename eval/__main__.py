@@ -15,7 +15,7 @@ import argparse
 import sys
 
 from datagen.cli_errors import run_cli
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 __all__ = ["main"]
 

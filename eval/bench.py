@@ -19,7 +19,9 @@ import time
 from pathlib import Path
 
 from datagen.outputs import make_parents, write_failure
-from datagen.schema import InputError, atomic_path, package_versions
+from datagen.errors import InputError
+from datagen.outputs import atomic_path
+from datagen.provenance import package_versions
 
 __all__ = ["STAGES", "machine_info", "run_all", "format_table", "render_bench_quick"]
 
@@ -82,7 +84,7 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
             raise InputError(f"--out {str(out)!r} is a folder; give a file name")
         make_parents(out)
         tmp = atomic_path(out)
-    from datagen.schema import git_commit
+    from datagen.provenance import git_commit
 
     result = {"quick": quick, "machine": machine_info(), "git_commit": git_commit(), "stages": {}}
     for stage in stages:

@@ -38,7 +38,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 from datagen.setpoints import ALL_SCENARIOS, SCENARIOS  # one definition, in datagen
 
 from .metrics import (AFTER_SWITCH_WINDOW, RECOVERY_HOLD, band_reward, band_reward_after, median_band_reward,

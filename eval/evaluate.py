@@ -22,7 +22,8 @@ import h5py
 import numpy as np
 
 from datagen.outputs import check_output_parent, claim_output
-from datagen.schema import InputError, provenance
+from datagen.errors import InputError
+from datagen.provenance import provenance
 
 from . import figures
 from .progress import callback, controller_weight, stage_bar

@@ -84,7 +84,7 @@ class PlantSwitchConfig:
     """Folder for the training data and models (cached by recipe)."""
 
     def __post_init__(self):
-        from datagen.schema import InputError
+        from datagen.errors import InputError
         from datagen.switching import SWITCHES
 
         bad = [s for s in self.switches if s not in SWITCHES]
@@ -156,7 +156,7 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
     proto = Protocol(split="test" if (cfg.plant_seed, cfg.episode_seed) == (2, 2) else "validation",
                      n_plants=cfg.plants, episodes=cfg.episodes, training_seeds=cfg.train_seeds, T=cfg.T,
                      scenarios=(cfg.scenario,))
-    from datagen.schema import git_commit
+    from datagen.provenance import git_commit
 
     commit = git_commit()  # of the code this run imported, read before anything can move HEAD
     log = progress or (lambda s: None)
@@ -201,7 +201,7 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
 
 
 def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, complete: bool) -> dict:
-    from datagen.schema import package_versions
+    from datagen.provenance import package_versions
 
     from .protocol import TEST
 
@@ -342,7 +342,7 @@ def merge_results(parts: list[dict]) -> dict:
 
     Raises ``InputError`` when the parts' configs differ in anything but ``families``.
     """
-    from datagen.schema import InputError
+    from datagen.errors import InputError
 
     if not parts:
         raise InputError("nothing to merge")
@@ -369,7 +369,7 @@ def merge_results(parts: list[dict]) -> dict:
 
 def write_results(data: dict, out: str | os.PathLike) -> Path:
     """Write ``data`` as JSON to ``out`` (temporary name, renamed when whole)."""
-    from datagen.schema import atomic_path
+    from datagen.outputs import atomic_path
 
     out = Path(out)
     tmp = atomic_path(out)
@@ -434,7 +434,7 @@ def render_plant_switch(data: dict) -> str:
 # command line
 
 def build_parser() -> argparse.ArgumentParser:
-    from datagen.schema import InputError
+    from datagen.errors import InputError
 
     class _Parser(argparse.ArgumentParser):
         def error(self, message):

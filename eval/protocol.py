@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 from datagen.setpoints import ALL_SCENARIOS
 
 from .metrics import median_band_reward

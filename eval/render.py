@@ -26,7 +26,7 @@ import re
 import sys
 from pathlib import Path
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 __all__ = ["REGISTRY", "ROOT", "render_section", "render_text", "render_file"]
 

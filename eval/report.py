@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-from datagen.schema import atomic_path
+from datagen.outputs import atomic_path
 
 __all__ = ["render_html", "write_report", "lookup", "fmt_number", "headline_html", "figure_caption",
            "NUMBER_FORMAT", "NOT_AVAILABLE", "DEFINITIONS"]

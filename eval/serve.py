@@ -23,7 +23,7 @@ import json
 import sys
 from dataclasses import dataclass
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 __all__ = ["SERVE_CONTROLLERS", "ServeConfig", "build_controller", "serve"]
 

@@ -30,7 +30,8 @@ from typing import Callable
 
 import numpy as np
 
-from datagen.schema import InputError, git_commit, package_versions
+from datagen.errors import InputError
+from datagen.provenance import git_commit, package_versions
 
 from .protocol import Protocol, stack_results, summarise_cell
 

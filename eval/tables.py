@@ -233,7 +233,7 @@ def reference(families: Sequence[str] = ("gain", "first-order"), topology: str =
     Returns a JSON-ready dict ``{"tables": {family: Table.to_dict()}, "tunings": {family: {pid, lqr}},
     "markdown": str, "provenance": {...}}``. Same arguments, same numbers.
     """
-    from datagen.schema import provenance
+    from datagen.provenance import provenance
 
     cfg = ClosedLoopConfig(episodes=episodes, T=T, seed=seed)
     tables, tunings, parts = {}, {}, []
@@ -308,7 +308,7 @@ def write_json(path, obj) -> None:
     import json
     import os
 
-    from datagen.schema import atomic_path
+    from datagen.outputs import atomic_path
 
     tmp = atomic_path(path)
     try:

@@ -30,7 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from datagen.cli_errors import run_cli
-from datagen.schema import InputError, atomic_path, provenance
+from datagen.errors import InputError
+from datagen.outputs import atomic_path
+from datagen.provenance import provenance
 
 MODELS: dict[str, dict[str, str]] = {
     # id: observation (setpoint = S~ eq. 7, original = S eq. 5), reward (setpoint = eq. 8, original = eq. 6), setpoint

@@ -47,7 +47,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     from datagen.generate import GenerateConfig, generate
-    from datagen.schema import git_commit, package_versions
+    from datagen.provenance import git_commit, package_versions
     from diffusion import DiffusionController
     from diffusion.distill import DistillConfig, distill
     from diffusion.train import TrainConfig, train

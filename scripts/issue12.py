@@ -54,7 +54,7 @@ def _model_meta(path: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    from datagen.schema import provenance
+    from datagen.provenance import provenance
     from diffusion.regression import load_controller
     from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
     from eval.tables import baseline_controllers

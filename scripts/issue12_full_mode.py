@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def main(argv=None) -> int:
-    from datagen.schema import provenance
+    from datagen.provenance import provenance
     from diffusion.run import load_run
     from diffusion.sample import SamplerConfig, generate_windows, make_scheduler
 

@@ -71,7 +71,8 @@ def main(argv=None) -> int:
     import torch
 
     from datagen.generate import GenerateConfig, generate
-    from datagen.schema import atomic_path, provenance
+    from datagen.outputs import atomic_path
+    from datagen.provenance import provenance
     from diffusion import DiffusionController
     from diffusion.train import TrainConfig, train
     from eval.adaptive import ProbeController, RLSController

@@ -701,7 +701,7 @@ def test_setpoint_beyond_reach_is_refused_by_the_env_and_clipped_by_the_oracle()
     from datagen import make_plant
     from datagen.envs import LTIGridVectorEnv
     from datagen.policies import oracle_action
-    from datagen.schema import InputError
+    from datagen.errors import InputError
     from datagen.setpoints import reachable_range
 
     plant = make_plant("independent", 4, "gain", rng=0)

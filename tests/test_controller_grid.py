@@ -5,7 +5,7 @@ import pytest
 import torch
 from diffusers import DDPMScheduler
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 from diffusion import DiffusionController
 from diffusion.data import channel_names
 from diffusion.presets import make_unet

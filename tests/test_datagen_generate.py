@@ -9,7 +9,8 @@ import scipy.sparse as sp
 
 from datagen.generate import GenerateConfig, generate
 from datagen.plant import assemble
-from datagen.schema import CHANNELS, SCHEMA_VERSION, InputError
+from datagen.schema import CHANNELS, SCHEMA_VERSION
+from datagen.errors import InputError
 
 
 def _cfg(tmp_path, name="d.h5", **kw):

@@ -30,7 +30,8 @@ import pytest
 from datagen.__main__ import main
 from datagen.generate import GenerateConfig, generate
 from datagen.layout import PER_RUN, shard_folder
-from datagen.schema import SCHEMA_VERSION, SINGLE_FILE_SCHEMA, InputError
+from datagen.schema import SCHEMA_VERSION, SINGLE_FILE_SCHEMA
+from datagen.errors import InputError
 from diffusion.data import check_file, load_data
 
 NAMES = PER_RUN + ("windows",)

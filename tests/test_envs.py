@@ -19,7 +19,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
 from datagen.envs import LTIEnv, LTIGridVectorEnv, register_envs  # noqa: E402
-from datagen.schema import InputError  # noqa: E402
+from datagen.errors import InputError  # noqa: E402
 from datagen.setpoint_wrapper import SetpointWrapper, band_reward, random_schedule  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

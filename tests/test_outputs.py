@@ -21,7 +21,7 @@ import pytest
 from _tiny_data import write_tiny_dataset
 from datagen.outputs import (FailSafeFile, NonFiniteOutput, check_finite, claim_output, lock_path, make_parents,
                              write_failure)
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from datagen import make_plant
-from datagen.schema import InputError
+from datagen.errors import InputError
 from datagen.setpoints import dc_gain, reachable_range
 from datagen.switching import switch_plant, switched_setpoints
 from eval.baselines import OracleController, PIDController
@@ -254,7 +254,7 @@ def test_plant_switch_quick_command(tmp_path):
 
 
 def test_merge_results_joins_families_and_recounts_targets():
-    from datagen.schema import InputError
+    from datagen.errors import InputError
     from eval.plant_switch import PlantSwitchConfig, _config_dict, merge_results
 
     def part(family, rec):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from _gain_data import write_gain_dataset
-from datagen.schema import InputError
+from datagen.errors import InputError
 from diffusion.regression import RegressionConfig, RegressionController, load_controller, train_regression
 
 

@@ -43,7 +43,7 @@ def test_render_rewrites_only_the_block_and_check_reports_staleness(tmp_path, mo
 
 
 def test_render_refuses_missing_blocks_and_missing_json(tmp_path, monkeypatch):
-    from datagen.schema import InputError
+    from datagen.errors import InputError
 
     mod = type(sys)("tests_render_helper")
     mod.render_toy = lambda d: "x"
@@ -83,7 +83,7 @@ def test_registry_renderers_turn_their_json_into_tables():
 
 
 def test_results_render_refuses_a_validation_study():
-    from datagen.schema import InputError
+    from datagen.errors import InputError
     from eval.protocol import Protocol
 
     with pytest.raises(InputError, match="only the test split is reported"):

@@ -17,7 +17,8 @@ import torch
 from diffusers import DDPMScheduler
 
 from _gain_data import write_gain_dataset
-from datagen.schema import CHANNELS, InputError
+from datagen.schema import CHANNELS
+from datagen.errors import InputError
 from diffusion import DiffusionController
 from diffusion.data import channel_names
 from diffusion.presets import make_unet

@@ -16,7 +16,7 @@ import pytest
 import torch
 from diffusers import DDPMScheduler
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 from diffusion.sample import SamplerConfig, make_scheduler, repaint_levels, resolve_conditioning, sample
 
 RHO = 0.9

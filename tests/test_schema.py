@@ -1,6 +1,7 @@
 import pytest
 
-from datagen.schema import CHANNELS, InputError, parse_channels
+from datagen.schema import CHANNELS, parse_channels
+from datagen.errors import InputError
 
 
 def test_parse_channels_orders_and_rejects():

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from _tiny_data import write_tiny_dataset
-from datagen.schema import CHANNELS, InputError
+from datagen.schema import CHANNELS
+from datagen.errors import InputError
 from diffusion.data import check_file, load_data
 from diffusion.presets import check_grid, make_unet
 

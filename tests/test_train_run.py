@@ -11,7 +11,7 @@ from diffusers import DDPMScheduler, UNet2DModel
 from safetensors.torch import load_file
 
 from _tiny_data import write_tiny_dataset
-from datagen.schema import InputError
+from datagen.errors import InputError
 from diffusion.__main__ import main
 from diffusion.run import load_run
 from diffusion.data import StepBatchSampler
