@@ -51,19 +51,17 @@ import scipy.sparse as sparse
 
 from .cells import cell_systems
 from .plant import Plant, make_plant
-from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, band_reward, make_setpoint_cartpole
+from .metrics import band_score, band_tolerance, in_band
+from .setpoint_wrapper import SETPOINT_MODES, SetpointWrapper, make_setpoint_cartpole
 from .errors import InputError
 from .setpoints import make_setpoints, reachable_range
 from .switching import check_switch, switch_plant, switched_setpoints
 
-__all__ = ["OBS_CHANNELS", "BAND_FRACTION", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
+__all__ = ["OBS_CHANNELS", "single_cell_plant", "LTIEnv", "LTIGridVectorEnv", "make_setpoint_cartpole",
            "register_envs", "SetpointWrapper", "REWARDS", "INITIAL_STATES", "DRAFT_ENV_KWARGS"]
 
 OBS_CHANNELS: tuple[str, ...] = ("a_prev", "s_prev", "s", "sp_next")
 """Observation entries/channels in order: ``a_{t-1}, s_{t-1}, s_t, sp_{t+1}`` (draft eq. 4)."""
-
-BAND_FRACTION: float = 0.05
-"""Half-width of the reward band as a fraction of the setpoint range ``2 * reach`` (DESIGN §6)."""
 
 
 REWARDS: tuple[str, ...] = ("band", "three-tier")
@@ -107,7 +105,7 @@ class _SetpointRuns:
             raise InputError(f"horizon must be >= 1 step, got {horizon}")
         self.plant, self.mode, self.horizon, self.normalize = plant, mode, int(horizon), bool(normalize)
         self.reach = np.asarray(reachable_range(plant), dtype=np.float64)  # (N, N)
-        self.tol = BAND_FRACTION * 2.0 * self.reach
+        self.tol = band_tolerance(self.reach)
         self.batch = 0
         self.switch_at: int | None = None
         self.switched: Plant | None = None
@@ -128,7 +126,7 @@ class _SetpointRuns:
             raise InputError(f"switch_at must be an integer in [1, horizon] = [1, {self.horizon}], got {K}")
         self.switch_at = int(K)
         self.switched, self.changed = switch_plant(self.plant, kind, rng, share=share, scale=scale)
-        self.tol_switched = BAND_FRACTION * 2.0 * np.asarray(reachable_range(self.switched), dtype=np.float64)
+        self.tol_switched = band_tolerance(reachable_range(self.switched))
 
     def after_switch(self, rows=slice(None)) -> np.ndarray:
         """(len(rows),) bool: whose next step (from time t = k + 1) runs on the switched plant."""
@@ -195,7 +193,7 @@ class _SetpointRuns:
             x1, s1 = self.plant.step(self.x[rows], a)
             tol = self.tol
         sp_next = self.sp[rows, self.k[rows] + 2]  # sp_{t+1}, t = k + 1
-        cell_reward = band_reward(s1, sp_next, tol)
+        cell_reward = band_score(s1, sp_next, tol)
         self.x[rows] = x1
         self.s_prev[rows], self.s[rows], self.a_prev[rows] = self.s[rows], s1, a
         self.k[rows] += 1
@@ -350,8 +348,7 @@ class LTIEnv(gym.Env):
         tol = float((self._runs.tol_switched if switched else self._runs.tol)[0, 0])
         reach = info["reach"]
         if self.reward_kind == "three-tier":
-            err = abs(s1 - sp_next)
-            reward = 1.0 if err <= tol else 0.5 if err <= 2.0 * tol else 0.0
+            reward = 1.0 if in_band(s1, sp_next, tol) else 0.5 if in_band(s1, sp_next, 2.0 * tol) else 0.0
         terminated = self.terminate_outside is not None and abs(s1) > self.terminate_outside * reach
         if terminated:
             self._runs.k[0] = self._runs.horizon  # the episode is over: step() now asks for reset()

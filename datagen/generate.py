@@ -48,10 +48,9 @@ from .layout import (array_shapes, remove_stale, shard_folder, shard_name, shard
                      write_single_file)
 from .plant import Plant, check_block
 from .policies import POLICIES
-from .outputs import check_output_parent, make_parents, write_failure
+from .outputs import atomic_path, check_output_parent, make_parents, write_failure
 from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA
 from .errors import InputError
-from .outputs import atomic_path
 from .setpoints import ALL_SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
 from .topology import BOUNDARIES, TOPOLOGIES

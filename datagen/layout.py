@@ -40,9 +40,8 @@ from typing import Iterator
 import h5py
 import numpy as np
 
-from .outputs import FailSafeFile
+from .outputs import FailSafeFile, atomic_path
 from .schema import CHANNELS, SCHEMA_VERSION, SINGLE_FILE_SCHEMA
-from .outputs import atomic_path
 from .provenance import git_commit, provenance
 
 __all__ = ["PER_RUN", "KEY_EXCLUDES", "ShardTarget", "shard_folder", "shard_name", "shard_key", "shard_target",

@@ -34,39 +34,13 @@ import numpy as np
 from gymnasium import spaces
 
 from .errors import InputError
+from .metrics import band_score, band_tolerance
 
-__all__ = ["SETPOINT_MODES", "band_reward", "SetpointSchedule", "random_schedule", "SetpointWrapper",
+__all__ = ["SETPOINT_MODES", "SetpointSchedule", "random_schedule", "SetpointWrapper",
            "make_setpoint_cartpole"]
 
 SETPOINT_MODES: tuple[str, ...] = ("zero", "constant", "varying")
 """The draft's three setpoints: null, random constant per episode X, random time-varying function f(X)."""
-
-IN_BAND, OUT_OF_BAND, OUT_OF_RANGE = 1.0, 0.1, 0.0
-
-
-def band_reward(s, sp, tol, bound=None) -> np.ndarray:
-    """Draft eq. 8: 1 where ``|s - sp| <= tol``, else 0.1; 0 where ``|s| >= bound`` (when a bound is given).
-
-    Parameters
-    ----------
-    s, sp : array_like, broadcastable
-        Reached state ``s_{t+1}`` and the setpoint ``sp_{t+1}`` it was asked to reach.
-    tol : float or array_like
-        Half-width of the band Z (the draft's ``theta_Omega / 2``); DESIGN §6 uses ``0.05 * 2 * reach``.
-    bound : float or array_like, optional
-        Admissible range ``(-bound, bound)`` of ``s``; outside it the reward is 0.
-
-    Returns
-    -------
-    numpy.ndarray of float64, the broadcast shape of the inputs.
-    """
-    s = np.asarray(s, dtype=np.float64)
-    err = np.abs(s - np.asarray(sp, dtype=np.float64))
-    r = np.where(err <= np.asarray(tol, dtype=np.float64), IN_BAND, OUT_OF_BAND)
-    if bound is not None:
-        r = np.where(np.abs(s) < np.asarray(bound, dtype=np.float64), r, OUT_OF_RANGE)
-    return r
-
 
 @dataclass(frozen=True)
 class SetpointSchedule:
@@ -194,7 +168,7 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not np.isfinite(bound) or bound <= 0:
             raise InputError(f"bound must be finite and > 0 (pass bound=...), got {bound}")
         self.bound = float(bound)
-        self.tol = float(0.05 * 2 * self.bound if tol is None else tol)
+        self.tol = float(band_tolerance(self.bound) if tol is None else tol)
         self.sp_amplitude = sp_fraction * self.bound
         self.period_range = period_range
         if free_cart and hasattr(base, "x_threshold"):
@@ -255,12 +229,12 @@ class SetpointWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         inner_obs, inner_reward, terminated, truncated, info = self.env.step(action)
         s_next = float(np.asarray(inner_obs)[self.state_index])
         sp_next = float(self.schedule(self._t + 1))
-        r8 = float(band_reward(s_next, sp_next, self.tol, self.bound))
+        r8 = float(band_score(s_next, sp_next, self.tol, self.bound))
         reward = r8 if self.reward_kind == "setpoint" else float(inner_reward)
         self._a_prev = _action_vector(self.env.action_space, action)
         self._s_prev, self._s = self._s, s_next
         self._t += 1
-        info = {**info, "setpoint": sp_next, "in_band": r8 == IN_BAND}
+        info = {**info, "setpoint": sp_next, "in_band": r8 == 1.0}
         return self._obs(inner_obs), reward, terminated, truncated, info
 
 

@@ -24,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.outputs import FailSafeFile, check_finite, check_output_parent, claim_output, make_parents, write_failure
+from datagen.outputs import (FailSafeFile, atomic_path, check_finite, check_output_parent, claim_output, make_parents,
+                             write_failure)
 from datagen.errors import InputError
-from datagen.outputs import atomic_path
+from datagen.metrics import action_corr, action_precision
 from datagen.provenance import provenance
 
 from .sample import CONDITIONINGS, SAMPLERS
@@ -214,8 +215,8 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
     if true is not None and "a" in channels and "a" not in known:
         ia = channels.index("a")
         a_hat, a = generated[:, ia].ravel(), true[:, ia].ravel()
-        summary["corr_a"] = float(np.corrcoef(a_hat, a)[0, 1]) if a.std() > 0 and a_hat.std() > 0 else float("nan")
-        summary["precision5_a"] = float(np.mean(np.abs(a_hat - a) <= 0.1))
+        summary["corr_a"] = action_corr(a_hat, a)
+        summary["precision5_a"] = action_precision(a_hat, a)
     return summary
 
 

@@ -18,9 +18,8 @@ import platform
 import time
 from pathlib import Path
 
-from datagen.outputs import make_parents, write_failure
+from datagen.outputs import atomic_path, make_parents, write_failure
 from datagen.errors import InputError
-from datagen.outputs import atomic_path
 from datagen.provenance import package_versions
 
 __all__ = ["STAGES", "machine_info", "run_all", "format_table", "render_bench_quick"]

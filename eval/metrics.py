@@ -1,4 +1,6 @@
-"""The metrics of DESIGN §6, each defined once: correlation matrix, precision, band reward, tracking NRMSE.
+"""The episode metrics of DESIGN §6: band reward per episode, tracking NRMSE, recovery after a switch,
+ratio intervals; with the per-step metrics of ``datagen.metrics`` (band score, precision, correlation),
+which this module imports and exports, so ``eval`` code finds every metric here.
 
 Pure numpy functions: arrays in, arrays or floats out. Every other module (closed-loop runner, tables,
 report) calls these; none re-implements a metric.
@@ -16,12 +18,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from datagen.metrics import (BAND_FRACTION, BAND_OUTSIDE, _as64, _same_shape, action_corr, action_precision,
+                             band_score, band_tolerance, correlation_matrix, in_band, sign_precision)
+
 __all__ = [
     "BAND_FRACTION",
     "BAND_OUTSIDE",
     "correlation_matrix",
     "action_precision",
     "sign_precision",
+    "action_corr",
     "band_reward",
     "median_band_reward",
     "tracking_nrmse",
@@ -32,110 +38,6 @@ __all__ = [
     "band_reward_after",
     "ratio_interval",
 ]
-
-BAND_FRACTION: float = 0.05
-"""Half-width of the reward band as a fraction of the setpoint range ``2 * reach`` (paper eq. 8)."""
-
-BAND_OUTSIDE: float = 0.1
-"""Reward of a cell-step outside the band (paper eq. 8: 1 inside, 0.1 outside)."""
-
-# Comparisons ``|x - y| <= tol`` on float32 data: a difference that is exactly the tolerance in decimal
-# (e.g. 0.1) is rounded above it in float32; this slack (well below any meaningful difference) counts such
-# ties as inside, so hand-made examples give the answer a user expects.
-_TIE_SLACK = 1e-6
-
-
-def _as64(x, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
-    if arr.size == 0:
-        raise ValueError(f"{name} is empty")
-    return arr
-
-
-def _same_shape(a: np.ndarray, b: np.ndarray, na: str, nb: str) -> None:
-    if a.shape != b.shape:
-        raise ValueError(f"{na} has shape {a.shape} but {nb} has shape {b.shape}; they must match")
-
-
-def correlation_matrix(generated, true) -> np.ndarray:
-    """Pearson correlation between every generated channel and every true channel (DESIGN §6).
-
-    Parameters
-    ----------
-    generated, true : array_like, (B, C, N, N)
-        Generated and true held-out windows, channels as ``CHANNELS`` (any C ≥ 1).
-
-    Returns
-    -------
-    (C, C) float64
-        Entry ``(i, j)`` is Pearson's r between ``generated[:, i]`` and ``true[:, j]`` over all B·N·N
-        cells. A channel that is constant (zero variance, e.g. ``a_prev`` at episode starts only, or a
-        ``zero`` setpoint channel) has no defined correlation: its row or column is NaN, never a warning
-        or a made-up 0. Known (conditioned) channels show their conditioning, e.g. r = 1 on the diagonal.
-    """
-    g = _as64(generated, "generated")
-    t = _as64(true, "true")
-    _same_shape(g, t, "generated", "true")
-    if g.ndim != 4:
-        raise ValueError(f"windows must be (B, C, N, N); got shape {g.shape}")
-    C = g.shape[1]
-    gc = np.moveaxis(g, 1, 0).reshape(C, -1)
-    tc = np.moveaxis(t, 1, 0).reshape(C, -1)
-    gc = gc - gc.mean(axis=1, keepdims=True)
-    tc = tc - tc.mean(axis=1, keepdims=True)
-    gn = np.sqrt(np.einsum("ij,ij->i", gc, gc))
-    tn = np.sqrt(np.einsum("ij,ij->i", tc, tc))
-    # zero variance up to rounding: relative to the channel's magnitude (scale-free)
-    gscale = np.abs(g).max() * np.sqrt(gc.shape[1]) * 1e-12
-    tscale = np.abs(t).max() * np.sqrt(tc.shape[1]) * 1e-12
-    gok = gn > gscale
-    tok = tn > tscale
-    cov = gc @ tc.T
-    denom = np.outer(np.where(gok, gn, 1.0), np.where(tok, tn, 1.0))
-    r = np.clip(cov / denom, -1.0, 1.0)
-    r[~gok, :] = np.nan
-    r[:, ~tok] = np.nan
-    return r
-
-
-def action_precision(a_hat, a, tol: float = BAND_FRACTION) -> float:
-    """Share of cells with ``|â - a| <= tol * 2``: precision@5% of the action range [-1, 1] (DESIGN §6).
-
-    Parameters
-    ----------
-    a_hat, a : array_like, same shape (e.g. (B, N, N))
-        Generated and true actions.
-    tol : float
-        Tolerance as a fraction of the action range (width 2); 0.05 gives |â - a| <= 0.1.
-
-    Returns
-    -------
-    float in [0, 1]. Differences equal to the tolerance up to float32 rounding count as inside.
-    """
-    ah = _as64(a_hat, "a_hat")
-    at = _as64(a, "a")
-    _same_shape(ah, at, "a_hat", "a")
-    if not tol > 0:
-        raise ValueError(f"tol must be > 0, got {tol}")
-    return float(np.mean(np.abs(ah - at) <= tol * 2.0 + _TIE_SLACK))
-
-
-def sign_precision(a_hat, a) -> float:
-    """Share of cells with ``sign(â) == sign(a)`` (DESIGN §6); an exact 0 only matches an exact 0.
-
-    Parameters
-    ----------
-    a_hat, a : array_like, same shape
-
-    Returns
-    -------
-    float in [0, 1]
-    """
-    ah = _as64(a_hat, "a_hat")
-    at = _as64(a, "a")
-    _same_shape(ah, at, "a_hat", "a")
-    return float(np.mean(np.sign(ah) == np.sign(at)))
-
 
 def _reach_for(reach, s: np.ndarray) -> np.ndarray:
     r = _as64(reach, "reach")
@@ -180,8 +82,7 @@ def band_reward(s_next, sp_next, reach) -> np.ndarray:
     (E,) float64 in [0.1, 1]
     """
     s, sp, r = _episodes(s_next, sp_next, reach)
-    inside = np.abs(s - sp) <= BAND_FRACTION * 2.0 * r + _TIE_SLACK * r
-    score = np.where(inside, 1.0, BAND_OUTSIDE)
+    score = band_score(s, sp, band_tolerance(r))
     return score.reshape(s.shape[0], -1).mean(axis=1)
 
 
@@ -237,7 +138,7 @@ def recovery_times(s_after, sp_after, reach, hold: int = RECOVERY_HOLD) -> np.nd
         raise ValueError(f"hold must be >= 1, got {hold}")
     if s.shape[1] < hold:
         raise ValueError(f"{s.shape[1]} steps after the switch cannot hold the band for {hold} steps")
-    inside = np.abs(s - sp) <= BAND_FRACTION * 2.0 * r + _TIE_SLACK * r
+    inside = in_band(s, sp, band_tolerance(r))
     starts = s.shape[1] - hold + 1
     run = np.ones((s.shape[0], starts) + s.shape[2:], dtype=bool)
     for i in range(hold):
@@ -288,8 +189,7 @@ def band_reward_after(s_after, sp_after, reach, mask=None, window: int = AFTER_S
     w = min(int(window), s.shape[1])
     r = np.broadcast_to(r, s.shape)[:, :w]
     s, sp = s[:, :w], sp[:, :w]
-    inside = np.abs(s - sp) <= BAND_FRACTION * 2.0 * r + _TIE_SLACK * r
-    score = np.where(inside, 1.0, BAND_OUTSIDE)
+    score = band_score(s, sp, band_tolerance(r))
     m = np.ones(s.shape[:1] + s.shape[2:], dtype=bool) if mask is None else \
         np.broadcast_to(np.asarray(mask, dtype=bool), s.shape[:1] + s.shape[2:])
     counts = m.reshape(m.shape[0], -1).sum(axis=1)

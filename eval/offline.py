@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import action_precision, correlation_matrix, sign_precision
+from .metrics import action_corr, action_precision, correlation_matrix, sign_precision
 
 __all__ = ["METHODS", "heldout_windows", "offline_evaluation"]
 
@@ -54,11 +54,10 @@ def _generate(run, true: np.ndarray, known: tuple[str, ...], *, sampler: str, st
 
 
 def _action_scores(a_hat: np.ndarray, a: np.ndarray) -> dict:
-    ok = a.std() > 0 and a_hat.std() > 0
     return {
         "action_precision": action_precision(a_hat, a),
         "sign_precision": sign_precision(a_hat, a),
-        "action_corr": float(np.corrcoef(a_hat.ravel(), a.ravel())[0, 1]) if ok else float("nan"),
+        "action_corr": action_corr(a_hat, a),
     }
 
 

@@ -20,7 +20,8 @@ from gymnasium.vector import AutoresetMode  # noqa: E402
 
 from datagen.envs import LTIEnv, LTIGridVectorEnv, register_envs  # noqa: E402
 from datagen.errors import InputError  # noqa: E402
-from datagen.setpoint_wrapper import SetpointWrapper, band_reward, random_schedule  # noqa: E402
+from datagen.metrics import band_score  # noqa: E402
+from datagen.setpoint_wrapper import SetpointWrapper, random_schedule  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 THETA_MAX = 12 * 2 * np.pi / 360  # CartPole-v1 pole-angle termination, 0.2095 rad
@@ -45,9 +46,9 @@ def _check(env):
 
 
 def test_band_reward_values_of_eq8():
-    r = band_reward([0.5, 0.59, 0.61, 0.2, 1.6], sp=0.5, tol=0.1, bound=1.5)
+    r = band_score([0.5, 0.59, 0.61, 0.2, 1.6], sp=0.5, tol=0.1, bound=1.5)
     assert_allclose(r, [1.0, 1.0, 0.1, 0.1, 0.0])
-    assert_allclose(band_reward([[0.0, 1.0]], [[0.04, 0.0]], tol=[[0.05, 2.0]]), [[1.0, 1.0]])
+    assert_allclose(band_score([[0.0, 1.0]], [[0.04, 0.0]], tol=[[0.05, 2.0]]), [[1.0, 1.0]])
 
 
 def test_lti_reward_on_hand_set_state():
@@ -104,6 +105,31 @@ def test_grid_oracle_scores_high_zero_action_low():
             total += r.mean() / 30
         scores[name] = total
     assert scores["oracle"] > 0.8 and scores["zero"] < 0.4, scores
+
+
+def test_env_reward_equals_eval_band_reward_on_the_same_trajectories():
+    """One band definition (issue 17): the vector env's per-step rewards, averaged over an episode, equal
+    ``eval.metrics.band_reward`` of the states and setpoints it produced, cell-step by cell-step."""
+    from datagen.policies import oracle_action
+    from datagen.setpoints import reachable_range
+    from eval.metrics import band_reward
+
+    env = LTIGridVectorEnv(6, topology="diffusion", N=4, family="gain", mode="varying", horizon=20, normalize=False)
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    s_next, sp_next, rewards, cells = [], [], [], []
+    for _ in range(20):
+        a = np.clip(oracle_action(env.plant, env.state, obs[:, 3]) + rng.normal(0, 0.05, (6, 4, 4)), -1, 1)
+        sp_next.append(obs[:, 3].astype(np.float64))
+        obs, r, _, _, info = env.step(a.astype(np.float32))
+        s_next.append(obs[:, 2].astype(np.float64))
+        rewards.append(r)
+        cells.append(info["cell_reward"])
+    S, SP = np.stack(s_next, axis=1), np.stack(sp_next, axis=1)  # (E, T, N, N)
+    expected = band_reward(S, SP, reachable_range(env.plant))
+    assert_allclose(np.mean(rewards, axis=0), expected, rtol=1e-12)
+    per_cell = np.stack(cells, axis=1)
+    assert 0.1 < per_cell.mean() < 1.0 and set(np.unique(per_cell)) == {0.1, 1.0}  # both sides of the band occur
 
 
 # --- single environments -----------------------------------------------------------------------------
@@ -194,7 +220,7 @@ def test_cartpole_wrapper_observation_is_eq7():
         obs, r, term, _, info = env.step(a)
         raw, *_ = bare.step(a)
         assert_allclose(obs, [a, prev[2], raw[2], sched(t + 2)], rtol=1e-5, atol=1e-7)
-        assert r == band_reward(raw[2], sched(t + 1), 0.1 * THETA_MAX, THETA_MAX)
+        assert r == band_score(raw[2], sched(t + 1), 0.1 * THETA_MAX, THETA_MAX)
     assert env.observation_space.shape == (4,) and env.tol == pytest.approx(0.05 * 2 * THETA_MAX)
 
 
