@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def main(argv=None) -> int:
+    from datagen.metrics import action_corr, action_precision, sign_precision
     from datagen.provenance import provenance
     from diffusion.run import load_run
     from diffusion.sample import SamplerConfig, generate_windows, make_scheduler
@@ -49,9 +50,8 @@ def main(argv=None) -> int:
             gen = generate_windows(run, true, known, config=cfg, seed=0)
             a_hat, a = gen[:, 3].ravel(), true[:, 3].ravel()
             out["rows"].append({"model": label, "step": run.config["step"], "conditioning": "trained" if label != "full"
-                                else "replacement", "resample": r, "corr": float(np.corrcoef(a_hat, a)[0, 1]),
-                                "precision5": float(np.mean(np.abs(a_hat - a) <= 0.1)),
-                                "sign": float(np.mean(np.sign(a_hat) == np.sign(a)))})
+                                else "replacement", "resample": r, "corr": action_corr(a_hat, a),
+                                "precision5": action_precision(a_hat, a), "sign": sign_precision(a_hat, a)})
             print(out["rows"][-1], flush=True)
     sched = make_scheduler(dict(run.scheduler.config), SamplerConfig(sampler="ddim", steps=10))
     ab = run.scheduler.alphas_cumprod
