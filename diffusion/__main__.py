@@ -21,7 +21,7 @@ from datagen.errors import InputError
 
 from .data import TARGETS
 from .presets import PRESETS
-from .run import MODES
+from .conditioning import MODES
 
 __all__ = ["main", "build_parser", "add_train_parser", "OneLineParser"]
 

@@ -21,7 +21,8 @@ from datagen.errors import InputError
 from datagen.threads import resolve_threads, torch_threads
 
 from .run import load_run
-from .sample import SamplerConfig, make_scheduler, resolve_conditioning, sample
+from .conditioning import resolve_conditioning
+from .sample import SamplerConfig, make_scheduler, sample
 
 __all__ = ["DiffusionController"]
 

@@ -19,7 +19,7 @@ draws, not on one x_T. So the target is the teacher's median action and the stud
 
     L = E_{c, x_T} sum_{unknown channels} || f_s([c, x_T], T - 1) - median_j DDIM_K(c, x_T^(j)) ||^2,   j = 1..k,
 
-with known channels clean in the input, as the teacher was trained (``diffusion.run.conditioning_input``
+with known channels clean in the input, as the teacher was trained (``diffusion.conditioning.conditioning_input``
 at t = T - 1 with the unknown channels = x_T, exactly the teacher's first sampling input). The student
 predicts x0 directly: its ``scheduler/`` is the teacher's with ``prediction_type="sample"``, so one DDIM
 step from t = T - 1 (trailing spacing) to abar = 1 returns the student's output unchanged, and the ordinary
@@ -61,8 +61,9 @@ from datagen.provenance import git_commit, package_versions
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import StepBatchSampler, load_data
-from .run import _sha256, conditioning_input, known_mask, load_run, loss_mask, read_run_json, save_run, write_json
-from .sample import SamplerConfig, make_scheduler, resolve_conditioning, sample
+from .conditioning import conditioning_input, known_mask, loss_mask, resolve_conditioning
+from .run import _sha256, load_run, read_run_json, save_run, write_json
+from .sample import SamplerConfig, make_scheduler, sample
 from .train import _masked_mse, _rank_seed, _trim_metrics
 
 __all__ = ["DistillConfig", "DistillResult", "distill", "resume_distill_config", "add_parser", "METHOD",

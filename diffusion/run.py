@@ -1,10 +1,9 @@
-"""The trained-run directory and the network input of each training mode (DESIGN §4-§5).
+"""The trained-run directory: writing, verifying and loading it (DESIGN §4). How known channels enter the
+network is ``diffusion.conditioning``.
 
-    from diffusion.run import load_run, conditioning_input
+    from diffusion.run import load_run
     run = load_run("runs/x")                 # .unet (EMA weights, eval mode), .scheduler, .config, ...
     x0 = run.normalize(windows)              # (B, C, N, N) raw -> normalised, channels as run.channels
-    x_in = conditioning_input(x0, noise, t, run.known_mask, run.mode, run.scheduler, x_t=x_t)
-    eps = run.unet(x_in, t).sample           # noise prediction for all C channels
 
 Layout (no pickle anywhere; safetensors for weights)::
 
@@ -37,18 +36,15 @@ import torch
 from datagen.errors import InputError
 from datagen.outputs import atomic_path
 
+from .conditioning import MODES, known_mask
+
 if TYPE_CHECKING:  # diffusers is imported where it is used, so the CLI starts fast
     from diffusers import DDPMScheduler, UNet2DModel
 
 __all__ = [
-    "MODES",
     "RUN_SCHEMA",
     "WEIGHTS",
     "TrainedRun",
-    "known_mask",
-    "loss_mask",
-    "known_timesteps",
-    "conditioning_input",
     "save_run",
     "load_run",
     "write_json",
@@ -58,9 +54,6 @@ __all__ = [
     "recover_dir",
 ]
 
-MODES = ("full", "fixed-target", "noisy-target")
-"""Training modes of DESIGN §5."""
-
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "sigmoid")
 """``DDPMScheduler`` beta schedules a run may use."""
 
@@ -69,91 +62,6 @@ CONFIG_FILES = ("unet/config.json", "scheduler/scheduler_config.json")
 
 RUN_SCHEMA = 1
 WEIGHTS = "diffusion_pytorch_model.safetensors"
-
-
-def known_mask(channels: tuple[str, ...] | list[str], known) -> torch.Tensor:
-    """(C,) bool, True for the channels of ``channels`` named in ``known``; unknown names raise InputError."""
-    unknown = [k for k in known if k not in channels]
-    if unknown:
-        raise InputError(f"unknown channel {unknown[0]!r}; channels are {','.join(channels)}")
-    return torch.tensor([c in known for c in channels], dtype=torch.bool)
-
-
-def loss_mask(known: torch.Tensor, mode: str) -> torch.Tensor:
-    """(C,) bool: channels that carry the loss. ``full``: all; the other modes: the unknown ones."""
-    _check_mode(mode)
-    return torch.ones_like(known) if mode == "full" else ~known
-
-
-def _check_mode(mode: str) -> None:
-    if mode not in MODES + ("replace",):
-        raise InputError(f"unknown mode {mode!r}; modes are {','.join(MODES)}")
-
-
-def known_timesteps(timesteps: torch.Tensor, max_ratio: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Noise level of the known channels in ``noisy-target``: t_k = floor(r * t), r ~ U(0, max_ratio) per sample.
-
-    (B,) long, same device as ``timesteps``; t_k = 0 means *clean* (see ``conditioning_input``).
-    """
-    r = torch.rand(timesteps.shape, generator=generator, device=timesteps.device) * max_ratio
-    return torch.floor(r * timesteps.to(r.dtype)).long()
-
-
-def conditioning_input(
-    x0: torch.Tensor,
-    noise: torch.Tensor,
-    timesteps: torch.Tensor,
-    known: torch.Tensor,
-    mode: str,
-    scheduler: DDPMScheduler,
-    generator: torch.Generator | None = None,
-    *,
-    x_t: torch.Tensor | None = None,
-    max_ratio: float | None = None,
-    clean_share: float = 0.0,
-) -> torch.Tensor:
-    """Network input ``x_in`` (B, C, N, N) at noise level ``timesteps`` for ``mode``; shared by training and sampling.
-
-    Parameters
-    ----------
-    x0 : (B, C, N, N) clean *normalised* windows. With ``x_t`` given only the known channels are read.
-    noise : (B, C, N, N) standard normal; forward-noises x0 by ``scheduler.add_noise`` (eq. 4 of 2006.11239).
-    timesteps : (B,) long scheduler indices t.
-    known : (C,) bool, the known (conditioning) channels.
-    mode : ``full`` | ``fixed-target`` | ``noisy-target`` | ``replace`` (= ``full``; the name sampling uses
-        for replacement conditioning of any model).
-    scheduler : the run's ``DDPMScheduler`` (its ``alphas_cumprod``).
-    generator : draws r in ``noisy-target`` (only there).
-    x_t : sampling: (B, C, N, N) current reverse-process sample; its unknown channels are used as they are.
-        Training: None, and the unknown channels are ``add_noise(x0, noise, t)``.
-    max_ratio : ``noisy-target`` r ~ U(0, max_ratio). None: 0.5 in training (x_t None), 0 at sampling.
-    clean_share : ``noisy-target`` training: each sample's known channels are clean (r = 0) with this
-        probability, so the clean level that sampling uses is trained a fixed share of the time (issue 12;
-        with r ~ U(0, 0.5) alone, t_k = 0 happens only when floor(r t) = 0, ~1.5% of samples).
-
-    Known channels are, by mode:
-      - ``full`` / ``replace``: ``add_noise(x0, noise, t)`` like the rest (replacement at sampling time);
-      - ``fixed-target``: ``x0``, clean, at every t;
-      - ``noisy-target``: ``add_noise(x0, noise, t_k)`` with t_k = floor(r t), and clean where t_k = 0
-        (r = 0 at sampling makes them clean, a level the training already saw).
-    """
-    _check_mode(mode)
-    mask = known.to(x0.device).view(1, -1, 1, 1)
-    noised = scheduler.add_noise(x0, noise, timesteps)
-    unknown_part = noised if x_t is None else x_t
-    if mode in ("full", "replace"):
-        known_part = noised
-    elif mode == "fixed-target":
-        known_part = x0
-    else:
-        if max_ratio is None:
-            max_ratio = 0.5 if x_t is None else 0.0
-        t_k = known_timesteps(timesteps, max_ratio, generator)
-        if clean_share > 0 and x_t is None:
-            clean = torch.rand(timesteps.shape, generator=generator, device=timesteps.device) < clean_share
-            t_k = torch.where(clean, torch.zeros_like(t_k), t_k)
-        known_part = torch.where((t_k > 0).view(-1, 1, 1, 1), scheduler.add_noise(x0, noise, t_k), x0)
-    return torch.where(mask, known_part, unknown_part)
 
 
 def write_json(path: Path, obj) -> None:

@@ -11,19 +11,12 @@ Samplers:
   ``DDIMScheduler.from_config`` of the stored scheduler config. Timesteps are spaced "trailing" by
   default (2305.08891, Table 2: with few steps the first step then starts at t = T - 1, pure noise).
 
-Conditioning on the known channels x0_K:
-
-- ``trained`` (fixed-target / noisy-target models): the known channels enter the network clean at every
-  step, as in training (noisy-target samples with r = 0, i.e. clean), and are held clean in x_t.
-- ``replacement`` (any model, e.g. ``full``): after every step the known channels of x_t are overwritten with
-  a fresh forward-noised copy, x_t^K ~ q(x_t | x_0) = N(sqrt(abar_t) x0_K, (1 - abar_t) I), eq. (4) of
-  2006.11239 (RePaint 2201.09865 Alg. 1 line 5; the final level is x0_K itself).
-- ``none``: unconditional generation.
-
-RePaint-style resampling (2201.09865 Alg. 1 lines 3-9 and §4.2 "jumps"): every ``jump_length`` levels the
-chain goes back ``jump_length`` levels by forward noising, x_{t+1} ~ N(sqrt(1 - beta) x_t, beta I) level by
-level, and denoises again; ``resample`` is the number of passes (1 = no resampling). It harmonises the
-generated channels with the (replaced) known ones.
+Conditioning on the known channels x0_K (``diffusion.conditioning``: one object per algorithm): only the
+*network input* carries them, clean (``trained``, as the model was trained) or forward-noised to the step's
+level (``replacement``, any model); the scheduler's output for the known channels is never read, and they
+are restored exactly from x0 when the chain ends. ``none``: unconditional generation. RePaint-style
+resampling (2201.09865 Alg. 1 lines 3-9, §4.2 "jumps"; ``resample`` > 1) goes back ``jump_length`` levels by
+forward noising, x_{t+1} ~ N(sqrt(1 - beta) x_t, beta I) level by level, and denoises again.
 
 Scheduler clipping: diffusers' default ``clip_sample=True`` clamps the predicted x0 to [-1, 1], which is
 wrong for per-channel normalised data (|x| > 1 is common); we turn it off unless asked.
@@ -39,21 +32,17 @@ from diffusers import DDIMScheduler, DDPMScheduler
 
 from datagen.errors import InputError
 
-from .run import conditioning_input
+from .conditioning import make_conditioning, resolve_conditioning
 
 __all__ = [
     "SAMPLERS",
-    "CONDITIONINGS",
     "SamplerConfig",
     "make_scheduler",
-    "repaint_levels",
-    "resolve_conditioning",
     "sample",
     "generate_windows",
 ]
 
 SAMPLERS = ("ddim", "ddpm")
-CONDITIONINGS = ("auto", "trained", "replacement", "none")
 
 
 @dataclass(frozen=True)
@@ -117,51 +106,6 @@ def make_scheduler(scheduler_config: dict, config: SamplerConfig) -> DDPMSchedul
     return sched
 
 
-def repaint_levels(n_steps: int, jump_length: int = 1, resample: int = 1) -> list[int]:
-    """The sequence of levels the RePaint chain visits, 0 (x_T) ... n_steps (x_0).
-
-    Level i is the sample before the i-th denoising step; +1 is a denoising step, -1 a forward-noising
-    step. After every ``jump_length`` levels (not at the last) the chain goes back ``jump_length`` levels
-    ``resample - 1`` times (2201.09865 §4.2; with ``jump_length=1`` this is Alg. 1 with U = resample).
-    """
-    jumps = {lvl: resample - 1 for lvl in range(jump_length, n_steps, jump_length)}
-    lvl, path = 0, [0]
-    while lvl < n_steps:
-        lvl += 1
-        path.append(lvl)
-        if jumps.get(lvl, 0) > 0:
-            jumps[lvl] -= 1
-            for _ in range(jump_length):
-                lvl -= 1
-                path.append(lvl)
-    return path
-
-
-def resolve_conditioning(conditioning: str, mode: str, known: tuple[str, ...], trained_known: tuple[str, ...]) -> str:
-    """Resolve ``auto`` and check the choice: returns ``trained``, ``replacement`` or ``none``.
-
-    ``auto`` is ``none`` when nothing is known, ``trained`` when the model was trained with exactly these
-    known channels (fixed-target, noisy-target), else ``replacement``. ``trained`` on a ``full`` model or
-    with other known channels than in training raises ``InputError``.
-    """
-    if conditioning not in CONDITIONINGS:
-        raise InputError(f"unknown conditioning {conditioning!r}; choose one of {', '.join(CONDITIONINGS)}")
-    if not known:
-        return "none"
-    if conditioning == "none":
-        raise InputError("conditioning 'none' with known channels; use --known none for unconditional samples")
-    matches = mode in ("fixed-target", "noisy-target") and set(known) == set(trained_known)
-    if conditioning == "auto":
-        return "trained" if matches else "replacement"
-    if conditioning == "trained" and not matches:
-        raise InputError(
-            f"conditioning 'trained' needs a fixed-target or noisy-target model trained with known channels "
-            f"{','.join(known)}; this model is {mode!r} with known {','.join(trained_known) or 'none'}; "
-            f"use conditioning 'replacement'"
-        )
-    return conditioning
-
-
 @torch.inference_mode()
 def sample(
     unet,
@@ -189,7 +133,7 @@ def sample(
     known_mask : (C,) bool tensor or None
         True for the known channels.
     mode : str
-        The run's training mode; used by ``trained`` conditioning (``diffusion.run.conditioning_input``).
+        The run's training mode; used by ``trained`` conditioning (``diffusion.conditioning.conditioning_input``).
     config : SamplerConfig
     conditioning : {"trained", "replacement", "none"}
         Already resolved (see ``resolve_conditioning``).
@@ -211,27 +155,17 @@ def sample(
     if x0 is None:
         if shape is None:
             raise ValueError("give x0 or shape")
-        x0 = torch.zeros(shape, device=device)
-        conditioning = "none"
+        x0, conditioning = torch.zeros(shape, device=device), "none"
     x0 = x0.to(device=device, dtype=torch.float32)
-    B, C = x0.shape[:2]
-    if known_mask is None or not bool(known_mask.any()):
-        conditioning = "none"
-    if conditioning == "none":
-        known_mask = torch.zeros(C, dtype=torch.bool)
-    known_mask = known_mask.to(device)
-    # Network input per step, shared with training: trained -> the run's mode with the known channels
-    # clean (noisy-target at r = 0); replacement -> "replace": known channels = add_noise(x0, fresh noise, t),
-    # i.e. x_t^K ~ q(x_t | x_0), eq. (4) of 2006.11239 (RePaint 2201.09865 Alg. 1 line 5). The scheduler's
-    # output for the known channels is never used: they are rebuilt from x0 at every step.
-    cond_mode = {"trained": mode, "replacement": "replace"}.get(conditioning)
-
+    if known_mask is None or not bool(known_mask.any()) or conditioning == "none":
+        conditioning, known_mask = "none", torch.zeros(x0.shape[1], dtype=torch.bool)
+    cond = make_conditioning(conditioning, x0, known_mask.to(device), scheduler, generator, mode=mode,
+                             jump_length=config.jump_length, resample=config.resample)
     sched = sampling_scheduler if sampling_scheduler is not None else make_scheduler(dict(scheduler.config), config)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.unet_dtype == "bfloat16")
     timesteps = sched.timesteps
-    K = len(timesteps)
-    abar_all = sched.alphas_cumprod.to(device=device, dtype=torch.float32)
     # abar of each level: level i holds x at timesteps[i]; level K is x_0 (abar = 1).
+    abar_all = sched.alphas_cumprod.to(device=device, dtype=torch.float32)
     abar = torch.cat([abar_all[timesteps.long()], torch.ones(1, device=device)])
     step_kw = {"eta": config.eta} if config.sampler == "ddim" else {}
 
@@ -239,26 +173,18 @@ def sample(
         return torch.randn(x0.shape, generator=generator, device=device, dtype=torch.float32)
 
     x = randn() * sched.init_noise_sigma
-    path = repaint_levels(K, config.jump_length, config.resample)
+    path = cond.levels(len(timesteps))
     for prev, lvl in zip(path[:-1], path[1:]):
-        if lvl == prev + 1:
+        if lvl == prev + 1:  # one reverse step from the level of timesteps[prev]
             t = timesteps[prev]
-            if cond_mode is None:
-                x_in = x
-            else:
-                t_b = t.to(device).long().expand(B)
-                x_in = conditioning_input(x0, randn(), t_b, known_mask, cond_mode, scheduler, generator, x_t=x)
+            x_in = cond.network_input(x, t.to(device).long().expand(x0.shape[0]))
             with autocast:
                 out = unet(x_in, t).sample.float()
             x = sched.step(out, t, x, generator=generator, **step_kw).prev_sample
-        else:
-            # Go back one level: q(x_lvl | x_prev) = N(sqrt(abar_lvl / abar_prev) x, (1 - ratio) I), the
-            # forward process between two levels (RePaint Alg. 1 line 8, generalised to strided steps).
-            ratio = abar[lvl] / abar[prev]
+        else:  # back one level: q(x_lvl | x_prev) = N(sqrt(abar_lvl / abar_prev) x, (1 - ratio) I), RePaint
+            ratio = abar[lvl] / abar[prev]  # Alg. 1 line 8, generalised to strided steps
             x = ratio.sqrt() * x + (1 - ratio).sqrt() * randn()
-    if conditioning != "none":
-        x = torch.where(known_mask.view(1, C, 1, 1), x0, x)
-    return x.float()
+    return cond.restore(x).float()
 
 
 def generate_windows(

@@ -30,7 +30,8 @@ from datagen.errors import InputError
 from datagen.metrics import action_corr, action_precision
 from datagen.provenance import provenance
 
-from .sample import CONDITIONINGS, SAMPLERS
+from .conditioning import CONDITIONINGS
+from .sample import SAMPLERS
 
 __all__ = ["SampleFileConfig", "sample_file", "add_parser", "main"]
 
@@ -120,7 +121,8 @@ def sample_file(cfg: SampleFileConfig, progress: bool = False) -> dict:
 
     from .data import load_data
     from .run import load_run
-    from .sample import SamplerConfig, generate_windows, make_scheduler, resolve_conditioning
+    from .conditioning import resolve_conditioning
+    from .sample import SamplerConfig, generate_windows, make_scheduler
 
     if cfg.batch_size < 1:
         raise InputError(f"batch size must be >= 1, got {cfg.batch_size}")

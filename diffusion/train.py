@@ -8,7 +8,7 @@
     result = train(TrainConfig(data="data/x.h5", out="runs/x", steps=2000))
 
 Each step draws a batch (a deterministic function of seed and step: epoch e = step // steps_per_epoch uses
-permutation(seed, e)), normalises it per channel, noises it with ``conditioning_input`` (diffusion.run),
+permutation(seed, e)), normalises it per channel, noises it with ``conditioning_input`` (diffusion.conditioning),
 predicts the noise and takes the MSE on the loss channels of the mode (eq. 14 of 2006.11239, masked).
 AdamW, gradient clipping, diffusers ``EMAModel``; the run directory holds the EMA weights.
 """
@@ -35,7 +35,8 @@ from datagen.threads import resolve_threads, torch_threads
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import TARGETS, StepBatchSampler, WindowData, load_data, stack_batch
 from .presets import PRESETS, make_unet
-from .run import BETA_SCHEDULES, MODES, conditioning_input, known_mask, loss_mask, read_run_json, save_run
+from .conditioning import MODES, conditioning_input, known_mask, loss_mask
+from .run import BETA_SCHEDULES, read_run_json, save_run
 from .stop import StopOnSignal
 
 __all__ = ["TrainConfig", "TrainResult", "NonFiniteLoss", "StepBatchSampler", "diffusion_loss", "train", "resume_config"]

@@ -17,7 +17,8 @@ import torch
 from diffusers import DDPMScheduler
 
 from datagen.errors import InputError
-from diffusion.sample import SamplerConfig, make_scheduler, repaint_levels, resolve_conditioning, sample
+from diffusion.conditioning import repaint_levels, resolve_conditioning
+from diffusion.sample import SamplerConfig, make_scheduler, sample
 
 RHO = 0.9
 COV = torch.tensor([[1.0, RHO], [RHO, 1.0]])

@@ -8,7 +8,7 @@ from diffusers import DDPMScheduler
 from _tiny_data import write_tiny_dataset
 from diffusion.data import load_data
 from diffusion.presets import make_unet
-from diffusion.run import conditioning_input, known_mask, known_timesteps, loss_mask
+from diffusion.conditioning import Replacement, conditioning_input, known_mask, known_timesteps, loss_mask
 from diffusion.train import diffusion_loss
 
 KNOWN = ("s_prev", "a_prev", "s", "s_next")
@@ -122,8 +122,8 @@ def test_sampling_inputs_of_the_shared_helper(batch):
     for mode in ("fixed-target", "noisy-target"):
         x_in = conditioning_input(x0, noise, t, known, mode, sch, x_t=x_t)
         assert torch.equal(x_in[:, known], x0[:, known]) and torch.equal(x_in[:, ~known], x_t[:, ~known])
-    x_in = conditioning_input(x0, noise, t, known, "replace", sch, x_t=x_t)
-    torch.testing.assert_close(x_in[:, known], sch.add_noise(x0, noise, t)[:, known])
+    x_in = Replacement(x0, known, sch, torch.Generator().manual_seed(6)).network_input(x_t, t)
+    torch.testing.assert_close(x_in[:, known], sch.add_noise(x0, torch.randn(x0.shape, generator=torch.Generator().manual_seed(6)), t)[:, known])
     assert torch.equal(x_in[:, ~known], x_t[:, ~known])
 
 
