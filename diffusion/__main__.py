@@ -102,7 +102,7 @@ def _train_command(args) -> int:
         return 0
     fmt = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
     print(f"{r.run_dir}: {cfg.mode} {cfg.preset}, steps {r.start_step}->{r.step}, train loss {fmt(r.train_loss)}, "
-          f"val loss {fmt(r.val_loss)} (x0 from noise {fmt(r.val_x0_mse)}), {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%"
+          f"val loss {fmt(r.val_loss)}, {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%"
           + (f", {r.threads} torch thread{'s' if r.threads != 1 else ''}" if r.threads else ""))
     return 0
 

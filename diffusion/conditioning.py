@@ -37,6 +37,7 @@ __all__ = [
     "loss_mask",
     "known_timesteps",
     "conditioning_input",
+    "masked_mse",
     "repaint_levels",
     "resolve_conditioning",
     "Unconditional",
@@ -135,6 +136,13 @@ def conditioning_input(
             t_k = torch.where(clean, torch.zeros_like(t_k), t_k)
         known_part = torch.where((t_k > 0).view(-1, 1, 1, 1), scheduler.add_noise(x0, noise, t_k), x0)
     return torch.where(mask, known_part, unknown_part)
+
+
+def masked_mse(pred: torch.Tensor, noise: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the channels where ``mask`` (C,) is True (a weighted sum: no host sync)."""
+    sq = torch.square(pred.float() - noise.float())
+    w = mask.to(device=sq.device, dtype=sq.dtype).view(1, -1, 1, 1)
+    return (sq * w).sum() / (w.sum() * sq.shape[0] * sq.shape[2] * sq.shape[3])
 
 
 def repaint_levels(n_steps: int, jump_length: int = 1, resample: int = 1) -> list[int]:

@@ -149,37 +149,21 @@ class DiffusionController:
         self.reset()
 
     @classmethod
-    def from_pretrained(
-        cls,
-        run_dir,
-        sampler: str | None = None,
-        steps: int | None = None,
-        conditioning: str = "auto",
-        samples: int | None = None,
-        seed: int = 0,
-        governor: bool = False,
-        device: str = "cpu",
-        **kwargs,
-    ) -> "DiffusionController":
-        """Load ``run_dir`` (DESIGN §4 layout) and build a controller; see the class for the arguments.
+    def from_pretrained(cls, run_dir, sampler: str | None = None, steps: int | None = None,
+                        samples: int | None = None, device: str = "cpu", **kwargs) -> "DiffusionController":
+        """Load ``run_dir`` (DESIGN §4 layout) and build a controller; ``kwargs`` as for the class.
 
         ``sampler``, ``steps`` and ``samples`` left as None take the run's defaults: run.json ``sampling``
         when it has one (a distilled student: DDIM, 1 step, 1 sample; ``diffusion.distill``), else DDIM,
-        ``steps=None`` (10 steps for DDIM, the full training schedule for DDPM) and 1 sample.
+        ``steps=None`` (10 steps for DDIM, the full training schedule for DDPM) and 1 sample. A run whose
+        run.json says ``complete: false`` (training stopped or still running) loads with a warning.
         """
         run = load_run(run_dir, device=device)
+        if run.config.get("complete") is False:
+            warnings.warn(f"{run_dir}: an incomplete run (run.json complete: false, step {run.config.get('step')} "
+                          f"of {run.config.get('config', {}).get('steps')}); its training did not finish", stacklevel=2)
         sampler, steps, samples = _run_defaults(run.config, sampler, steps, samples)
-        return cls(
-            run,
-            sampler=sampler,
-            steps=steps,
-            conditioning=conditioning,
-            samples=samples,
-            seed=seed,
-            governor=governor,
-            device=device,
-            **kwargs,
-        )
+        return cls(run, sampler=sampler, steps=steps, samples=samples, device=device, **kwargs)
 
     # -- state -------------------------------------------------------------------------------------
     def reset(self, batch: int | None = None) -> None:

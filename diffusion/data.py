@@ -30,7 +30,7 @@ from datagen.schema import CHANNELS, SCHEMA_VERSIONS
 from datagen.errors import InputError
 
 __all__ = ["TARGETS", "WindowDataset", "WindowData", "StepBatchSampler", "channel_names", "load_data", "check_file",
-           "stack_batch"]
+           "stack_batch", "rank_seed"]
 
 TARGETS = ("auto", "s_next", "setpoint", "mix")
 """What channel ``s_next`` holds in training; ``auto`` = ``setpoint`` when the file has setpoints."""
@@ -365,3 +365,8 @@ class StepBatchSampler(torch.utils.data.Sampler):
                 perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
             yield self.batch_at(step, perm)
             step += 1
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    """A seed of its own for process ``rank`` of a run seeded ``seed`` (its noise generator)."""
+    return int(np.random.SeedSequence([seed, rank, 0x7A]).generate_state(1)[0])

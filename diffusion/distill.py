@@ -61,10 +61,10 @@ from datagen.provenance import git_commit, package_versions
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import StepBatchSampler, load_data
-from .conditioning import conditioning_input, known_mask, loss_mask, resolve_conditioning
-from .run import _sha256, load_run, read_run_json, save_run, write_json
+from .conditioning import conditioning_input, known_mask, loss_mask, masked_mse, resolve_conditioning
+from .data import rank_seed
+from .run import _sha256, load_run, read_run_json, save_run, trim_metrics, write_json
 from .sample import SamplerConfig, make_scheduler, sample
-from .train import _masked_mse, _rank_seed, _trim_metrics
 
 __all__ = ["DistillConfig", "DistillResult", "distill", "resume_distill_config", "add_parser", "METHOD",
            "STUDENT_SAMPLING", "student_input"]
@@ -232,7 +232,7 @@ def _targets(out: Path, teacher, data, kmask, cfg: DistillConfig, resume: bool) 
         return load_file(path), 0.0
     t0 = time.perf_counter()
     train_w, val_w = _pool_windows(data, cfg)
-    gen = torch.Generator(teacher.device).manual_seed(_rank_seed(cfg.seed, 0xD2))
+    gen = torch.Generator(teacher.device).manual_seed(rank_seed(cfg.seed, 0xD2))
     tensors = {
         "train_windows": train_w.contiguous(),
         "train_target": _label(teacher, train_w, kmask, cfg, gen, cfg.progress, "teacher labels").contiguous(),
@@ -268,7 +268,7 @@ def _validate(model, teacher, tensors, kmask, lmask, mode, scheduler, seed, a_id
         target = tensors["val_target"][lo:lo + 256].to(device)
         x_in, t = student_input(x0, torch.randn(x0.shape, generator=g).to(device), kmask, mode, scheduler)
         pred = model(x_in, t).sample.float()
-        total += float(_masked_mse(pred, target, lmask)) * len(x0)
+        total += float(masked_mse(pred, target, lmask)) * len(x0)
         a_s = teacher.denormalize(pred)[:, a_idx].clamp(-1, 1)
         a_t = teacher.denormalize(target)[:, a_idx].clamp(-1, 1)
         mae += float((a_s - a_t).abs().mean()) * len(x0)
@@ -280,7 +280,7 @@ def _meta(cfg, teacher, tensors, step, train_loss, val_loss, val_mae, label_seco
     keep = ("mode", "channels", "known", "grid", "preset", "norm", "target", "noisy_target_max_ratio", "step_p95", "history")
     return {
         **{k: tc[k] for k in keep if k in tc},
-        "seed": cfg.seed, "step": step, "train_loss": train_loss, "val_loss": val_loss,
+        "seed": cfg.seed, "step": step, "complete": step == cfg.steps, "train_loss": train_loss, "val_loss": val_loss,
         "sampling": dict(STUDENT_SAMPLING),
         "teacher": {"path": str(teacher.path), "weights_sha256": tc.get("weights_sha256"), "step": tc.get("step"),
                     "sampler": cfg.teacher_sampler, "steps": cfg.teacher_steps, "samples": cfg.teacher_samples},
@@ -372,7 +372,7 @@ def distill(cfg: DistillConfig) -> DistillResult:
     scheduler = DDPMScheduler.from_config(dict(teacher.scheduler.config), prediction_type="sample")
     student, optimizer = accelerator.prepare(student, optimizer)
     ema.to(device)
-    gen = torch.Generator(device).manual_seed(_rank_seed(cfg.seed, 0xD3))
+    gen = torch.Generator(device).manual_seed(rank_seed(cfg.seed, 0xD3))
 
     ckpt, metrics_path = out / "checkpoint", out / "metrics.jsonl"
     start, seconds0, cpu0 = 0, 0.0, 0.0
@@ -380,7 +380,7 @@ def distill(cfg: DistillConfig) -> DistillResult:
         start, seconds0, cpu0 = load_checkpoint(accelerator, ckpt, student, ema, optimizer, lr_sched, gen)
         if start >= cfg.steps:
             raise InputError(f"{out} is already at step {start}; resume with --steps larger than {start}")
-    _trim_metrics(metrics_path, start)
+    trim_metrics(metrics_path, start)
     pool_x0 = teacher.normalize(tensors["train_windows"]).to(device)
     pool_target = tensors["train_target"].to(device)
     kmask_d, lmask_d = kmask.to(device), lmask.to(device)
@@ -398,7 +398,7 @@ def distill(cfg: DistillConfig) -> DistillResult:
             x0, target = pool_x0[idx], pool_target[idx]
             x_T = torch.randn(x0.shape, generator=gen, device=device)
             x_in, t = student_input(x0, x_T, kmask_d, teacher.mode, scheduler)
-            loss = _masked_mse(student(x_in, t).sample, target, lmask_d)
+            loss = masked_mse(student(x_in, t).sample, target, lmask_d)
             accelerator.backward(loss)
             if cfg.grad_clip > 0:
                 accelerator.clip_grad_norm_(student.parameters(), cfg.grad_clip)

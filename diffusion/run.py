@@ -52,6 +52,9 @@ __all__ = [
     "BETA_SCHEDULES",
     "replace_dir",
     "recover_dir",
+    "trim_metrics",
+    "clear_run",
+    "training_plants",
 ]
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "sigmoid")
@@ -92,6 +95,40 @@ def recover_dir(final: Path) -> None:
     olds = sorted(final.parent.glob(f".{final.name}.old.*"), key=lambda p: p.stat().st_mtime)
     if olds and olds[-1].is_dir():
         os.replace(olds[-1], final)
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Keep the metrics lines up to ``step`` (a resumed run rewrites what came after its checkpoint)."""
+    if not path.is_file():
+        return
+    keep = []
+    for i, ln in enumerate(path.read_text().splitlines()):
+        try:
+            rec = json.loads(ln) if ln.strip() else None
+            if rec is not None and not (isinstance(rec, dict) and isinstance(rec.get("step"), int)):
+                raise ValueError("no integer 'step'")
+        except ValueError as exc:
+            raise InputError(f"{path}: line {i + 1} is not a metrics record ({exc}); fix or delete that line") from None
+        if rec is not None and rec["step"] <= step:
+            keep.append(ln)
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def clear_run(out: Path) -> None:
+    """``--overwrite`` of a folder holding a run: delete the run's files, so nothing of it is mixed in."""
+    for name in ("run.json", "metrics.jsonl"):
+        (out / name).unlink(missing_ok=True)
+    for name in ("checkpoint", "unet", "scheduler", "tensorboard"):
+        shutil.rmtree(out / name, ignore_errors=True)
+
+
+def training_plants(path) -> dict:
+    """``dataset_fingerprint`` of the training file, under run.json's ``data`` (held-out guard, issue 11)."""
+    from datagen.fingerprint import dataset_fingerprint
+
+    fp = dataset_fingerprint(path)
+    return {"generation_seed": fp["seed"], "topology": fp["topology"], "family": fp["family"],
+            "plant_hashes": fp["plant_hashes"]}
 
 
 def _sha256(path: Path) -> str:

@@ -58,13 +58,12 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, data, mode):
         for k in a[f]:
             torch.testing.assert_close(a[f][k], b[f][k], rtol=1e-6, atol=1e-7, msg=f"{f}:{k}")
     assert resumed.val_loss == pytest.approx(whole.val_loss, rel=1e-5)
-    assert resumed.val_x0_mse == pytest.approx(whole.val_x0_mse, rel=1e-5) and whole.val_x0_mse > 0
     # the EMA differs from the raw weights (it is the EMA that the run directory holds)
     raw, ema = a["checkpoint/unet.safetensors"], a["unet/diffusion_pytorch_model.safetensors"]
     assert max((raw[k] - ema[k]).abs().max().item() for k in raw) > 1e-4
     lines = [json.loads(ln) for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert [ln["step"] for ln in lines] == list(range(1, 8))
-    assert set(lines[0]) == {"step", "train_loss", "val_loss", "val_x0_mse", "lr", "seconds", "cpu_seconds"}
+    assert set(lines[0]) == {"step", "train_loss", "val_loss", "lr", "seconds", "cpu_seconds"}
     with pytest.raises(InputError, match=f"was trained with mode='{mode}', not 'full'"):
         resume_config(tmp_path / "part", {"steps": 9, "mode": "full"})
     assert resume_config(tmp_path / "part", {"known": ("s_prev", "a_prev", "s", "s_next")}).known is None
@@ -207,3 +206,35 @@ def test_tensorboard_is_optional(tmp_path, data, capsys):
     else:
         train(TrainConfig(data=str(data), out=str(tmp_path / "tb"), steps=2, tensorboard=True, **FAST))
         assert any((tmp_path / "tb" / "tensorboard").iterdir())
+
+
+def test_run_json_is_complete_only_when_training_ends(tmp_path, data, monkeypatch):
+    """Issue 17: run.json written at an intermediate checkpoint says complete: false, and from_pretrained
+    warns on it; the last step's save marks it complete (no warning)."""
+    import warnings
+
+    import diffusion.train as train_mod
+    from diffusion import DiffusionController
+
+    real, calls = train_mod.train_step, []
+
+    def crash_on_third(state, batch):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("killed")
+        real(state, batch)
+
+    monkeypatch.setattr(train_mod, "train_step", crash_on_third)
+    cfg = TrainConfig(data=str(data), out=str(tmp_path / "run"), steps=4, checkpoint_every=2, **FAST)
+    with pytest.raises(RuntimeError, match="killed"):
+        train(cfg)
+    stored = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert stored["step"] == 2 and stored["complete"] is False
+    with pytest.warns(UserWarning, match="incomplete run"):
+        DiffusionController.from_pretrained(tmp_path / "run")
+    monkeypatch.setattr(train_mod, "train_step", real)
+    train(resume_config(tmp_path / "run", {"steps": 4}))
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["complete"] is True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        DiffusionController.from_pretrained(tmp_path / "run")
