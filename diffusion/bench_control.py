@@ -1,6 +1,6 @@
 """Controller latency: one ``DiffusionController.act`` per control step, at N = 32 (DESIGN §7, issue 4).
 
-    python -m diffusion.bench_control [--quick] [--presets tiny,small] [--out bench_control.json]
+    python -m eval bench --only control [--quick] [--out bench.json]   # the one command line (eval.bench)
     from diffusion.bench_control import run_bench; run_bench(quick=True)
 
 Per preset (random weights: latency does not depend on training), batch B in (1, 64) and sampler
@@ -18,8 +18,6 @@ DDIM-10 fp32 row per batch (``thread_choice: "torch default"``) gives what a use
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import tempfile
 import time
@@ -28,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["run_bench", "TARGET_MS"]
+__all__ = ["run_bench", "random_run", "TARGET_MS"]
 
 TARGET_MS = 100.0
 """Latency target of one control step for the tiny preset at B = 1 with DDIM-10."""
@@ -36,7 +34,7 @@ TARGET_MS = 100.0
 GRID = 32
 
 
-def _random_run(path: Path, preset: str, grid: int) -> Path:
+def random_run(path: Path, preset: str, grid: int) -> Path:
     from datagen.schema import CHANNELS
     from datagen.provenance import package_versions
     from diffusers import DDPMScheduler
@@ -91,7 +89,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
     rows, notes = [], []
     with tempfile.TemporaryDirectory(prefix="bench_control_") as tmp, torch.inference_mode():
         for preset in presets:
-            run = _random_run(Path(tmp) / preset, preset, GRID)
+            run = random_run(Path(tmp) / preset, preset, GRID)
             for B in batches:
                 obs = [rng.normal(0, 0.3, (B, GRID, GRID)).astype(np.float32) for _ in range(4)]
                 configs = [("ddim", 10, "float32", "auto"), ("ddim", 10, "bfloat16", "auto"), ("ddpm", 1000, "float32", "auto")]
@@ -143,31 +141,3 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
             "load_average": load, "cpu_count": os.cpu_count(), "versions": package_versions(), "rows": rows,
             "student_rows": student_rows,
             "notes": [n for n in notes if n]}
-
-
-def _table(res: dict) -> str:
-    lines = [f"N={res['grid']}, torch default {res['torch_default_threads']} threads, medians over {res['repeats']} repeats (DDPM: 1)",
-             "preset  B    sampler    dtype     threads  ms/step (median)  min ms   bare UNet ms  overhead  extrapolated"]
-    for r in res["rows"]:
-        lines.append(f"{r['preset']:<7} {r['B']:<4} {r['sampler']}-{r['steps']:<5} {r['dtype']:<9} {str(r['threads']):<8} "
-                     f"{r['ms_per_control_step']:>16.1f} {r['min_ms']:>8.1f} {r['bare_unet_ms']:>13.1f} "
-                     f"{100 * r['overhead']:>8.1f}%  {r['extrapolated']}")
-    return "\n".join(lines + [f"note: {n}" for n in res["notes"]])
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m diffusion.bench_control", description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="tiny preset only, fewer repeats, DDPM extrapolated")
-    parser.add_argument("--presets", help="comma-separated presets (default tiny,small,paper)")
-    parser.add_argument("--repeats", type=int, help="timed repeats of each DDIM configuration")
-    parser.add_argument("--out", help="also write the result as JSON here")
-    args = parser.parse_args(argv)
-    res = run_bench(args.quick, presets=tuple(args.presets.split(",")) if args.presets else None, repeats=args.repeats)
-    print(_table(res))
-    if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Training throughput: the project's loop (``diffusion.train``) against a bare diffusers loop (DESIGN §7).
 
-    python -m diffusion.bench_train [--quick] [--out bench.json]
+    python -m eval bench --only train [--quick] [--out bench.json]   # the one command line (eval.bench)
     from diffusion.bench_train import run_bench; run_bench(quick=True)
 
 Per preset, in one process run and alternating (so both see the same machine load): ``train`` on a
@@ -18,9 +18,7 @@ flat dict per preset) and ``notes`` for ``python -m eval bench``.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -188,33 +186,3 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, st
     out["notes"].append("medians of per-step seconds (first step of each repeat left out); bare = diffusers "
                         "add_noise + UNet2DModel + MSE + clip + AdamW + EMAModel on an in-memory tensor")
     return out
-
-
-def _table(res: dict) -> str:
-    rows = [f"torch default threads {res['torch_default_threads']}, batch {res['batch_size']}, {res['steps']} steps x {res['repeats']} repeats, "
-            f"mode {res['mode']}",
-            "preset  N   project steps/s  bare steps/s  overhead  cpu overhead  loop steps/s  data wait"]
-    for name, r in res["presets"].items():
-        rows.append(f"{name:<7} {r['grid']:<3} {r['project_steps_per_s']:>15.2f} {r['bare_steps_per_s']:>13.2f} "
-                    f"{100 * r['overhead']:>8.1f}% {100 * r['cpu_overhead']:>12.1f}% {r['project_loop_steps_per_s']:>13.2f} {100 * r['data_wait_share']:>9.2f}%")
-    return "\n".join(rows)
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m diffusion.bench_train", description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="tiny preset only, N=8, a few steps")
-    parser.add_argument("--presets", help="comma-separated presets (default tiny,small,paper)")
-    parser.add_argument("--steps", type=int, help="steps per loop and repeat")
-    parser.add_argument("--repeats", type=int, help="alternating repeats")
-    parser.add_argument("--out", help="also write the result as JSON here")
-    args = parser.parse_args(argv)
-    res = run_bench(args.quick, presets=tuple(args.presets.split(",")) if args.presets else None, steps=args.steps,
-                    repeats=args.repeats)
-    print(_table(res))
-    if args.out:
-        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

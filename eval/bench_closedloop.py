@@ -22,7 +22,7 @@ def run_bench(quick: bool = False) -> dict:
 
     from datagen.threads import torch_threads_for
     from diffusion import DiffusionController
-    from diffusion.bench_control import _random_run
+    from diffusion.bench_control import random_run
 
     from .baselines import OracleController, PIDController
     from .closedloop import heldout_plants, run_closed_loop
@@ -31,7 +31,7 @@ def run_bench(quick: bool = False) -> dict:
     plants = heldout_plants("independent", N, "gain", n=1, seed=0)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        run_dir = _random_run(Path(tmp) / "tiny", "tiny", N)
+        run_dir = random_run(Path(tmp) / "tiny", "tiny", N)
         controllers = {
             "oracle": OracleController(),
             "pid": PIDController(kp=16.0, ki=8.0),

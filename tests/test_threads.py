@@ -57,9 +57,9 @@ def test_thread_settings_name_env_cores_and_pools():
 
 def test_controller_samples_with_its_thread_count_and_restores(tmp_path):
     from diffusion import DiffusionController
-    from diffusion.bench_control import _random_run
+    from diffusion.bench_control import random_run
 
-    run_dir = _random_run(tmp_path / "tiny", "tiny", 8)
+    run_dir = random_run(tmp_path / "tiny", "tiny", 8)
     seen = []
     ctl = DiffusionController.from_pretrained(run_dir, sampler="ddim", steps=2, threads=2)
     ctl.unet.register_forward_pre_hook(lambda *_: seen.append(torch.get_num_threads()))
