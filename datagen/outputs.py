@@ -7,6 +7,7 @@
 
 - ``atomic_path(final)`` is the temporary name in the same folder to write to and ``os.replace`` onto
   ``final`` when whole, so a file under its final name is always complete (DESIGN §3).
+- ``write_json(path, obj)``: the one JSON writer of results and run files, through ``atomic_path``.
 - ``claim_output(path)`` creates the missing parent folders of ``path`` (and removes them again when the
   block fails, so bad input leaves nothing behind) and holds an exclusive ``flock`` on ``.<name>.lock``
   next to ``path``: a second writer of the same output is refused with one line (``InputError``, exit 2)
@@ -34,7 +35,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["NonFiniteOutput", "atomic_path", "check_output_parent", "make_parents", "claim_output", "lock_path", "check_finite",
+__all__ = ["NonFiniteOutput", "atomic_path", "write_json", "check_output_parent", "make_parents", "claim_output", "lock_path", "check_finite",
            "write_failure", "FailSafeFile", "DISK_ERRNOS"]
 
 DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
@@ -57,6 +58,20 @@ def atomic_path(final: str | os.PathLike) -> Path:
     if not os.access(folder, os.W_OK):
         raise InputError(f"output folder {str(folder)!r} is not writable")
     return folder / f".{final.name}.{os.getpid()}.tmp"
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as JSON (indent 1, a final newline) to ``path`` atomically: a temporary name in the same
+    folder, then ``os.replace``; the temporary file is removed when writing fails."""
+    import json
+
+    tmp = atomic_path(path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=1) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def _first_existing(folder: Path) -> Path:

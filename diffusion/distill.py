@@ -56,14 +56,14 @@ import numpy as np
 import torch
 
 from datagen.errors import InputError
-from datagen.outputs import atomic_path
+from datagen.outputs import atomic_path, write_json
 from datagen.provenance import git_commit, package_versions
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data import StepBatchSampler, load_data
 from .conditioning import conditioning_input, known_mask, loss_mask, masked_mse, resolve_conditioning
 from .data import rank_seed
-from .run import _sha256, load_run, read_run_json, save_run, trim_metrics, write_json
+from .run import _sha256, load_run, read_run_json, save_run, trim_metrics
 from .sample import SamplerConfig, make_scheduler, sample
 
 __all__ = ["DistillConfig", "DistillResult", "distill", "resume_distill_config", "add_parser", "METHOD",

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from datagen.errors import InputError
-from datagen.outputs import atomic_path
+from datagen.outputs import write_json
 
 from .conditioning import MODES, known_mask
 
@@ -47,7 +47,6 @@ __all__ = [
     "TrainedRun",
     "save_run",
     "load_run",
-    "write_json",
     "sign_run_json",
     "BETA_SCHEDULES",
     "replace_dir",
@@ -65,13 +64,6 @@ CONFIG_FILES = ("unet/config.json", "scheduler/scheduler_config.json")
 
 RUN_SCHEMA = 1
 WEIGHTS = "diffusion_pytorch_model.safetensors"
-
-
-def write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically (temporary name, then ``os.replace``)."""
-    tmp = atomic_path(path)
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
-    os.replace(tmp, path)
 
 
 def replace_dir(tmp: Path, final: Path) -> None:

@@ -104,7 +104,9 @@ def _add_study_arguments(s) -> None:
 
 
 def _reference(args) -> int:
-    from .tables import reference, write_json
+    from datagen.outputs import write_json
+
+    from .tables import reference
 
     fams = tuple(f for f in args.families.split(",") if f)
     r = reference(fams, args.topology, args.N, n_plants=args.plants, episodes=args.episodes, T=args.T, seed=args.seed,
@@ -158,12 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_bench)
 
     r = sub.add_parser("report", help="evaluate models and write report.html + metrics.json")
-    try:
-        from .evaluate import add_report_arguments
+    from .evaluate import add_report_arguments
 
-        add_report_arguments(r)
-    except ImportError:  # evaluation module not built yet
-        pass
+    add_report_arguments(r)
     r.set_defaults(func=_report)
 
     st = sub.add_parser("study", help="a study under the results protocol (train per seed, closed loop, JSON)")

@@ -13,7 +13,7 @@ before each ``act``.
   baseline; it knows the gain's sign, nothing else).
 - ``PIDController``: discrete PID per cell on the setpoint error normalised by the cell's setpoint half-range
   ``reach_k`` and signed by sign(g_k); derivative on the measurement; anti-windup by conditional integration.
-  The three gains are shared by all cells and tuned per plant family by ``eval.tuning.tune_pid``.
+  The three gains are shared by all cells and tuned per plant family by ``eval.tuning.tune``.
 - ``OracleController``: the one-step model-inverse oracle of DESIGN §6 (``datagen.policies.oracle_action``);
   told of a plant switch (``plant_changed``), the only baseline that is.
 - ``LQRController``: LQR tracking (python-control ``dlqr``) with steady-state feed-forward of the setpoint;

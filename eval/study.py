@@ -194,7 +194,7 @@ def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
 
 
 def _write(path: Path, obj: dict) -> None:
-    from .tables import write_json
+    from datagen.outputs import write_json
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, obj)

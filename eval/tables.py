@@ -36,9 +36,7 @@ __all__ = [
     "baseline_controllers",
     "baseline_comparison",
     "reference",
-    "reference_tables",
     "render_reference",
-    "write_json",
 ]
 
 TOPOLOGIES: tuple[str, ...] = ("mimo", "independent", "diffusion", "random")
@@ -192,11 +190,11 @@ def baseline_controllers(family: str, topology: str = "independent", N: int = 8,
     name -> controller in table order (zero, random, bang-bang, pid, lqr, the learned ones, oracle) and
     name -> ``Tuning.to_dict()`` for the tuned ones.
     """
-    from .tuning import tune_lqr, tune_pid
+    from .tuning import tune
 
     tn = tune_N or N
-    pid = tune_pid(family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
-    lqr = tune_lqr(family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
+    pid = tune("pid", family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
+    lqr = tune("lqr", family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
     controllers = {
         "zero": ZeroController(),
         "random": RandomController(seed),
@@ -254,12 +252,6 @@ def reference(families: Sequence[str] = ("gain", "first-order"), topology: str =
     return {"tables": tables, "tunings": tunings, "markdown": "\n\n".join(parts), "provenance": prov}
 
 
-def reference_tables(families: Sequence[str] = ("gain", "first-order"), topology: str = "independent", N: int = 16,
-                     **kwargs) -> str:
-    """Markdown of ``reference(...)``: the baseline tracking table of each family."""
-    return reference(families, topology, N, **kwargs)["markdown"]
-
-
 _REF_COLUMNS = (("zero", "zero"), ("random", "random"), ("bang-bang", "bang-bang"), ("pid", "PID"), ("lqr", "LQR"),
                 ("oracle", "oracle"))
 
@@ -301,20 +293,3 @@ def render_reference(data: dict) -> str:
         lines.append(f"`{fam}`: the best baseline is within 0.5% of the oracle in {at_oracle} of {len(rows)} "
                      f"scenarios (" + ", ".join(f"{sc}: {b} {r:.2f}" for _, sc, b, r in rows) + ").")
     return "\n".join(lines)
-
-
-def write_json(path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically (temporary name, then ``os.replace``)."""
-    import json
-    import os
-
-    from datagen.outputs import atomic_path
-
-    tmp = atomic_path(path)
-    try:
-        with open(tmp, "w") as fh:
-            json.dump(obj, fh, indent=1, allow_nan=True)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()

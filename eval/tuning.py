@@ -1,7 +1,7 @@
 """Automatic tuning of the parametrised baselines (PID, LQR) per plant family, on training plants only.
 
-    from eval.tuning import tune_pid, tune_lqr
-    pid_tuning = tune_pid("gain", topology="independent", N=8, seed=0)
+    from eval.tuning import tune
+    pid_tuning = tune("pid", "gain", topology="independent", N=8, seed=0)   # or tune("lqr", ...)
     pid = pid_tuning.controller()          # PIDController with the tuned gains
     pid_tuning.to_dict()                   # gains, score, plants, seed, every point tried (JSON-ready)
 
@@ -28,8 +28,8 @@ __all__ = [
     "LQR_GRID",
     "Tuning",
     "coordinate_search",
-    "tune_pid",
-    "tune_lqr",
+    "TUNED",
+    "tune",
 ]
 
 PID_GRID: dict[str, tuple[float, ...]] = {
@@ -65,8 +65,7 @@ class Tuning:
     """Extra ``make_plant`` arguments of the training plants (dt, block, coupling, ...)."""
 
     def controller(self):
-        cls = {"pid": PIDController, "lqr": LQRController}[self.controller_name]
-        return cls(**self.params)
+        return TUNED[self.controller_name]["cls"](**self.params)
 
     def to_dict(self) -> dict:
         return {
@@ -137,54 +136,48 @@ def coordinate_search(
     return cur, best, tried
 
 
-def _tune(name, make, grid, start, family, topology, N, n_plants, seed, config, sweeps, plant_kwargs):
+TUNED: dict[str, dict] = {
+    "pid": {"cls": PIDController, "grid": PID_GRID, "start": {"kp": 2.0, "ki": 0.1, "kd": 0.0}, "sweeps": 3},
+    "lqr": {"cls": LQRController, "grid": LQR_GRID, "start": None, "sweeps": 1},
+}
+"""Tunable baselines: controller class, default grid, starting point and sweeps of ``coordinate_search``."""
+
+
+def tune(
+    controller: str,
+    family: str,
+    topology: str = "independent",
+    N: int = 8,
+    *,
+    n_plants: int = 3,
+    seed: int = 0,
+    config: ClosedLoopConfig | None = None,
+    grid: Mapping[str, Sequence[float]] | None = None,
+    sweeps: int | None = None,
+    plant_kwargs: Mapping | None = None,
+) -> Tuning:
+    """Tune a baseline's parameters (``pid``: kp, ki, kd; ``lqr``: the action weight rho) for a plant family
+    on ``n_plants`` training plants.
+
+    Default objective: all three scenarios, 8 episodes of T = 50 per plant (episode seed = ``seed``; the
+    plants are ``training_plants(topology, N, family, n_plants, seed)``). ``grid`` and ``sweeps`` default to
+    the controller's in ``TUNED``. A few seconds at N = 8. Returns a ``Tuning``; ``.controller()`` is the
+    tuned controller.
+    """
+    if controller not in TUNED:
+        raise ValueError(f"unknown tunable controller {controller!r}; choose one of {', '.join(TUNED)}")
+    spec = TUNED[controller]
     cfg = config or ClosedLoopConfig(episodes=8, T=50, seed=seed)
     plants = training_plants(topology, N, family, n=n_plants, seed=seed, **(plant_kwargs or {}))
 
     def objective(params):
-        ctl = make(params)
+        ctl = spec["cls"](**params)
         return np.mean([
             run_closed_loop(ctl, plants, sc, cfg.episodes, cfg.T, cfg.seed, state_block=cfg.state_block).median_band_reward
             for sc in cfg.scenarios
         ])
 
-    params, score, tried = coordinate_search(objective, grid, start, sweeps)
-    return Tuning(name, params, score, family, topology, int(N), int(n_plants), int(seed), cfg, tuple(tried),
+    params, score, tried = coordinate_search(objective, spec["grid"] if grid is None else grid, spec["start"],
+                                             spec["sweeps"] if sweeps is None else sweeps)
+    return Tuning(controller, params, score, family, topology, int(N), int(n_plants), int(seed), cfg, tuple(tried),
                   dict(plant_kwargs or {}))
-
-
-def tune_pid(
-    family: str,
-    topology: str = "independent",
-    N: int = 8,
-    *,
-    n_plants: int = 3,
-    seed: int = 0,
-    config: ClosedLoopConfig | None = None,
-    grid: Mapping[str, Sequence[float]] = PID_GRID,
-    sweeps: int = 3,
-    plant_kwargs: Mapping | None = None,
-) -> Tuning:
-    """Tune the PID gains (kp, ki, kd) for a plant family on ``n_plants`` training plants.
-
-    Default objective: all three scenarios, 8 episodes of T = 50 per plant (episode seed = ``seed``; the
-    plants are ``training_plants(topology, N, family, n_plants, seed)``). A few seconds at N = 8. Returns a ``Tuning``; ``.controller()`` is the tuned ``PIDController``.
-    """
-    return _tune("pid", lambda p: PIDController(**p), grid, {"kp": 2.0, "ki": 0.1, "kd": 0.0},
-                 family, topology, N, n_plants, seed, config, sweeps, plant_kwargs)
-
-
-def tune_lqr(
-    family: str,
-    topology: str = "independent",
-    N: int = 8,
-    *,
-    n_plants: int = 3,
-    seed: int = 0,
-    config: ClosedLoopConfig | None = None,
-    grid: Mapping[str, Sequence[float]] = LQR_GRID,
-    plant_kwargs: Mapping | None = None,
-) -> Tuning:
-    """Tune the LQR action weight ``rho`` for a plant family on training plants (as ``tune_pid``)."""
-    return _tune("lqr", lambda p: LQRController(**p), grid, None, family, topology, N, n_plants, seed, config, 1,
-                 plant_kwargs)

@@ -12,7 +12,7 @@ Declared setting (affordable on 2 shared cores): N = 8, independent topology, ``
 ``fixed-target``, hindsight ``s_next`` target, history 2, ``--steps`` training steps at lr 1e-3, one model per
 training seed; controller DDIM-10, 1 sample, the episode-start probe (``eval.adaptive.ProbeController``).
 Test split of issue 11: held-out plants seed 2, episode seed 2, T = 50. PID gains are tuned on training
-plants (``eval.tuning.tune_pid``, validation protocol: training-plant seed 1); PID and bang-bang read the sign
+plants (``eval.tuning.tune``, validation protocol: training-plant seed 1); PID and bang-bang read the sign
 (and PID the reach) of each cell's gain off the plant; the DDPM and RLS read nothing.
 """
 
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     from eval.adaptive import ProbeController, RLSController
     from eval.baselines import BangBangController, OracleController, ZeroController
     from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
-    from eval.tuning import tune_pid
+    from eval.tuning import tune
 
     torch.set_num_threads(1)
     # provenance taken now, at the start: the commit whose code this run imported
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
                               checkpoint_every=10**9, progress=False, device="cpu", **TRAIN))
         runs.append(out)
         log(f"trained {out}")
-    pid = tune_pid("random", "independent", 8, seed=1, plant_kwargs={"cell_options": CELL_OPTIONS})
+    pid = tune("pid", "random", "independent", 8, seed=1, plant_kwargs={"cell_options": CELL_OPTIONS})
     log(f"pid tuned {pid.params} (training plants, score {pid.score:.3f})")
 
     plants = heldout_plants("independent", 8, "random", n=args.plants, seed=TEST_SEED, cell_options=CELL_OPTIONS)

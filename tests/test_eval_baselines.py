@@ -16,7 +16,7 @@ from eval.baselines import (
     ZeroController,
 )
 from eval.closedloop import heldout_plants, run_closed_loop
-from eval.tuning import coordinate_search, tune_pid
+from eval.tuning import coordinate_search, tune
 
 
 def _grid(v, n=2):
@@ -116,7 +116,7 @@ def test_tune_pid_records_the_tuning_and_beats_untuned():
 
     cfg = ClosedLoopConfig(scenarios=("constant",), episodes=4, T=30, seed=0)
     grid = {"kp": (0.25, 1.0, 4.0, 16.0), "ki": (0.0, 0.1, 1.0), "kd": (0.0,)}
-    t = tune_pid("gain", "independent", 4, n_plants=2, seed=0, config=cfg, grid=grid)
+    t = tune("pid", "gain", "independent", 4, n_plants=2, seed=0, config=cfg, grid=grid)
     d = json.loads(json.dumps(t.to_dict()))
     assert d["params"] == t.params and d["family"] == "gain" and d["plant_seed"] == 0 and d["n_plants"] == 2
     assert d["score"] == max(x["score"] for x in d["tried"])

@@ -65,7 +65,8 @@ def test_run_generalisation_on_real_plants():
 
 
 def test_reference_tunes_compares_and_writes_json(tmp_path):
-    from eval.tables import reference, write_json
+    from datagen.outputs import write_json
+    from eval.tables import reference
 
     r = reference(("gain",), "independent", 4, n_plants=1, episodes=3, T=12, seed=0)
     write_json(tmp_path / "ref.json", r)
