@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="python -m diffusion", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample,distill}", parser_class=OneLineParser)
     add_train_parser(sub)
-    for name in ("diffusion.sample_cli", "diffusion.distill"):
+    for name in ("diffusion.sample_cli", "diffusion.distill_cli"):
         if importlib.util.find_spec(name) is not None:
             importlib.import_module(name).add_parser(sub)
     return parser

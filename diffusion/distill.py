@@ -44,7 +44,6 @@ defaults, read by ``DiffusionController.from_pretrained``) and ``distill`` (meth
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -64,9 +63,10 @@ from .data import StepBatchSampler, load_data
 from .conditioning import conditioning_input, known_mask, loss_mask, masked_mse, resolve_conditioning
 from .data import rank_seed
 from .run import _sha256, load_run, read_run_json, save_run, trim_metrics
+from .distill_config import RESUMABLE_CHANGES, DistillConfig, check_distill_config, resume_distill_config
 from .sample import SamplerConfig, make_scheduler, sample
 
-__all__ = ["DistillConfig", "DistillResult", "distill", "resume_distill_config", "add_parser", "METHOD",
+__all__ = ["DistillConfig", "DistillResult", "distill", "resume_distill_config", "METHOD",
            "STUDENT_SAMPLING", "student_input"]
 
 METHOD = "median-regression"
@@ -80,51 +80,6 @@ _LABEL_CHUNK = 128  # windows per teacher call (times k rows); fixed so that the
 
 
 @dataclass(frozen=True)
-class DistillConfig:
-    """Everything a distillation depends on; stored in run.json["config"] (``kind`` = "distill")."""
-
-    model: str = ""
-    """Teacher run directory (``python -m diffusion train --out``)."""
-    data: str = ""
-    """Dataset whose windows the teacher labels (HDF5 schema 1); usually the teacher's training file."""
-    out: str = "runs/x-student"
-    """Student run directory to write."""
-    steps: int = 1000
-    """Student optimiser steps in total."""
-    teacher_sampler: str = "ddim"
-    """The teacher's sampler for the targets."""
-    teacher_steps: int = 10
-    """The teacher's denoising steps for the targets."""
-    teacher_samples: int = 5
-    """k: the target is the per-cell median of k teacher samples (the teacher's controller with samples=k)."""
-    pool: int = 4096
-    """Training windows the teacher labels (evenly spaced over a seeded permutation of the training runs' windows)."""
-    val_windows: int = 256
-    """Validation windows the teacher labels (evenly spaced over the held-out runs)."""
-    batch_size: int = 64
-    lr: float = 1e-4
-    weight_decay: float = 1e-2
-    grad_clip: float = 1.0
-    ema_decay: float = 0.999
-    """EMAModel's maximum decay (lower than training's: a distillation is short)."""
-    init: str = "teacher"
-    """``teacher``: start from the teacher's weights; ``random``: a fresh UNet of the same preset."""
-    checkpoint_every: int = 500
-    val_every: int = 100
-    log_every: int = 10
-    val_fraction: float = 0.1
-    """Share of runs held out (split by run with ``seed``; use the teacher's seed and fraction on its own file)."""
-    seed: int = 0
-    device: str = "auto"
-    progress: bool = True
-    resume: bool = False
-    kind: str = "distill"
-
-
-RESUMABLE_CHANGES = {"steps", "checkpoint_every", "val_every", "log_every", "device", "progress", "resume"}
-
-
-@dataclass(frozen=True)
 class DistillResult:
     run_dir: Path
     step: int
@@ -134,47 +89,6 @@ class DistillResult:
     val_action_mae: float | None
     label_seconds: float
     steps_per_s: float
-
-
-def _check_config(cfg: DistillConfig) -> None:
-    for name in ("steps", "batch_size", "checkpoint_every", "log_every", "teacher_steps", "teacher_samples", "pool"):
-        if getattr(cfg, name) < 1:
-            raise InputError(f"{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    for name in ("val_every", "grad_clip", "weight_decay", "val_windows"):
-        if getattr(cfg, name) < 0:
-            raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
-    if not cfg.lr > 0:
-        raise InputError(f"lr must be > 0, got {cfg.lr}")
-    if not 0 <= cfg.ema_decay <= 1:
-        raise InputError(f"ema-decay must be in [0, 1], got {cfg.ema_decay}")
-    if not 0 <= cfg.val_fraction < 1:
-        raise InputError(f"val-fraction must be in [0, 1), got {cfg.val_fraction}")
-    if cfg.init not in ("teacher", "random"):
-        raise InputError(f"init must be teacher or random, got {cfg.init!r}")
-    if cfg.device not in ("auto", "cpu", "cuda"):
-        raise InputError(f"unknown device {cfg.device!r}; use auto, cpu or cuda")
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda, but torch sees no CUDA device")
-    SamplerConfig(sampler=cfg.teacher_sampler, steps=cfg.teacher_steps)  # InputError for a bad sampler
-
-
-def _config_from_dict(d: dict) -> DistillConfig:
-    names = {f.name for f in fields(DistillConfig)}
-    return DistillConfig(**{k: v for k, v in d.items() if k in names})
-
-
-def resume_distill_config(out: str | os.PathLike, overrides: dict | None = None) -> DistillConfig:
-    """The stored config of the student in ``out`` with ``overrides`` (only ``RESUMABLE_CHANGES`` may differ)."""
-    stored_json = read_run_json(Path(out))
-    if stored_json.get("config", {}).get("kind") != "distill":
-        raise InputError(f"{out} is not a distilled run (no distill config in run.json); use `python -m diffusion train --resume`")
-    stored = _config_from_dict(stored_json["config"])
-    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
-    for key, value in overrides.items():
-        if key not in RESUMABLE_CHANGES and key != "out" and getattr(stored, key, None) != value:
-            raise InputError(f"{out} was distilled with {key.replace('_', '-')}={getattr(stored, key, None)!r}, "
-                             f"not {value!r}; drop that option to resume, or start a new run")
-    return replace(stored, **{k: v for k, v in overrides.items() if k in RESUMABLE_CHANGES}, out=str(out), resume=True)
 
 
 def student_input(x0: torch.Tensor, x_T: torch.Tensor, known: torch.Tensor, mode: str, scheduler) -> tuple[torch.Tensor, torch.Tensor]:
@@ -312,7 +226,7 @@ def distill(cfg: DistillConfig) -> DistillResult:
 
     from .presets import make_unet
 
-    _check_config(cfg)
+    check_distill_config(cfg)
     out = Path(cfg.out)
     if cfg.resume:
         stored = resume_distill_config(out)
@@ -448,58 +362,3 @@ def distill(cfg: DistillConfig) -> DistillResult:
     loop = time.perf_counter() - t_start
     return DistillResult(out, cfg.steps, start, train_loss, val_loss, val_mae, label_seconds,
                          (cfg.steps - start) / loop if loop > 0 else float("nan"))
-
-
-_FIELDS = ("model", "data", "steps", "teacher_sampler", "teacher_steps", "teacher_samples", "pool", "val_windows",
-           "batch_size", "lr", "ema_decay", "init", "checkpoint_every", "val_every", "log_every", "val_fraction",
-           "seed", "device")
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``distill`` on the ``python -m diffusion`` parser."""
-    p = subparsers.add_parser("distill", help="distil a trained run into a one-pass student",
-                              description="Distil a trained fixed-target/noisy-target run into a student that "
-                                          "returns the teacher's k-sample median action in one UNet pass (issue 13).")
-    p.add_argument("--model", help="teacher run directory")
-    p.add_argument("--data", help="dataset whose windows the teacher labels (HDF5 schema 1)")
-    p.add_argument("--out", required=True, help="student run directory to write")
-    p.add_argument("--steps", type=int, help="student optimiser steps in total (default 1000)")
-    p.add_argument("--resume", action="store_true", help="continue the student in --out from its checkpoint")
-    p.add_argument("--teacher-sampler", choices=("ddim", "ddpm"), help="teacher sampler for the targets (default ddim)")
-    p.add_argument("--teacher-steps", type=int, help="teacher denoising steps (default 10)")
-    p.add_argument("--teacher-samples", type=int, help="k: median of k teacher samples (default 5)")
-    p.add_argument("--pool", type=int, help="training windows the teacher labels (default 4096)")
-    p.add_argument("--val-windows", type=int, help="validation windows the teacher labels (default 256)")
-    p.add_argument("--batch-size", type=int, help="windows per step (default 64)")
-    p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
-    p.add_argument("--ema-decay", type=float, help="EMA maximum decay (default 0.999)")
-    p.add_argument("--init", choices=("teacher", "random"), help="student initial weights (default teacher)")
-    p.add_argument("--checkpoint-every", type=int, help="checkpoint every K steps (default 500)")
-    p.add_argument("--val-every", type=int, help="validation every K steps (default 100; 0: at the end)")
-    p.add_argument("--log-every", type=int, help="metrics line every K steps (default 10)")
-    p.add_argument("--val-fraction", type=float, help="share of runs held out (default 0.1)")
-    p.add_argument("--seed", type=int, help="seed (default 0)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="device (default auto)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_command)
-    return p
-
-
-def _command(args) -> int:
-    given = {name: getattr(args, name) for name in _FIELDS if getattr(args, name) is not None}
-    if args.no_progress:
-        given["progress"] = False
-    if args.resume:
-        cfg = resume_distill_config(args.out, given)
-    else:
-        for name in ("model", "data"):
-            if name not in given:
-                raise InputError(f"--{name} is required (unless --resume)")
-        cfg = DistillConfig(out=args.out, **given)
-    r = distill(cfg)
-    fmt = lambda v: "n/a" if v is None else f"{v:.4f}"  # noqa: E731
-    print(f"{r.run_dir}: student of {cfg.model} ({cfg.teacher_sampler}-{cfg.teacher_steps}, median of "
-          f"{cfg.teacher_samples}), steps {r.start_step}->{r.step}, train loss {fmt(r.train_loss)}, val loss "
-          f"{fmt(r.val_loss)}, val |a - a_teacher| {fmt(r.val_action_mae)}, labels {r.label_seconds:.1f} s, "
-          f"{r.steps_per_s:.2f} steps/s")
-    return 0

@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parent.parent
 """Repository root: README.md and the JSON paths of ``REGISTRY`` are relative to it."""
 
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
-    "results-student": (("data/results/study_gain8_student.json",), "eval.study:render_results"),
-    "results": (("data/results/study_gain8_k1.json",), "eval.study:render_results"),
+    "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
+    "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),

@@ -8,7 +8,8 @@ import sys
 import pytest
 
 from eval.protocol import Protocol
-from eval.study import StudyConfig, load_study, require_test, run_study
+from eval.study import StudyConfig, run_study
+from eval.study_report import load_study, require_test
 
 TOY = ["--seeds", "0", "1", "--plants", "2", "--episodes", "3", "--T", "6", "--scenarios", "constant,per-cell",
        "--data-runs", "16", "--data-plants", "2", "--data-steps", "8", "--train-steps", "3", "--batch-size", "8",

@@ -8,7 +8,7 @@ import pytest
 
 from eval.bench import render_performance
 from eval.render import REGISTRY, ROOT, render_file, render_text
-from eval.study import render_results
+from eval.study_report import render_results
 from eval.tables import render_reference
 
 
