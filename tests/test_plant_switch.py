@@ -200,7 +200,8 @@ def _entry(rec, band_after, ratio):
 
 
 def test_render_plant_switch_table_and_readings():
-    from eval.plant_switch import PlantSwitchConfig, _targets, render_plant_switch
+    from eval.plant_switch import PlantSwitchConfig
+    from eval.plant_switch_results import _targets, render_plant_switch
 
     cells = [
         {"family": "gain", "topology": "independent", "switch": "gain-flip",
@@ -255,7 +256,8 @@ def test_plant_switch_quick_command(tmp_path):
 
 def test_merge_results_joins_families_and_recounts_targets():
     from datagen.errors import InputError
-    from eval.plant_switch import PlantSwitchConfig, _config_dict, merge_results
+    from eval.plant_switch import PlantSwitchConfig, merge_results
+    from eval.plant_switch_results import _config_dict
 
     def part(family, rec):
         cfg = PlantSwitchConfig(families=(family,), history=(0,))
