@@ -1,10 +1,9 @@
-"""Closed-loop setpoint tracking on held-out plants: the runner and the controller comparison (DESIGN §6).
+"""Closed-loop setpoint tracking on held-out plants: the runner, its config and result (DESIGN §6). The
+comparison of several controllers on the same episodes is ``eval.compare``.
 
-    from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop, compare
+    from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
     plants = heldout_plants("independent", 8, "gain", n=2, seed=0)
     res = run_closed_loop(PIDController(), plants, "constant", episodes=16, T=50, seed=0)
-    cmp = compare({"zero": ZeroController(), "pid": PIDController()}, plants, ClosedLoopConfig())
-    cmp.median("constant", "pid"), cmp.ratio("constant", "pid"), cmp.to_dict()
 
 Episode convention (shared with the generator's ``setpoint`` policy): ``x_0 = plant.reset(E, rng)``; the first
 action ``a_0 = 0`` is a probe step every controller shares; from t = 1 the controller acts on the real
@@ -34,7 +33,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
 
 import numpy as np
 
@@ -51,11 +49,9 @@ __all__ = [
     "TRAINING_SEED_TAG",
     "ClosedLoopConfig",
     "ClosedLoopResult",
-    "Comparison",
     "heldout_plants",
     "training_plants",
     "run_closed_loop",
-    "compare",
 ]
 
 # SCENARIOS: the draft's three setpoint tests (DESIGN §6), in table order, the default of ``ClosedLoopConfig``;
@@ -359,110 +355,3 @@ def run_closed_loop(
         band_after=np.concatenate(afters) if K is not None else None,
         switch_at=K,
     )
-
-
-@dataclass(frozen=True)
-class Comparison:
-    """Every controller in every scenario on the same episodes; ``results[scenario][controller]``."""
-
-    results: Mapping[str, Mapping[str, ClosedLoopResult]]
-    oracle: str
-    """Key of the oracle among the controllers (the ratios' denominator)."""
-    config: ClosedLoopConfig
-
-    @property
-    def scenarios(self) -> list[str]:
-        return list(self.results)
-
-    @property
-    def controllers(self) -> list[str]:
-        return list(next(iter(self.results.values())))
-
-    def median(self, scenario: str, controller: str) -> float:
-        return self.results[scenario][controller].median_band_reward
-
-    def ratio(self, scenario: str, controller: str) -> float:
-        """Median band reward of ``controller`` over the oracle's median on the same episodes."""
-        ref = self.median(scenario, self.oracle)
-        return self.median(scenario, controller) / ref if ref > 0 else float("nan")
-
-    def recovery_ratio(self, scenario: str, controller: str) -> float:
-        """Median recovery time after a switch over the oracle's (> 1: slower); inf if it never recovers."""
-        c = self.results[scenario][controller].median_recovery
-        ref = self.results[scenario][self.oracle].median_recovery
-        if c is None or ref is None or not np.isfinite(ref) or ref <= 0:
-            return float("nan")
-        return c / ref
-
-    def band_after_ratio(self, scenario: str, controller: str) -> float:
-        """Median band reward on the changed cells after a switch, over the oracle's."""
-        c = self.results[scenario][controller].median_band_after
-        ref = self.results[scenario][self.oracle].median_band_after
-        return c / ref if c is not None and ref else float("nan")
-
-    def rewards(self) -> dict:
-        """``{scenario: {controller: [per-episode band reward]}}`` (for box plots)."""
-        return {s: {c: [float(v) for v in r.band] for c, r in by.items()} for s, by in self.results.items()}
-
-    def to_dict(self) -> dict:
-        """``{scenario: {controller: {median_band_reward, ratio_to_oracle, median_nrmse, …}}}`` (JSON-ready)."""
-        out = {}
-        for s, by in self.results.items():
-            out[s] = {}
-            for c, r in by.items():
-                d = r.to_dict()
-                d["ratio_to_oracle"] = self.ratio(s, c)
-                if r.recovery is not None:
-                    rr = self.recovery_ratio(s, c)
-                    d["recovery_ratio_to_oracle"] = rr if np.isfinite(rr) else None
-                    d["band_after_ratio_to_oracle"] = self.band_after_ratio(s, c)
-                out[s][c] = d
-        return out
-
-
-def compare(
-    controllers: Mapping[str, object],
-    plants,
-    config: ClosedLoopConfig | None = None,
-    *,
-    oracle: str = "oracle",
-    progress: Callable[[str], None] | None = None,
-) -> Comparison:
-    """Run every controller in every scenario of ``config`` on the same plants and episodes.
-
-    Parameters
-    ----------
-    controllers : mapping name -> controller
-        Baselines, ``DiffusionController``s, anything with ``act``. When ``oracle`` is not among them the
-        one-step oracle (``eval.baselines.OracleController``) is added under that name, last.
-    plants : Plant or sequence of Plant
-    config : ClosedLoopConfig
-    oracle : str
-        Name of the oracle entry, the denominator of every ratio.
-    progress : callable, optional
-        Called with a one-line message after each run (e.g. ``print``).
-
-    Returns
-    -------
-    Comparison
-    """
-    from .baselines import OracleController
-
-    cfg = config or ClosedLoopConfig()
-    ctls = dict(controllers)
-    if oracle not in ctls:
-        ctls[oracle] = OracleController()
-    plant_list = _as_plant_list(plants)
-    results: dict[str, dict[str, ClosedLoopResult]] = {}
-    for scenario in cfg.scenarios:
-        results[scenario] = {}
-        for cname, ctl in ctls.items():
-            r = run_closed_loop(ctl, plant_list, scenario, cfg.episodes, cfg.T, cfg.seed,
-                                keep_traces=cfg.keep_traces, state_block=cfg.state_block, name=cname,
-                                **cfg.switch_kwargs())
-            results[scenario][cname] = r
-            if progress:
-                progress(f"{scenario:9s} {cname:12s} median band {r.median_band_reward:.3f} "
-                         f"nrmse {r.median_nrmse:.3f} ({r.seconds:.1f} s)")
-    return Comparison(results=results, oracle=oracle, config=cfg)
-

@@ -233,7 +233,8 @@ def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
     ``cfg.progress`` shows one bar per stage with an ETA (``eval.progress``); ``progress``, if given, is also
     called with a one-line message after each step (the demo prints them).
     """
-    from .closedloop import ClosedLoopConfig, compare, heldout_plants
+    from .closedloop import ClosedLoopConfig, heldout_plants
+    from .compare import compare
     from .tables import TOPOLOGIES, baseline_controllers, run_generalisation
 
     if not cfg.models:

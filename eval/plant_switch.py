@@ -142,7 +142,8 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
     """
     from diffusion import DiffusionController
 
-    from .closedloop import ClosedLoopConfig, compare, heldout_plants
+    from .closedloop import ClosedLoopConfig, heldout_plants
+    from .compare import compare
     from .protocol import Protocol
     from .tables import baseline_controllers
 

@@ -61,7 +61,7 @@ def controller_weight(controller) -> float:
 def callback(bar: StageBar, weights: Sequence[float] | Iterable[float],
              also: Callable[[str], None] | None = None) -> Callable[[str], None]:
     """A ``progress(message)`` callback that advances ``bar`` by the next of ``weights`` per call
-    (the order the work is done in, e.g. ``eval.closedloop.compare``: scenario-major, then controllers)."""
+    (the order the work is done in, e.g. ``eval.compare.compare``: scenario-major, then controllers)."""
     it = iter(weights)
 
     def report(message: str) -> None:

@@ -25,7 +25,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .baselines import BangBangController, OracleController, RandomController, ZeroController
-from .closedloop import ClosedLoopConfig, Comparison, compare, heldout_plants
+from .closedloop import ClosedLoopConfig, heldout_plants
+from .compare import Comparison, compare
 
 __all__ = [
     "TOPOLOGIES",

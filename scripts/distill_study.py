@@ -51,7 +51,8 @@ def main(argv=None) -> int:
     from diffusion import DiffusionController
     from diffusion.distill import DistillConfig, distill
     from diffusion.train import TrainConfig, train
-    from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
+    from eval.closedloop import ClosedLoopConfig, heldout_plants
+    from eval.compare import compare
 
     log = lambda m: print(time.strftime("%H:%M:%S"), m, flush=True)  # noqa: E731
     args.work.mkdir(parents=True, exist_ok=True)

@@ -56,7 +56,8 @@ def _model_meta(path: Path) -> dict:
 def main(argv=None) -> int:
     from datagen.provenance import provenance
     from diffusion.regression import load_controller
-    from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
+    from eval.closedloop import ClosedLoopConfig, heldout_plants
+    from eval.compare import compare
     from eval.tables import baseline_controllers
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -77,7 +77,8 @@ def main(argv=None) -> int:
     from diffusion.train import TrainConfig, train
     from eval.adaptive import ProbeController, RLSController
     from eval.baselines import BangBangController, OracleController, ZeroController
-    from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
+    from eval.closedloop import ClosedLoopConfig, heldout_plants
+    from eval.compare import compare
     from eval.tuning import tune
 
     torch.set_num_threads(1)

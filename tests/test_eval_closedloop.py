@@ -9,7 +9,8 @@ from numpy.testing import assert_allclose
 from datagen import InputError, make_plant
 from datagen.setpoints import reachable_range
 from eval.baselines import OracleController, PIDController, ZeroController
-from eval.closedloop import ClosedLoopConfig, compare, heldout_plants, run_closed_loop, training_plants
+from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop, training_plants
+from eval.compare import compare
 from eval.metrics import band_reward, tracking_nrmse
 
 

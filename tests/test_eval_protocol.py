@@ -8,7 +8,8 @@ from numpy.testing import assert_allclose
 from datagen import InputError, make_plant
 from datagen.setpoints import ALL_SCENARIOS, make_setpoints, reachable_range
 from eval.baselines import OracleController, ZeroController
-from eval.closedloop import ClosedLoopConfig, compare, heldout_plants, run_closed_loop
+from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
+from eval.compare import compare
 from eval.protocol import (TEST, TUNING_SEED, VALIDATION, Protocol, bootstrap_interval, stack_results,
                            summarise_cell)
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from eval.baselines import BangBangController, PIDController, ZeroController
-from eval.closedloop import ClosedLoopConfig, ClosedLoopResult, Comparison
+from eval.closedloop import ClosedLoopConfig, ClosedLoopResult
+from eval.compare import Comparison
 from eval.tables import generalisation_table, run_generalisation, tracking_table
 
 

@@ -14,7 +14,8 @@ from datagen.errors import InputError
 from datagen.setpoints import dc_gain, reachable_range
 from datagen.switching import switch_plant, switched_setpoints
 from eval.baselines import OracleController, PIDController
-from eval.closedloop import ClosedLoopConfig, compare, heldout_plants, run_closed_loop
+from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
+from eval.compare import compare
 from eval.metrics import band_reward_after, median_recovery, recovery_times
 
 
