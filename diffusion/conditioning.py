@@ -235,7 +235,8 @@ class Trained(Unconditional):
         self.mode = mode
 
     def network_input(self, x_t, t):
-        # one noise draw per step whether or not the mode reads it: the random stream is the same as before
+        # one noise draw per step although fixed-target does not read it: the generator advances the same way
+        # for every trained mode (and as the samples of earlier versions did, so a seed keeps its samples)
         return conditioning_input(self.x0, self._noise(), t, self.known, self.mode, self.scheduler, self.generator,
                                   x_t=x_t)
 

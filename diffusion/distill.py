@@ -48,7 +48,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -59,11 +59,10 @@ from datagen.outputs import atomic_path, write_json
 from datagen.provenance import git_commit, package_versions
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .data import StepBatchSampler, load_data
-from .conditioning import conditioning_input, known_mask, loss_mask, masked_mse, resolve_conditioning
-from .data import rank_seed
-from .run import _sha256, load_run, read_run_json, save_run, trim_metrics
+from .conditioning import conditioning_input, loss_mask, masked_mse, resolve_conditioning
+from .data import StepBatchSampler, load_data, rank_seed
 from .distill_config import RESUMABLE_CHANGES, DistillConfig, check_distill_config, resume_distill_config
+from .run import _sha256, load_run, read_run_json, save_run, trim_metrics
 from .sample import SamplerConfig, make_scheduler, sample
 
 __all__ = ["DistillConfig", "DistillResult", "distill", "resume_distill_config", "METHOD",

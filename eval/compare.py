@@ -12,8 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
+import numpy as np
+
 from .closedloop import ClosedLoopConfig, ClosedLoopResult, _as_plant_list, run_closed_loop
-from .metrics import median_band_reward
 
 __all__ = ["Comparison", "compare"]
 
