@@ -121,7 +121,7 @@ def run_bench(quick: bool = False) -> dict:
              f"{newcomer['command']}: {newcomer['seconds']:.2f} s end to end, median of {len(walls)} (max "
              f"{max(walls):.2f} s; target <= {COMMAND_TARGET_S:.0f} s on a quiet machine)",
              f"1-min load average at the end {load:.1f} on {os.cpu_count()} CPUs" if load is not None else ""]
-    from .schema import git_commit, package_versions
+    from .provenance import git_commit, package_versions
 
     return {"N": N, "repeats": repeats, "rows": rows, "default_rows": default_rows, "newcomer": newcomer,
             "threads": thread_settings(), "load_average": load, "git_commit": git_commit(),

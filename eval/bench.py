@@ -18,8 +18,9 @@ import platform
 import time
 from pathlib import Path
 
-from datagen.outputs import make_parents, write_failure
-from datagen.schema import InputError, atomic_path, package_versions
+from datagen.outputs import atomic_path, make_parents, write_failure
+from datagen.errors import InputError
+from datagen.provenance import package_versions
 
 __all__ = ["STAGES", "QUICK_TARGET_S", "machine_info", "run_all", "format_table", "render_bench_quick",
            "render_performance"]
@@ -106,7 +107,7 @@ def run_all(stages: list[str], quick: bool, out: str | os.PathLike | None = None
                 raise InputError(f"--merge: {str(out)!r} is a {'quick' if old.get('quick') else 'full'} bench; "
                                  f"run the same mode")
             kept = {k: v for k, v in old.get("stages", {}).items() if k not in stages}
-    from datagen.schema import git_commit
+    from datagen.provenance import git_commit
 
     t_all = time.perf_counter()
     machine, commit = machine_info(), git_commit()
