@@ -66,12 +66,13 @@ def _time(fn, repeats: int, device: torch.device = torch.device("cpu"), runs: li
     return float(np.median(times)), float(np.min(times))
 
 
-def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, batches: tuple[int, ...] = (1, 64),
+def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, batches: tuple[int, ...] | None = None,
               repeats: int | None = None, ddpm_measured_steps: int | None = None, student: bool = True) -> dict:
     """Time one control step per preset, batch and sampler; returns ``{"rows": [...], "notes": [...], ...}``.
 
     With ``student`` also ``student_rows``: a distilled one-pass student (``diffusion.bench_student``) at
     N = 8, 32 (, 64 unless ``quick``), B = 1 and 64, beside one bare UNet forward of the same model.
+    ``quick`` (a couple of CPU-minutes at most): B = 1 only, fp32 only.
     """
     from datagen.provenance import package_versions
 
@@ -84,6 +85,7 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
     default_threads = torch.get_num_threads()
 
     presets = presets or (("tiny",) if quick else ("tiny", "small", "paper"))
+    batches = batches or ((1,) if quick else (1, 64))  # quick: one B = 64 DDIM-10 step alone costs seconds
     repeats = repeats or (3 if quick else 7)
     rng = np.random.default_rng(0)
     rows, notes = [], []
@@ -92,7 +94,9 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
             run = random_run(Path(tmp) / preset, preset, GRID)
             for B in batches:
                 obs = [rng.normal(0, 0.3, (B, GRID, GRID)).astype(np.float32) for _ in range(4)]
-                configs = [("ddim", 10, "float32", "auto"), ("ddim", 10, "bfloat16", "auto"), ("ddpm", 1000, "float32", "auto")]
+                configs = [("ddim", 10, "float32", "auto"), ("ddpm", 1000, "float32", "auto")]
+                if not quick:  # bf16 autocast on a CPU without bf16 instructions is many times slower
+                    configs.insert(1, ("ddim", 10, "bfloat16", "auto"))
                 if device.type == "cpu" and torch_threads_for(B * GRID * GRID) != default_threads:
                     configs.append(("ddim", 10, "float32", default_threads))  # what a user got before: torch's default
                 for sampler, steps, dtype, threads in configs:
@@ -132,7 +136,8 @@ def run_bench(quick: bool = False, *, presets: tuple[str, ...] | None = None, ba
     if student:
         from .bench_student import run_student_bench
 
-        sres = run_student_bench(quick, device=device)
+        sres = run_student_bench(quick, device=device, variants=("fp32",) if quick else None,
+                                 batches=(1,) if quick else (1, 64))
         student_rows, notes = sres["rows"], notes + sres["notes"]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     notes.append(f"1-min load average at the end {load:.1f} on {os.cpu_count()} CPUs" if load is not None else "")

@@ -1,6 +1,7 @@
 """Latency of a distilled one-pass student (``diffusion.distill``) beside one bare UNet forward (issue 13).
 
     from diffusion.bench_student import run_student_bench; run_student_bench(quick=True)
+    python -m eval bench --only student --out data/bench/bench_student.json   # the README table
     python -m eval bench --only control          # the control stage's ``student_rows``
 
 Per grid N (8, 32, 64), batch B (1, 64) and inference variant (fp32; bf16 autocast; channels-last fp32), a
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["run_student_bench", "VARIANTS", "TARGETS"]
+__all__ = ["run_bench", "run_student_bench", "VARIANTS", "TARGETS"]
 
 VARIANTS = {"fp32": dict(unet_dtype="float32"), "bf16": dict(unet_dtype="bfloat16"),
             "channels-last": dict(unet_dtype="float32", channels_last=True)}
@@ -131,35 +132,7 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
     return {"rows": rows, "notes": notes, "threads": torch.get_num_threads(), "device": str(device)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m diffusion.bench_student [--quick] [--out data/bench/bench_student.json]``."""
-    import argparse
-    import json
-    import os
-
-    from datagen.outputs import atomic_path
-    from datagen.provenance import git_commit, package_versions
-
-    p = argparse.ArgumentParser(prog="python -m diffusion.bench_student", description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="N = 8, 32; fp32 and bf16; fewer repeats")
-    p.add_argument("--out", help="write the result as JSON here (atomically)")
-    p.add_argument("--threads", type=int, help="torch threads (default: torch's own choice)")
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    tmp = atomic_path(args.out) if args.out else None
-    res = run_student_bench(args.quick)
-    res.update({"quick": args.quick, "cpu_count": os.cpu_count(),
-                "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-                "versions": package_versions(), "git_commit": git_commit(), "targets": TARGETS})
-    from .distill_report import render_distill_bench
-
-    print(render_distill_bench(res))
-    if tmp is not None:
-        Path(tmp).write_text(json.dumps(res, indent=1) + "\n")
-        os.replace(tmp, args.out)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def run_bench(quick: bool = False) -> dict:
+    """Stage ``student`` of ``python -m eval bench`` (its one command line): :func:`run_student_bench` and the
+    targets it is judged against."""
+    return dict(run_student_bench(quick), quick=quick, targets=TARGETS)

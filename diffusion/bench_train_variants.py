@@ -1,6 +1,6 @@
 """Training throughput on CPU by variant (issue 13, item 4): steps/s and cells/s beside the bare diffusers loop.
 
-    python -m diffusion.bench_train_variants [--quick] [--out data/bench/bench_train_variants.json]
+    python -m eval bench --only train-variants [--quick] --out data/bench/bench_train_variants.json
     python -m eval bench --only train          # the train stage's ``variant_rows`` (unless --quick)
 
 Per preset and grid (tiny at N = 8, 16, 32; small at N = 8, 16), in one process run and back to back: the
@@ -85,30 +85,6 @@ def run_variants(quick: bool = False, *, configs=None, steps: int | None = None,
             "threads": torch.get_num_threads(), "device": str(device)}
 
 
-def main(argv: list[str] | None = None) -> int:
-    from datagen.outputs import atomic_path
-    from datagen.provenance import git_commit, package_versions
-    from eval.bench import format_table
-
-    p = argparse.ArgumentParser(prog="python -m diffusion.bench_train_variants", description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="tiny N = 8 only, 4 steps")
-    p.add_argument("--out", help="write the result as JSON here (atomically)")
-    p.add_argument("--threads", type=int, help="torch threads (default: torch's own choice)")
-    args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    tmp = atomic_path(args.out) if args.out else None
-    res = run_variants(args.quick)
-    res.update({"quick": args.quick, "cpu_count": os.cpu_count(), "versions": package_versions(),
-                "git_commit": git_commit(), "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None})
-    print(format_table(res["rows"]))
-    print(format_table(res["profile_rows"]))
-    print("\n".join(res["notes"]))
-    if tmp is not None:
-        Path(tmp).write_text(json.dumps(res, indent=1) + "\n")
-        os.replace(tmp, args.out)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def run_bench(quick: bool = False) -> dict:
+    """Stage ``train-variants`` of ``python -m eval bench`` (its one command line): :func:`run_variants`."""
+    return dict(run_variants(quick), quick=quick)

@@ -14,7 +14,10 @@ __all__ = ["render_distill_bench", "render_distill_closedloop", "render_train_va
 def _student_rows(data: dict) -> list[dict]:
     if "rows" in data and data["rows"] and "variant" in data["rows"][0]:
         return data["rows"]
-    return data.get("stages", {}).get("control", {}).get("student_rows", [])
+    stages = data.get("stages", {})
+    if "student" in stages:
+        return stages["student"]["rows"]
+    return stages.get("control", {}).get("student_rows", [])
 
 
 def render_distill_bench(data: dict) -> str:
@@ -81,7 +84,8 @@ def render_distill_closedloop(data: dict) -> str:
 
 def render_train_variants(data: dict) -> str:
     """Markdown table of ``diffusion.bench_train_variants``: steps/s, cells/s and CPU speed-up per variant,
-    and the bare loop's phase profile."""
+    and the bare loop's phase profile (a ``python -m eval bench --only train-variants`` JSON or its stage)."""
+    data = data.get("stages", {}).get("train-variants", data)
     rows = data["rows"]
     lines = ["| preset | N | variant | steps/s | cells/s | steps per CPU-s | CPU speed-up vs bare fp32 |",
              "|---|---|---|---|---|---|---|"]

@@ -21,9 +21,9 @@ __all__ = ["main"]
 
 
 def _bench(args) -> int:
-    from .bench import STAGES, run_all
+    from .bench import DEFAULT_STAGES, run_all
 
-    stages = args.only.split(",") if args.only else list(STAGES)
+    stages = args.only.split(",") if args.only else list(DEFAULT_STAGES)
     run_all(stages, quick=args.quick, out=args.out, merge=args.merge)
     return 0
 
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
     b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
-    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
+    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop (the default), student, train-variants")
     b.add_argument("--out", default=None, help="write the JSON here")
     b.add_argument("--merge", action="store_true",
                    help="keep the other stages of an existing --out JSON (each stage records its own commit)")

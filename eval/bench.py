@@ -20,9 +20,10 @@ from pathlib import Path
 
 from datagen.outputs import atomic_path, make_parents, write_failure
 from datagen.errors import InputError
+from datagen.plaintext import format_table
 from datagen.provenance import package_versions
 
-__all__ = ["STAGES", "QUICK_TARGET_S", "machine_info", "run_all", "format_table", "render_bench_quick",
+__all__ = ["STAGES", "DEFAULT_STAGES", "QUICK_TARGET_S", "machine_info", "run_all", "render_bench_quick",
            "render_performance"]
 
 STAGES = {
@@ -31,8 +32,14 @@ STAGES = {
     "train": "diffusion.bench_train",
     "control": "diffusion.bench_control",
     "closedloop": "eval.bench_closedloop",
+    "student": "diffusion.bench_student",
+    "train-variants": "diffusion.bench_train_variants",
 }
 """Benchmark stage name -> module with ``run_bench(quick: bool) -> dict``."""
+
+DEFAULT_STAGES = ("build", "datagen", "train", "control", "closedloop")
+"""What ``eval bench`` runs without ``--only``: ``student`` and ``train-variants`` are the control and train
+stages' ``student_rows`` / ``variant_rows`` on their own (the README's issue-13 tables)."""
 
 
 def machine_info() -> dict:
@@ -52,26 +59,6 @@ def machine_info() -> dict:
     except Exception as exc:  # an absent GPU stack must not stop a CPU benchmark
         info["device_error"] = str(exc)
     return info
-
-
-def format_table(rows: list[dict]) -> str:
-    """A plain-text table of flat dicts (union of their keys as columns, in first-seen order)."""
-    if not rows:
-        return "(no rows)"
-    cols: list[str] = []
-    for r in rows:
-        cols += [k for k in r if k not in cols]
-
-    def fmt(v):
-        if isinstance(v, float):
-            return f"{v:.4g}"
-        return "" if v is None else str(v)
-
-    cells = [[fmt(r.get(c)) for c in cols] for r in rows]
-    width = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, width)), "  ".join("-" * w for w in width)]
-    lines += ["  ".join(v.ljust(w) for v, w in zip(row, width)) for row in cells]
-    return "\n".join(lines)
 
 
 def _stage_provenance(machine: dict, commit: str | None) -> dict:
@@ -158,7 +145,7 @@ def render_bench_quick(data: dict) -> str:
     lines = ["| stage | wall s |", "|---|---|"]
     lines += [f"| {name} | {float(s.get('wall_seconds', 0.0)):.1f} |" for name, s in stages.items()]
     load = data.get("stages", {}).get("build", {}).get("load_average")
-    missing = [s for s in STAGES if s not in stages]
+    missing = [s for s in DEFAULT_STAGES if s not in stages]
     verdict = ("not met" if total > QUICK_TARGET_S else "met") if not missing else \
         f"not established (stages {', '.join(missing)} not in this JSON)"
     commit = data.get("git_commit")

@@ -39,7 +39,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
-    "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
+    "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench_render:render_datagen_scale"),
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
     "issue12_large_test": (("data/results/issue12_large_test.json",), "eval.render_issue12:render_issue12"),
     "issue12_n8_test": (("data/results/issue12_n8_test.json",), "eval.render_issue12:render_issue12"),

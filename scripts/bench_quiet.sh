@@ -52,7 +52,7 @@ if (( small )); then
   "$PY" - "$OUT" <<'PYEOF'
 import json, sys
 from pathlib import Path
-from datagen.bench import render_datagen_scale
+from datagen.bench_render import render_datagen_scale
 from datagen.bench_build import render_bench_build
 from eval.bench import render_bench_quick, render_performance
 out = Path(sys.argv[1])

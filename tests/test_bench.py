@@ -29,7 +29,7 @@ def test_bench_quick_writes_json_with_positive_ratios(tmp_path, capsys):
     assert "== datagen" in printed and "== closedloop" in printed
     # issue 15: one worker and a pool of two give identical arrays; the README block renders from this JSON
     assert all(r["same_arrays"] is True and r["speedup_2w"] > 0 for r in dg)
-    from datagen.bench import render_datagen_scale
+    from datagen.bench_render import render_datagen_scale
 
     table = render_datagen_scale(res)
     assert table.count("| yes |") == 4 and "| diffusion |" in table
