@@ -5,7 +5,7 @@ Run::
 
     python -m datagen.bench --out data/bench/datagen_scale.json   # full: N = 32, T = 100, R = 600 per timing
     python -m datagen.bench --quick                               # fewer runs, one repeat, no dask
-    python -m eval render                                         # README table: render_datagen_scale
+    python -m eval render                                         # README table: datagen.bench_render
 
 Per topology (``first-order`` cells, N = 32, T = 100) it measures, in this one process run:
 
@@ -45,9 +45,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .schema import atomic_path, git_commit
+from .bench_render import render_datagen_scale
+from .outputs import atomic_path
+from .plaintext import format_table
+from .provenance import git_commit
 
-__all__ = ["TOPOLOGIES", "SCALE", "run_bench", "format_table", "render_datagen_scale", "main"]
+__all__ = ["TOPOLOGIES", "SCALE", "run_bench", "main"]
 
 TOPOLOGIES = ("mimo", "independent", "diffusion", "random")
 
@@ -65,6 +68,15 @@ def _spread(values) -> list[float] | None:
     """[min, median, max] of the repeats (what the README's performance table shows)."""
     v = [float(x) for x in values if x is not None]
     return [min(v), statistics.median(v), max(v)] if v else None
+
+
+def _blas_pool_threads() -> int:
+    """Threads of this process's BLAS pool (what a product gets without ``one_blas_thread``)."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:
+        return 1
+    return max([p.get("num_threads") or 1 for p in threadpool_info() if p.get("user_api") == "blas"] or [1])
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -247,7 +259,13 @@ def run_bench(quick: bool = False, repeats: int | None = None) -> dict:
                 B = 64
                 x0 = plant.reset(B, rng)
                 acts = np.stack([random_actions(rng, T, N) for _ in range(B)])
-                sim_s = _median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), repeats + 1)
+                from .threads import one_blas_thread
+
+                with one_blas_thread():  # as generate() runs it (datagen.shards.simulate_shard)
+                    sim_s = _median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), repeats + 1)
+                blas = _blas_pool_threads()  # a user's default pool, where the toolkit's choice differs from it
+                sim_default_s = (_median_time(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32),
+                                              repeats + 1) if blas > 1 else None)
                 ref = control.ss(plant.Abar.toarray(), plant.Bbar.toarray(), plant.Cbar.toarray(),
                                  np.zeros((N * N, N * N)), plant.dt)
                 timepts = np.arange(T + 1) * plant.dt
@@ -269,14 +287,19 @@ def run_bench(quick: bool = False, repeats: int | None = None) -> dict:
                              "wps_lzf": wps("process", 1, "lzf"), "wps_2w": w2, "wps_2w_lzf": wps("process", 2, "lzf"),
                              "wps_dask": wd, "wps_dask_lzf": wps("dask", 2, "lzf"), "speedup_2w": w2 / w1,
                              "projected_speedup_2w": projected,
-                             "sim_wps": sim_wps, "ref_wps": ref_wps, "ratio": w1 / ref_wps, "ratio_2w": w2 / ref_wps,
+                             "sim_wps": sim_wps,
+                             "sim_wps_default_blas": None if sim_default_s is None else B * (T - 1) / sim_default_s,
+                             "default_blas_threads": blas, "ref_wps": ref_wps, "ratio": w1 / ref_wps, "ratio_2w": w2 / ref_wps,
                              "ratio_dask": None if wd is None else wd / ref_wps, "sim_ratio": sim_wps / ref_wps,
                              "same_arrays": len(digests) == 1, "ref_max_rel_err": err,
                              # [min, median, max] over the repeats: a target is met only when all of it is
                              "build_s_spread": _spread(build_runs),
                              "wps_none_spread": _spread(t["wps"] for t in t1),
                              "wps_lzf_spread": _spread(t["wps"] for t in timings[("process", 1, "lzf")]),
-                             "wps_2w_spread": _spread(t["wps"] for t in t2)})
+                             "wps_2w_spread": _spread(t["wps"] for t in t2),
+                             # per repeat (the variants of a repeat ran back to back): 2 workers / 1, ratio
+                             "speedup_2w_spread": _spread(b["wps"] / a["wps"] for a, b in zip(t1, t2)),
+                             "ratio_spread": _spread(t["wps"] / ref_wps for t in t1)})
                 print(f"{topology}: build {build_s:.2f} s, {w1:,.0f} windows/s (1 worker), {w2:,.0f} (2 workers), "
                       f"ratio {w1 / ref_wps:.0f}x / {w2 / ref_wps:.0f}x, same arrays {len(digests) == 1}",
                       file=sys.stderr, flush=True)
@@ -308,100 +331,40 @@ def run_bench(quick: bool = False, repeats: int | None = None) -> dict:
             "notes": notes}
 
 
-def format_table(rows: list[dict]) -> str:
-    """Plain-text table of flat dicts (columns in first-seen key order)."""
-    cols: list[str] = []
-    for r in rows:
-        cols += [k for k in r if k not in cols]
-
-    def fmt(v):
-        if isinstance(v, float):
-            return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
-        return "" if v is None else str(v)
-
-    cells = [[fmt(r.get(c)) for c in cols] for r in rows]
-    width = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(cols, width)), "  ".join("-" * w for w in width)]
-    return "\n".join(lines + ["  ".join(v.ljust(w) for v, w in zip(row, width)) for row in cells])
-
-
-def render_datagen_scale(data: dict) -> str:
-    """README block ``datagen_scale`` from the JSON of ``python -m datagen.bench`` (or the ``datagen`` stage of
-    ``python -m eval bench``): windows/s end to end per topology and variant, ratios, and readings."""
-    data = data.get("stages", {}).get("datagen", data)
-    rows, runs, N, T = data["rows"], data["runs"], data["N"], data["T"]
-
-    def f(v, fmt="{:,.0f}"):
-        return "–" if v is None else fmt.format(v)
-
-    lines = [f"N = {N}, T = {T}, {runs} runs per timing, median of {data['repeats']}, end to end (plant build, "
-             "simulation, shard files, root):", "",
-             "| topology | build s | 1 worker | 2 workers | dask (2) | 1 worker lzf | 2 workers lzf | dask lzf | "
-             "simulator only | python-control | ratio 1 / 2 workers / dask | 2 workers ÷ 1 | same arrays |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        ratios = " / ".join(f(r.get(k), "{:.0f}×") for k in ("ratio", "ratio_2w", "ratio_dask"))
-        lines.append(f"| {r['topology']} | {r['build_s']:.2f} | {f(r['wps_none'])} | {f(r['wps_2w'])} | "
-                     f"{f(r.get('wps_dask'))} | {f(r['wps_lzf'])} | {f(r.get('wps_2w_lzf'))} | "
-                     f"{f(r.get('wps_dask_lzf'))} | {f(r['sim_wps'])} | {f(r['ref_wps'])} | {ratios} | "
-                     f"{f(r['speedup_2w'], '{:.2f}×')} | {'yes' if r.get('same_arrays') else 'NO'} |")
-    speed_ok = [r["topology"] for r in rows if r["speedup_2w"] >= 1.5]
-    best = {r["topology"]: max(v for v in (r["ratio"], r["ratio_2w"], r.get("ratio_dask")) if v is not None)
-            for r in rows}
-    diff = next((r for r in rows if r["topology"] == "diffusion"), None)
-    cpu = {(s["topology"], s["executor"], s["workers"], s["compression"]): s for s in data.get("scale", [])}
-    lines.append("")
-    if diff is not None:
-        c1, c2 = cpu.get(("diffusion", "process", 1, "none")), cpu.get(("diffusion", "process", 2, "none"))
-        cpu_note = (f" (CPU seconds of all processes: {c1['cpu_s']:.2f} with one worker, {c2['cpu_s']:.2f} with two)"
-                    if c1 and c2 else "")
-        lines.append(f"- Two workers ÷ one at diffusion, wall clock: {diff['speedup_2w']:.2f}× (target ≥ 1.5×)"
-                     f"{cpu_note}; ≥ 1.5× in {len(speed_ok)} of {len(rows)} topologies.")
-        if diff.get("projected_speedup_2w") is not None:
-            proj = [r["topology"] for r in rows if (r.get("projected_speedup_2w") or 0) >= 1.5]
-            lines.append(f"- Projected for an idle 2-core machine from those CPU seconds (main process + the busier "
-                         f"worker; not a wall-clock measurement): {diff['projected_speedup_2w']:.2f}× at diffusion, "
-                         f"≥ 1.5× in {len(proj)} of {len(rows)} topologies ("
-                         + ", ".join(f"{r['topology']} {r['projected_speedup_2w']:.2f}×" for r in rows) + ").")
-    lines.append(f"- End to end ≥ 100× python-control with one worker in {sum(r['ratio'] >= 100 for r in rows)} of "
-                 f"{len(rows)} topologies, with the best variant in {sum(v >= 100 for v in best.values())} of "
-                 f"{len(rows)} (" + ", ".join(f"{t} {v:.0f}×" for t, v in best.items()) + ").")
-    lines.append(f"- Identical arrays for every worker count and executor in "
-                 f"{sum(bool(r.get('same_arrays')) for r in rows)} of {len(rows)} topologies.")
-    wm = data.get("worker_memory") or []
-    if wm:
-        lines.append("- Peak memory of the largest pool worker (2 workers, diffusion): " + ", ".join(
-            f"{m['worker_peak_mib']:.0f} MiB at R = {m['runs']:,}" for m in wm)
-            + f" (one shard = {wm[0]['shard_runs']} runs); main process "
-            + ", ".join(f"{m['main_peak_mib']:.0f} MiB" for m in wm) + ".")
-    mem = data.get("memory")
-    if mem:
-        lines.append(f"- One process, R = {mem['runs']:,}: peak resident memory {mem['peak_rss_mib']:.0f} MiB, "
-                     f"{mem['file_gib']:.2f} GiB written.")
-    inter = data.get("interconnect") or []
-    if inter:
-        lines.append("- python-control's own `interconnect` of the grid takes " + ", ".join(
-            f"{i['interconnect_s']:.2f} s at N = {i['N']}" for i in inter) + " (the reference uses `control.ss` "
-            "of the same dense matrices).")
-    loads = [s["load"] for s in data.get("scale", [])]
-    if loads:
-        lines.append(f"- Load average during the timings: {min(loads):.1f}–{max(loads):.1f} on "
-                     f"{data.get('cpu_count', '?')} cores (other jobs share the machine).")
-    return "\n".join(lines)
-
-
 def main(argv: list[str] | None = None) -> int:
     """``python -m datagen.bench [--quick] [--out JSON]``."""
     ap = argparse.ArgumentParser(prog="python -m datagen.bench", description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer runs, one repeat, no dask")
     ap.add_argument("--repeats", type=int, default=None, help="timings per variant (default 2; 1 with --quick)")
     ap.add_argument("--out", default=None, help="write the results as JSON here")
+    ap.add_argument("--from-eval-bench", default=None, metavar="JSON",
+                    help="measure nothing: write the datagen stage of this `python -m eval bench` JSON to --out "
+                         "(with its commit and versions), so one run serves both README blocks")
     args = ap.parse_args(argv)
     tmp = atomic_path(args.out) if args.out else None  # a bad folder fails before minutes of measuring
+    if args.from_eval_bench:
+        from .errors import InputError
+
+        try:
+            src = json.loads(Path(args.from_eval_bench).read_text())
+            res = dict(src["stages"]["datagen"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"--from-eval-bench {args.from_eval_bench!r}: no datagen stage ({exc})") from None
+        res.setdefault("git_commit", src.get("git_commit"))
+        res.setdefault("versions", src.get("machine", {}).get("versions"))
+        res.update(command=f"python -m eval bench{' --quick' if src.get('quick') else ''} (stage datagen)",
+                   threads=res.get("threads") or src.get("machine", {}).get("threads"))
+        if tmp is None:
+            print(render_datagen_scale(res))
+            return 0
+        tmp.write_text(json.dumps(res, indent=2))
+        os.replace(tmp, Path(args.out))
+        print(f"wrote {args.out} from the datagen stage of {args.from_eval_bench}")
+        return 0
     t0 = time.perf_counter()
     res = run_bench(quick=args.quick, repeats=args.repeats)
     res["wall_seconds"] = time.perf_counter() - t0
-    from .schema import package_versions
+    from .provenance import package_versions
 
     res.update(versions=package_versions(), git_commit=git_commit(),
                command="python -m datagen.bench" + (" --quick" if args.quick else "")

@@ -15,16 +15,16 @@ import argparse
 import sys
 
 from datagen.cli_errors import run_cli
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 __all__ = ["main"]
 
 
 def _bench(args) -> int:
-    from .bench import STAGES, run_all
+    from .bench import DEFAULT_STAGES, run_all
 
-    stages = args.only.split(",") if args.only else list(STAGES)
-    run_all(stages, quick=args.quick, out=args.out)
+    stages = args.only.split(",") if args.only else list(DEFAULT_STAGES)
+    run_all(stages, quick=args.quick, out=args.out, merge=args.merge)
     return 0
 
 
@@ -104,7 +104,9 @@ def _add_study_arguments(s) -> None:
 
 
 def _reference(args) -> int:
-    from .tables import reference, write_json
+    from datagen.outputs import write_json
+
+    from .tables import reference
 
     fams = tuple(f for f in args.families.split(",") if f)
     r = reference(fams, args.topology, args.N, n_plants=args.plants, episodes=args.episodes, T=args.T, seed=args.seed,
@@ -153,17 +155,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
     b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
-    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
+    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop (the default), student, train-variants")
     b.add_argument("--out", default=None, help="write the JSON here")
+    b.add_argument("--merge", action="store_true",
+                   help="keep the other stages of an existing --out JSON (each stage records its own commit)")
     b.set_defaults(func=_bench)
 
     r = sub.add_parser("report", help="evaluate models and write report.html + metrics.json")
-    try:
-        from .evaluate import add_report_arguments
+    from .evaluate import add_report_arguments
 
-        add_report_arguments(r)
-    except ImportError:  # evaluation module not built yet
-        pass
+    add_report_arguments(r)
     r.set_defaults(func=_report)
 
     st = sub.add_parser("study", help="a study under the results protocol (train per seed, closed loop, JSON)")

@@ -25,7 +25,7 @@ training seed; controller DDIM-10, ``--samples`` samples.
 
 ``--split validation`` (plant seed 1, episode seed 1) is where variants are compared; ``--split test``
 (plant seed 2, episode seed 2) is what the README reports (issue 11's protocol). PID gains are tuned on
-training plants (``eval.tuning.tune_pid``, training-plant seed 1); PID and bang-bang read the sign (and PID the
+training plants (``eval.tuning.tune``, training-plant seed 1); PID and bang-bang read the sign (and PID the
 reach) of each cell's gain off the plant; the DDPM and RLS read nothing.
 """
 
@@ -89,7 +89,7 @@ def write_normalised(src: Path, dst: Path, norm: str, history: int) -> dict:
     """A dataset of normalised windows (``eval.adaptive.normalised_windows``) for ``diffusion.train``."""
     import h5py
 
-    from datagen.schema import atomic_path
+    from datagen.outputs import atomic_path
     from eval.adaptive import GainEstimator, normalised_windows
 
     with h5py.File(src, "r") as f:
@@ -144,13 +144,15 @@ def main(argv=None) -> int:
     import torch
 
     from datagen.generate import GenerateConfig, generate
-    from datagen.schema import atomic_path, provenance
+    from datagen.outputs import atomic_path
+    from datagen.provenance import provenance
     from diffusion import DiffusionController
     from diffusion.train import TrainConfig, train
     from eval.adaptive import GainEstimator, NormalisedController, ProbeController, RLSController
     from eval.baselines import BangBangController, OracleController, ZeroController
-    from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
-    from eval.tuning import tune_pid
+    from eval.closedloop import ClosedLoopConfig, heldout_plants
+    from eval.compare import compare
+    from eval.tuning import tune
 
     torch.set_num_threads(1)
     t_start, c_start = time.perf_counter(), time.process_time()
@@ -191,7 +193,7 @@ def main(argv=None) -> int:
             out = student
         runs.append(out)
         log(f"trained {out}")
-    pid = tune_pid("random", "independent", 8, seed=1, plant_kwargs={"cell_options": CELL_OPTIONS})
+    pid = tune("pid", "random", "independent", 8, seed=1, plant_kwargs={"cell_options": CELL_OPTIONS})
     log(f"pid tuned {pid.params} (training plants, score {pid.score:.3f})")
 
     seed = SPLITS[args.split]

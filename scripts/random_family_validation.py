@@ -21,7 +21,8 @@ torch.set_num_threads(1)
 from diffusion import DiffusionController
 from eval.adaptive import NormalisedController, GainEstimator, FixedGain, RLSController, ProbeController
 from eval.baselines import OracleController, ZeroController
-from eval.closedloop import heldout_plants, ClosedLoopConfig, compare
+from eval.closedloop import heldout_plants, ClosedLoopConfig
+from eval.compare import compare
 from datagen.setpoints import dc_gain
 CO = {"max_order": 3, "gain_range": [0.07, 20.0], "sign": "mixed", "feedthrough": 1/6}
 P, E = int(sys.argv[1]), int(sys.argv[2])

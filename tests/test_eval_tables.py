@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from eval.baselines import BangBangController, PIDController, ZeroController
-from eval.closedloop import ClosedLoopConfig, ClosedLoopResult, Comparison
+from eval.closedloop import ClosedLoopConfig, ClosedLoopResult
+from eval.compare import Comparison
 from eval.tables import generalisation_table, run_generalisation, tracking_table
 
 
@@ -65,7 +66,8 @@ def test_run_generalisation_on_real_plants():
 
 
 def test_reference_tunes_compares_and_writes_json(tmp_path):
-    from eval.tables import reference, write_json
+    from datagen.outputs import write_json
+    from eval.tables import reference
 
     r = reference(("gain",), "independent", 4, n_plants=1, episodes=3, T=12, seed=0)
     write_json(tmp_path / "ref.json", r)
