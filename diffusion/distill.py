@@ -281,12 +281,32 @@ def _meta(cfg, teacher, tensors, step, train_loss, val_loss, val_mae, label_seco
         "sampling": dict(STUDENT_SAMPLING),
         "teacher": {"path": str(teacher.path), "weights_sha256": tc.get("weights_sha256"), "step": tc.get("step"),
                     "sampler": cfg.teacher_sampler, "steps": cfg.teacher_steps, "samples": cfg.teacher_samples},
+        # the teacher's training plants and the labelled file's: evaluation refuses these plants (issue 11)
+        "data": _training_plants(tc, cfg.data),
         "distill": {"method": METHOD, "pool": int(len(tensors["train_windows"])),
                     "val_windows": int(len(tensors["val_windows"])), "val_action_mae": val_mae,
                     "label_seconds": label_seconds, "data": cfg.data},
         "config": asdict(cfg),
         "versions": package_versions(), "git_commit": git_commit(),
     }
+
+
+def _training_plants(teacher_config: dict, data_path: str) -> dict:
+    """run.json ``data`` of a student: what its teacher trained on, plus the plants of the file it was distilled on.
+
+    The student learnt from the teacher (whose weights it starts from) and from windows of ``data_path``, so the
+    held-out guard (``eval.study.check_heldout``, ``eval.evaluate.training_overlap``) must refuse both: the
+    teacher's ``data`` fields are kept as they are (``path``, ``grid``, ``generation_seed``, ``topology``,
+    ``family``) and ``plant_hashes`` is the union of the teacher's and the distillation file's.
+    """
+    from datagen.fingerprint import dataset_fingerprint
+
+    td = {k: v for k, v in (teacher_config.get("data") or {}).items() if k != "val_runs"}
+    fp = dataset_fingerprint(data_path)
+    hashes = list(dict.fromkeys([*(td.get("plant_hashes") or []), *fp["plant_hashes"]]))
+    return {**td, "plant_hashes": hashes,
+            "distill_data": {"path": str(data_path), "generation_seed": fp["seed"], "topology": fp["topology"],
+                             "family": fp["family"], "N": fp["N"], "plants": len(fp["plant_hashes"])}}
 
 
 def _check_out(cfg: DistillConfig, out: Path) -> None:

@@ -113,6 +113,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
     from safetensors.torch import save_file
 
     from .data import StepBatchSampler, load_data
+    from .train import _training_plants
     from .presets import PRESETS, check_grid
 
     if cfg.network not in NETWORKS:
@@ -172,7 +173,8 @@ def train_regression(cfg: RegressionConfig) -> Path:
         "grid": data.grid, "history": cfg.history, "target": data.target, "step_p95": data.step_p95,
         "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
         "train_loss": float(np.mean(losses[-50:])), "val_mse": val, "train_seconds": seconds, "train_cpu_seconds": cpu,
-        "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist()},
+        "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist(),
+                 **_training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
         "config": asdict(cfg), "seed": cfg.seed, "versions": package_versions(), "git_commit": git_commit(),
         "weights_sha256": _sha256(tmp / WEIGHTS),
     }

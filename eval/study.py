@@ -91,6 +91,8 @@ class StudyConfig:
     """Controller samples per action (per-cell median)."""
     governor: bool = False
     """Reference governor (DESIGN §8)."""
+    tiling: bool = False
+    """Controller on a grid larger than its model's: tile the grid with the trained size (else the whole grid)."""
     models: tuple[str, ...] = ()
     """Trained run folders, one per training seed, used instead of generating and training."""
     baselines: tuple[str, ...] = ("zero", "bang-bang", "pid")
@@ -177,10 +179,16 @@ def check_heldout(plants, run_json: dict, what: str) -> list[int]:
     return overlap([plant_hash(p) for p in plants], trained) if trained else []
 
 
-def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
+def _read_model_json(run_dir: Path) -> dict:
+    """run.json of a DDPM (or distilled) run, or regression.json of a regression baseline (``diffusion.regression``)."""
     from diffusion.run import read_run_json
 
-    rj = read_run_json(Path(run_dir))
+    reg = Path(run_dir) / "regression.json"
+    return json.loads(reg.read_text()) if reg.is_file() else read_run_json(Path(run_dir))
+
+
+def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
+    rj = _read_model_json(Path(run_dir))
     hit = check_heldout(plants, rj, str(run_dir))
     has = bool((rj.get("data") or {}).get("plant_hashes"))
     if hit and not allow:
@@ -189,7 +197,8 @@ def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
     if hit:
         log(f"WARNING: held-out plants {hit} are training plants of {run_dir} (--allow-train-data)")
     return {"run_dir": str(run_dir), "training_plants_recorded": has, "overlapping_plants": hit,
-            "seed": rj.get("seed"), "data": {k: v for k, v in (rj.get("data") or {}).items() if k != "val_runs"}}
+            "seed": rj.get("seed"), "grid": rj.get("grid"),
+            "data": {k: v for k, v in (rj.get("data") or {}).items() if k not in ("val_runs", "train_runs")}}
 
 
 def _write(path: Path, obj: dict) -> None:
@@ -339,15 +348,17 @@ def _train_job(cfg: StudyConfig, seed: int, run_dir: str | None, log: Callable[[
 
 def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     """The DDPM controller of one seed on the split's plants in one scenario: ``(ClosedLoopResult, CPU s)``."""
-    from diffusion import DiffusionController
+    from diffusion.regression import load_controller
 
     from .closedloop import run_closed_loop
 
     cpu0 = time.process_time()
     proto = cfg.protocol
     plants = proto.plants(cfg.topology, cfg.N, cfg.family)
-    ctl = DiffusionController.from_pretrained(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps,
-                                              samples=cfg.samples, seed=seed, governor=cfg.governor)
+    # a model trained on another grid controls this one fully convolutionally (whole grid) or tiled
+    other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
+    ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
+                          governor=cfg.governor, **({"grid": None, "tiling": cfg.tiling} if other else {}))
     ccfg = proto.closed_loop_config()
     r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
     return r, time.process_time() - cpu0

@@ -7,7 +7,9 @@ Recipe, declared before this run (the `distill` study's recipe, never tuned on a
 (independent `gain` N = 8, setpoint policy, varying setpoints, noise 0.3, 512 runs x 50 steps on 16 plants, data
 seed per training seed as `eval study` makes it), teacher `tiny` fixed-target with hindsight `s_next`, 1000
 steps at lr 1e-3; student `diffusion distill` of the teacher's median of 5 DDIM-10 samples, 2048 labelled
-windows, 1000 steps at lr 1e-3. Prints the student's run folder.
+windows, 1000 steps at lr 1e-3; beside them the regression baseline of issue 12 (``diffusion.regression``, a per-cell
+MLP of ``a`` from the other channels, same file, 1000 steps at lr 1e-3, ``--target s_next``). Prints the student's
+run folder; the teacher is under ``models/``, the regression baseline under ``regression/seed<S>``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,13 @@ def main(argv=None) -> int:
         distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
                               teacher_steps=10, teacher_samples=5, seed=args.seed, checkpoint_every=500,
                               val_every=250, progress=False, device="cpu"))
+    reg = args.work / "regression" / f"seed{args.seed}"
+    if not (reg / "regression.json").exists():
+        from diffusion.regression import RegressionConfig, train_regression
+
+        reg.parent.mkdir(parents=True, exist_ok=True)
+        train_regression(RegressionConfig(data=str(data), out=str(reg), network="mlp", steps=1000, lr=1e-3,
+                                          batch_size=64, target="s_next", seed=args.seed))
     print(student)
     return 0
 

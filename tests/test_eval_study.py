@@ -83,3 +83,29 @@ def test_study_refuses_models_trained_on_its_heldout_plants(toy, tmp_path):
     assert ok.returncode == 0, ok.stderr
     again = load_study(tmp_path / "x.json")
     assert again["allow_train_data"] and again["models"][0]["overlapping_plants"] == [1]
+
+
+def test_study_refuses_a_student_on_its_teachers_training_plants(toy, tmp_path):
+    """A distilled student's run.json carries its teacher's training plants: the study's guard refuses them."""
+    from diffusion.distill import DistillConfig, distill
+    from diffusion.run import sign_run_json
+
+    tmp, _, doc = toy
+    students = []
+    for i, m in enumerate(doc["models"]):
+        teacher = tmp_path / f"teacher{i}"
+        shutil.copytree(m["run_dir"], teacher)
+        rj = json.loads((teacher / "run.json").read_text())
+        rj["data"]["plant_hashes"].append(doc["heldout_plants"][0])  # as if the teacher had trained on plant 0
+        (teacher / "run.json").write_text(json.dumps(sign_run_json(rj)))
+        out = tmp_path / f"student{i}"
+        distill(DistillConfig(model=str(teacher), data=m["data"]["path"], out=str(out), steps=2, batch_size=8,
+                              val_every=0, progress=False, teacher_steps=2, teacher_samples=2, pool=16, val_windows=8))
+        srj = json.loads((out / "run.json").read_text())
+        assert set(rj["data"]["plant_hashes"]) <= set(srj["data"]["plant_hashes"])
+        assert srj["data"]["generation_seed"] == rj["data"]["generation_seed"]
+        students.append(str(out))
+    res = _study("--split", "test", *TOY, "--model", ",".join(students), "--out", str(tmp_path / "s.json"))
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("error: held-out plants [0] are training plants of")
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "s.json").exists()

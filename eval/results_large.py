@@ -1,0 +1,58 @@
+"""README block of a study whose models were trained on a smaller grid (issue 12, "train small, control large").
+
+``render_results_large(doc)`` is ``eval.study.render_results`` (tables and readings) plus the lines a user of the
+headline needs at another size: the grid the models were trained on and how they control this one (whole grid or
+tiled), and issue 12's targets read from the data (>= 0.95x the oracle and NRMSE within 1.1x in every scenario;
+not below PID beyond the interval; above the regression baseline).
+"""
+
+from __future__ import annotations
+
+from .study import render_results
+
+__all__ = ["render_results_large", "targets"]
+
+RATIO_TARGET = 0.95
+"""Issue 12: band reward >= 0.95x the oracle's (``gain``, ``first-order``)."""
+NRMSE_TARGET = 1.1
+"""Issue 12: NRMSE within 1.1x the oracle's."""
+
+
+def targets(doc: dict, name: str | None = None) -> dict:
+    """Issue 12's targets for the ``name`` column (default the study's DDPM): per target, the scenarios missing it."""
+    cells = doc["cells"]
+    name = name or doc["config"]["name"]
+    scen = list(cells)
+    d = {sc: cells[sc][name] for sc in scen}
+    out = {
+        "ratio": [sc for sc in scen if d[sc]["ratio_to_oracle"] < RATIO_TARGET],
+        "nrmse": [sc for sc in scen if d[sc]["nrmse_ratio"] > NRMSE_TARGET],
+    }
+    if all("pid" in cells[sc] for sc in scen):  # below PID beyond the interval: PID above the upper end
+        out["pid"] = [sc for sc in scen if cells[sc]["pid"]["median_band_reward"] > d[sc]["ci"][1]]
+    regs = [c for c in cells[scen[0]] if c.startswith("regression")]
+    for r in regs:
+        out[r] = [sc for sc in scen if d[sc]["median_band_reward"] <= cells[sc][r]["median_band_reward"]]
+    return out
+
+
+def render_results_large(doc: dict) -> str:
+    """``render_results`` of ``doc`` with the models' training grid, the tiling and the issue's targets (met / not)."""
+    text = render_results(doc)
+    cfg, cells = doc["config"], doc["cells"]
+    grids = sorted({m.get("grid") for m in doc.get("models", []) if m.get("grid") is not None})
+    how = "as tiles of the trained size" if cfg.get("tiling") else "whole grid, fully convolutionally"
+    lines = [""]
+    if grids and grids != [cfg["N"]]:
+        lines.append(f"Size: the models were trained on N = {', '.join(map(str, grids))} and control N = {cfg['N']} "
+                     f"({how}); PID and LQR are tuned on N = {cfg['N']} training plants.")
+    miss = targets(doc)
+    n = len(cells)
+    say = lambda k: "met" if not miss[k] else f"not met ({', '.join(miss[k])})"  # noqa: E731
+    lines.append(f"Issue 12 targets for `{cfg['name']}`: ≥ {RATIO_TARGET}× the oracle in every scenario: "
+                 f"{say('ratio')}, {n - len(miss['ratio'])} of {n}; NRMSE within {NRMSE_TARGET}× the oracle's: "
+                 f"{say('nrmse')}, {n - len(miss['nrmse'])} of {n}"
+                 + (f"; not below PID beyond the interval: {say('pid')}" if "pid" in miss else "")
+                 + "".join(f"; above `{r}`: {say(r)}, {n - len(miss[r])} of {n}" for r in miss if r.startswith("regression"))
+                 + ".")
+    return text + "\n".join(lines) + "\n"

@@ -1,0 +1,132 @@
+"""Train small, control large (issue 12, item 2) with the headline recipe: the N = 8 students at N = 32 or 64.
+
+    for s in 0 1 2; do python scripts/student_study.py --seed $s; done      # students, teachers, regression MLPs
+    python scripts/student_large.py --split validation --N 32 --plants 2 --episodes 8 --seeds 0 \\
+        --out data/results/study_gain32_student_validation.json             # whole grid vs tiled: choose here
+    python scripts/student_large.py --split test --N 32 --tiling --out data/results/study_gain32_student.json
+
+One ``eval study`` (``eval.study.run_study``) per controller set on the same held-out plants and episodes of the
+split, merged into one study JSON: the students (``--model`` of the study: trained at N = 8, controlling the
+N x N grid whole, fully convolutionally, or with ``--tiling`` as 8 x 8 tiles) with the baselines (zero,
+bang-bang, PID, LQR; PID and LQR tuned on N x N training plants) and the oracle; then the per-cell regression
+MLPs made beside them (``regression-mlp``, issue 12 item 4); optionally (``--teacher``) the teachers with
+``--teacher-sampler-steps`` and ``--teacher-samples``. The oracle of every part is the same (same plants and
+episodes; checked), so the ratios are comparable. On the validation split ``--variants`` evaluates both the
+whole-grid and the tiled student, for the choice of the test split's setting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _study(cfg, log):
+    from eval.study import run_study
+
+    return run_study(cfg, log=log)
+
+
+def _merge(doc: dict, part: dict, name: str) -> None:
+    """Add ``part``'s ``name`` column to ``doc``'s cells (after checking both ran the same oracle episodes)."""
+    for sc, by in part["cells"].items():
+        a, b = doc["cells"][sc]["oracle"]["median_band_reward"], by["oracle"]["median_band_reward"]
+        if abs(a - b) > 1e-12:
+            raise RuntimeError(f"{sc}: the parts' oracles differ ({a} vs {b}); not the same episodes")
+        doc["cells"][sc][name] = by[name]
+        # oracle last, as in a single study
+        doc["cells"][sc]["oracle"] = doc["cells"][sc].pop("oracle")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--split", choices=("validation", "test"), required=True)
+    p.add_argument("--N", type=int, default=32)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--plants", type=int, default=8)
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--scenarios", default="zero,constant,varying,per-cell,fast")
+    p.add_argument("--tiling", action="store_true", help="the students control the grid as 8 x 8 tiles")
+    p.add_argument("--variants", action="store_true", help="validation: both whole-grid and tiled students")
+    p.add_argument("--no-regression", action="store_true")
+    p.add_argument("--teacher", action="store_true", help="also the teachers (DDIM, see --teacher-*)")
+    p.add_argument("--teacher-sampler-steps", type=int, default=10)
+    p.add_argument("--teacher-samples", type=int, default=5)
+    p.add_argument("--work", type=Path, default=ROOT / "runs" / "student_study")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    from eval.protocol import Protocol
+    from eval.study import StudyConfig, _data_recipe, _hash, _train_recipe, study_markdown
+
+    seeds = tuple(args.seeds)
+    students = tuple(str(args.work / "students" / f"seed{s}") for s in seeds)
+    recipe = StudyConfig(work=str(args.work), train_steps=1000)  # student_study.py's teacher recipe
+    teachers = []
+    for s in seeds:
+        data = f"{_hash(_data_recipe(recipe, s))}.h5"
+        teachers.append(str(args.work / "models" / _hash(dict(_train_recipe(recipe, s), data=data))))
+    regs = tuple(str(args.work / "regression" / f"seed{s}") for s in seeds)
+    proto = Protocol(split=args.split, n_plants=args.plants, episodes=args.episodes, training_seeds=seeds, T=50,
+                     scenarios=tuple(args.scenarios.split(",")))
+    choice = ("declared before this run: scripts/student_study.py's students (teacher tiny fixed-target, hindsight "
+              "s_next, 1000 steps at lr 1e-3 on the N = 8 study data; student distilled from the teacher's median "
+              "of 5 DDIM-10 samples, 2048 windows, 1000 steps), trained at N = 8 and run at N = "
+              f"{args.N} {'as 8 x 8 tiles' if args.tiling else 'whole-grid'}"
+              + ("; tiling chosen on the validation split (data/results/study_gain32_student_validation.json)"
+                 if args.tiling and args.split == "test" else "")
+              + "; regression-mlp: per-cell MLP on the same data, 1000 steps at lr 1e-3")
+    tmp = args.work / "large_parts"
+    tmp.mkdir(parents=True, exist_ok=True)
+    base = StudyConfig(out=str(args.out), work=str(args.work), name="ddpm-student", N=args.N, models=students,
+                       baselines=("zero", "bang-bang", "pid", "lqr"), sampler="ddim", sampler_steps=1, samples=1,
+                       tiling=args.tiling, protocol=proto, recipe_choice=choice)
+    log = lambda m: print(m, flush=True)  # noqa: E731
+    t0, c0 = time.perf_counter(), time.process_time()
+    stem = args.out.stem
+    if args.variants:
+        doc = _study(replace(base, name="student-whole", tiling=False, out=str(tmp / f"{stem}_a_validation.json")), log)
+        part = _study(replace(base, name="student-tiled", tiling=True, baselines=(),
+                              out=str(tmp / f"{stem}_b_validation.json")), log)
+        _merge(doc, part, "student-tiled")
+        doc["config"]["name"] = "student-whole"
+    else:
+        doc = _study(replace(base, out=str(tmp / f"{stem}_a{'_validation' if args.split == 'validation' else ''}.json")),
+                     log)
+    parts = {}
+    if not args.no_regression:
+        part = _study(replace(base, name="regression-mlp", models=regs, baselines=(),
+                              out=str(tmp / f"{stem}_reg{'_validation' if args.split == 'validation' else ''}.json")),
+                      log)
+        _merge(doc, part, "regression-mlp")
+        parts["regression-mlp"] = {"config": part["config"], "models": part["models"], "cpu_seconds": part["cpu_seconds"]}
+    if args.teacher:
+        part = _study(replace(base, name="teacher", models=tuple(teachers), baselines=(), tiling=args.tiling,
+                              sampler_steps=args.teacher_sampler_steps, samples=args.teacher_samples,
+                              out=str(tmp / f"{stem}_t{'_validation' if args.split == 'validation' else ''}.json")),
+                      log)
+        _merge(doc, part, "teacher")
+        parts["teacher"] = {"config": part["config"], "models": part["models"], "cpu_seconds": part["cpu_seconds"]}
+    doc["parts"] = parts
+    doc["script"] = "scripts/student_large.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+    doc["seconds"] = time.perf_counter() - t0
+    doc["cpu_seconds"] = time.process_time() - c0
+    doc["markdown"] = study_markdown(doc)
+    from eval.tables import write_json
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(args.out, doc)
+    print(doc["markdown"])
+    print(f"wrote {args.out} ({doc['seconds']:.0f} s wall, {doc['cpu_seconds']:.0f} s CPU)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
