@@ -58,6 +58,8 @@ def main(argv=None) -> int:
     p.add_argument("--teacher-sampler-steps", type=int, default=10)
     p.add_argument("--teacher-samples", type=int, default=5)
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "student_study")
+    p.add_argument("--data-scenario", default="varying", help="as scripts/student_study.py --data-scenario")
+    p.add_argument("--name", default="ddpm-student", help="name of the students' column")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     import torch
@@ -68,7 +70,7 @@ def main(argv=None) -> int:
 
     seeds = tuple(args.seeds)
     students = tuple(str(args.work / "students" / f"seed{s}") for s in seeds)
-    recipe = StudyConfig(work=str(args.work), train_steps=1000)  # student_study.py's teacher recipe
+    recipe = StudyConfig(work=str(args.work), train_steps=1000, data_scenario=args.data_scenario)  # student_study.py's teacher recipe
     teachers = []
     for s in seeds:
         data = f"{_hash(_data_recipe(recipe, s))}.h5"
@@ -76,8 +78,9 @@ def main(argv=None) -> int:
     regs = tuple(str(args.work / "regression" / f"seed{s}") for s in seeds)
     proto = Protocol(split=args.split, n_plants=args.plants, episodes=args.episodes, training_seeds=seeds, T=50,
                      scenarios=tuple(args.scenarios.split(",")))
-    choice = ("declared before this run: scripts/student_study.py's students (teacher tiny fixed-target, hindsight "
-              "s_next, 1000 steps at lr 1e-3 on the N = 8 study data; student distilled from the teacher's median "
+    choice = (f"declared before this run: scripts/student_study.py's students (teacher tiny fixed-target, hindsight "
+              f"s_next, 1000 steps at lr 1e-3 on the N = 8 study data with {args.data_scenario} setpoints; student "
+              "distilled from the teacher's median "
               "of 5 DDIM-10 samples, 2048 windows, 1000 steps), trained at N = 8 and run at N = "
               f"{args.N} {'as 8 x 8 tiles' if args.tiling else 'whole-grid'}"
               + ("; tiling chosen on the validation split (data/results/study_gain32_student_validation.json)"
@@ -85,7 +88,7 @@ def main(argv=None) -> int:
               + "; regression-mlp: per-cell MLP on the same data, 1000 steps at lr 1e-3")
     tmp = args.work / "large_parts"
     tmp.mkdir(parents=True, exist_ok=True)
-    base = StudyConfig(out=str(args.out), work=str(args.work), name="ddpm-student", N=args.N, models=students,
+    base = StudyConfig(out=str(args.out), work=str(args.work), name=args.name, N=args.N, models=students,
                        baselines=("zero", "bang-bang", "pid", "lqr"), sampler="ddim", sampler_steps=1, samples=1,
                        tiling=args.tiling, protocol=proto, recipe_choice=choice)
     log = lambda m: print(m, flush=True)  # noqa: E731

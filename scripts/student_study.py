@@ -24,6 +24,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seed", type=int, required=True)
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "student_study")
+    p.add_argument("--data-scenario", default="varying",
+                   help="setpoint scenario of the training data (a variant of the recipe; the headline: varying)")
     args = p.parse_args(argv)
     import torch
 
@@ -31,7 +33,8 @@ def main(argv=None) -> int:
     from diffusion.distill import DistillConfig, distill
     from eval.study import StudyConfig, _data_recipe, _hash, _make_model
 
-    cfg = StudyConfig(work=str(args.work), train_steps=1000, out=str(args.work / "unused.json"))
+    cfg = StudyConfig(work=str(args.work), train_steps=1000, out=str(args.work / "unused.json"),
+                      data_scenario=args.data_scenario)
     teacher = _make_model(cfg, args.seed, print)
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
     student = args.work / "students" / f"seed{args.seed}"

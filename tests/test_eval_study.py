@@ -109,3 +109,43 @@ def test_study_refuses_a_student_on_its_teachers_training_plants(toy, tmp_path):
     assert res.returncode == 2, res.stderr
     assert res.stderr.strip().splitlines()[-1].startswith("error: held-out plants [0] are training plants of")
     assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "s.json").exists()
+
+
+def test_study_runs_small_models_on_a_larger_grid_tiled_and_renders_the_targets(toy, tmp_path):
+    """``--model`` trained at N = 4 controls N = 8 as 4 x 4 tiles; the large-grid renderer reads the targets."""
+    from eval.results_large import render_results_large, targets
+
+    tmp, _, doc = toy
+    runs = ",".join(m["run_dir"] for m in doc["models"])
+    out = tmp_path / "large.json"
+    res = _study("--split", "test", *TOY, "--N", "8", "--model", runs, "--tiling", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    big = load_study(out)
+    assert big["config"]["N"] == 8 and big["config"]["tiling"] and [m["grid"] for m in big["models"]] == [4, 4]
+    text = render_results_large(big)
+    assert "trained on N = 4 and control N = 8 (as tiles of the trained size)" in text
+    miss = targets(big)
+    low = [sc for sc in big["cells"] if big["cells"][sc]["ddpm"]["ratio_to_oracle"] < 0.95]
+    assert miss["ratio"] == low
+    assert (f"{len(big['cells']) - len(low)} of {len(big['cells'])}" in text) and (("not met" in text) == bool(
+        low or miss["nrmse"]))
+
+
+def test_study_evaluates_regression_baselines_as_models(toy, tmp_path):
+    """Regression run folders (``diffusion.regression``) are models of a study, guarded by their training plants."""
+    from diffusion.regression import RegressionConfig, train_regression
+
+    tmp, _, doc = toy
+    regs = []
+    for i, m in enumerate(doc["models"]):
+        out = tmp_path / f"reg{i}"
+        train_regression(RegressionConfig(data=m["data"]["path"], out=str(out), network="mlp", hidden=8, steps=3,
+                                          batch_size=8, seed=i))
+        regs.append(str(out))
+    out = tmp_path / "reg.json"
+    res = _study("--split", "test", *TOY, "--model", ",".join(regs), "--name", "regression-mlp", "--baselines", "",
+                 "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    r = load_study(out)
+    assert list(r["cells"]["constant"]) == ["oracle", "regression-mlp"]
+    assert all(m["training_plants_recorded"] for m in r["models"])
