@@ -32,14 +32,16 @@ def _study(cfg, log):
     return run_study(cfg, log=log)
 
 
-def _merge(doc: dict, part: dict, name: str) -> None:
-    """Add ``part``'s ``name`` column to ``doc``'s cells (after checking both ran the same oracle episodes)."""
+def _merge(doc: dict, part: dict) -> None:
+    """Add ``part``'s columns (its model and baselines) to ``doc``'s cells, after checking both ran the same oracle
+    episodes; the oracle stays the last column."""
     for sc, by in part["cells"].items():
         a, b = doc["cells"][sc]["oracle"]["median_band_reward"], by["oracle"]["median_band_reward"]
         if abs(a - b) > 1e-12:
             raise RuntimeError(f"{sc}: the parts' oracles differ ({a} vs {b}); not the same episodes")
-        doc["cells"][sc][name] = by[name]
-        # oracle last, as in a single study
+        for name, cell in by.items():
+            if name != "oracle":
+                doc["cells"][sc][name] = cell
         doc["cells"][sc]["oracle"] = doc["cells"][sc].pop("oracle")
 
 
@@ -54,6 +56,8 @@ def main(argv=None) -> int:
     p.add_argument("--tiling", action="store_true", help="the students control the grid as 8 x 8 tiles")
     p.add_argument("--variants", action="store_true", help="validation: both whole-grid and tiled students")
     p.add_argument("--no-regression", action="store_true")
+    p.add_argument("--recipe-choice", default="", help="how the size setting was chosen (stored in the JSON)")
+    p.add_argument("--wait", action="store_true", help="run the baselines, then wait for the students to exist")
     p.add_argument("--teacher", action="store_true", help="also the teachers (DDIM, see --teacher-*)")
     p.add_argument("--teacher-sampler-steps", type=int, default=10)
     p.add_argument("--teacher-samples", type=int, default=5)
@@ -83,8 +87,7 @@ def main(argv=None) -> int:
               "distilled from the teacher's median "
               "of 5 DDIM-10 samples, 2048 windows, 1000 steps), trained at N = 8 and run at N = "
               f"{args.N} {'as 8 x 8 tiles' if args.tiling else 'whole-grid'}"
-              + ("; tiling chosen on the validation split (data/results/study_gain32_student_validation.json)"
-                 if args.tiling and args.split == "test" else "")
+              + (f"; {args.recipe_choice}" if args.recipe_choice else "")
               + "; regression-mlp: per-cell MLP on the same data, 1000 steps at lr 1e-3")
     tmp = args.work / "large_parts"
     tmp.mkdir(parents=True, exist_ok=True)
@@ -92,35 +95,43 @@ def main(argv=None) -> int:
                        baselines=("zero", "bang-bang", "pid", "lqr"), sampler="ddim", sampler_steps=1, samples=1,
                        tiling=args.tiling, protocol=proto, recipe_choice=choice)
     log = lambda m: print(m, flush=True)  # noqa: E731
-    t0, c0 = time.perf_counter(), time.process_time()
-    stem = args.out.stem
+    v = "_validation" if args.split == "validation" else ""
+    tag = f"{args.out.stem.replace('_validation', '')}_{args.split}_N{args.N}"
+
+    def part(key, cfg):
+        """One study, cached in ``large_parts/`` by its config (a rerun with the same config reuses it)."""
+        path = tmp / f"{tag}_{key}{v}.json"
+        cfg = replace(cfg, out=str(path))
+        if path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("complete") and old["config"] == json.loads(json.dumps(cfg.to_dict())):
+                log(f"reusing {path}")
+                return old
+        return _study(cfg, log)
+
+    # baselines (tuned on N x N training plants), the oracle and the regression baseline first, then the students
+    first = None if args.no_regression else part("regression", replace(base, name="regression-mlp", models=regs))
+    while args.wait and not all((Path(m) / "run.json").is_file() for m in students):
+        time.sleep(10)  # the students are still being distilled (scripts/student_study.py)
     if args.variants:
-        doc = _study(replace(base, name="student-whole", tiling=False, out=str(tmp / f"{stem}_a_validation.json")), log)
-        part = _study(replace(base, name="student-tiled", tiling=True, baselines=(),
-                              out=str(tmp / f"{stem}_b_validation.json")), log)
-        _merge(doc, part, "student-tiled")
-        doc["config"]["name"] = "student-whole"
+        docs = [part("whole", replace(base, name="student-whole", tiling=False, baselines=() if first else base.baselines)),
+                part("tiled", replace(base, name="student-tiled", tiling=True, baselines=()))]
     else:
-        doc = _study(replace(base, out=str(tmp / f"{stem}_a{'_validation' if args.split == 'validation' else ''}.json")),
-                     log)
-    parts = {}
-    if not args.no_regression:
-        part = _study(replace(base, name="regression-mlp", models=regs, baselines=(),
-                              out=str(tmp / f"{stem}_reg{'_validation' if args.split == 'validation' else ''}.json")),
-                      log)
-        _merge(doc, part, "regression-mlp")
-        parts["regression-mlp"] = {"config": part["config"], "models": part["models"], "cpu_seconds": part["cpu_seconds"]}
+        docs = [part("students", replace(base, baselines=() if first else base.baselines))]
     if args.teacher:
-        part = _study(replace(base, name="teacher", models=tuple(teachers), baselines=(), tiling=args.tiling,
-                              sampler_steps=args.teacher_sampler_steps, samples=args.teacher_samples,
-                              out=str(tmp / f"{stem}_t{'_validation' if args.split == 'validation' else ''}.json")),
-                      log)
-        _merge(doc, part, "teacher")
-        parts["teacher"] = {"config": part["config"], "models": part["models"], "cpu_seconds": part["cpu_seconds"]}
+        docs.append(part("teacher", replace(base, name="teacher", models=tuple(teachers), baselines=(),
+                                            sampler_steps=args.teacher_sampler_steps, samples=args.teacher_samples)))
+    doc = json.loads(json.dumps(docs[0]))
+    for other in docs[1:] + ([first] if first else []):
+        _merge(doc, other)
+    if first:
+        doc["tunings"] = first.get("tunings", {})
+    parts = {d["config"]["name"]: {"config": d["config"], "models": d["models"], "cpu_seconds": d["cpu_seconds"],
+                                   "git_commit": d["git_commit"]} for d in docs[1:] + ([first] if first else [])}
+    doc["cpu_seconds"] = sum(d["cpu_seconds"] for d in docs + ([first] if first else []))
+    doc["seconds"] = sum(d["seconds"] for d in docs + ([first] if first else []))
     doc["parts"] = parts
     doc["script"] = "scripts/student_large.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:])
-    doc["seconds"] = time.perf_counter() - t0
-    doc["cpu_seconds"] = time.process_time() - c0
     doc["markdown"] = study_markdown(doc)
     from eval.tables import write_json
 

@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
     student = args.work / "students" / f"seed{args.seed}"
     if not (student / "run.json").exists():
+        student.parent.mkdir(parents=True, exist_ok=True)
         distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
                               teacher_steps=10, teacher_samples=5, seed=args.seed, checkpoint_every=500,
                               val_every=250, progress=False, device="cpu"))
