@@ -109,23 +109,30 @@ def main(argv=None) -> int:
                 return old
         return _study(cfg, log)
 
-    # baselines (tuned on N x N training plants), the oracle and the regression baseline first, then the students
-    first = None if args.no_regression else part("regression", replace(base, name="regression-mlp", models=regs))
+    # the students first, then the regression baseline with the baselines (tuned on N x N training plants)
     while args.wait and not all((Path(m) / "run.json").is_file() for m in students):
         time.sleep(10)  # the students are still being distilled (scripts/student_study.py)
+    keep = (lambda b: b) if args.no_regression else (lambda b: ())
     if args.variants:
-        docs = [part("whole", replace(base, name="student-whole", tiling=False, baselines=() if first else base.baselines)),
+        docs = [part("whole", replace(base, name="student-whole", tiling=False, baselines=keep(base.baselines))),
                 part("tiled", replace(base, name="student-tiled", tiling=True, baselines=()))]
     else:
-        docs = [part("students", replace(base, baselines=() if first else base.baselines))]
+        docs = [part("students", replace(base, baselines=keep(base.baselines)))]
     if args.teacher:
         docs.append(part("teacher", replace(base, name="teacher", models=tuple(teachers), baselines=(),
                                             sampler_steps=args.teacher_sampler_steps, samples=args.teacher_samples)))
+    while args.wait and not args.no_regression and not all((Path(m) / "regression.json").is_file() for m in regs):
+        time.sleep(10)
+    first = None if args.no_regression else part("regression", replace(base, name="regression-mlp", models=regs))
     doc = json.loads(json.dumps(docs[0]))
     for other in docs[1:] + ([first] if first else []):
         _merge(doc, other)
     if first:
         doc["tunings"] = first.get("tunings", {})
+        for sc in doc["cells"]:  # the baselines after the regression column, as in a single study
+            doc["cells"][sc] = {k: doc["cells"][sc][k] for k in
+                                [*(k for k in doc["cells"][sc] if k not in first["cells"][sc]), "regression-mlp",
+                                 *(k for k in first["cells"][sc] if k != "regression-mlp")]}
     parts = {d["config"]["name"]: {"config": d["config"], "models": d["models"], "cpu_seconds": d["cpu_seconds"],
                                    "git_commit": d["git_commit"]} for d in docs[1:] + ([first] if first else [])}
     doc["cpu_seconds"] = sum(d["cpu_seconds"] for d in docs + ([first] if first else []))
