@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study:render_results"),
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
-    "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.render_issue12:render_issue12"),
+    "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.results_large:render_fastdiag"),
     "results": (("data/results/study_gain8_k1.json",), "eval.study:render_results"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),

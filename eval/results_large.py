@@ -56,3 +56,31 @@ def render_results_large(doc: dict) -> str:
                  + "".join(f"; above `{r}`: {say(r)}, {n - len(miss[r])} of {n}" for r in miss if r.startswith("regression"))
                  + ".")
     return text + "\n".join(lines) + "\n"
+
+
+def render_fastdiag(data: dict) -> str:
+    """``eval.render_issue12.render_issue12`` of the data-coverage diagnosis, with its readings from the data.
+
+    Columns ``teacher-varying`` / ``teacher-fast`` (the headline data and the wider ``fast``-scenario data) and
+    ``mlp-varying`` (the regression baseline on the headline data): per scenario, how much the wider data moves
+    the teacher's ratio to the oracle, and where the regression MLP beats both teachers.
+    """
+    from .render_issue12 import render_issue12
+
+    res = data["results"]
+    scen = list(res)
+    r = lambda sc, c: res[sc][c]["ratio_to_oracle"]  # noqa: E731
+    gain = {sc: r(sc, "teacher-fast") - r(sc, "teacher-varying") for sc in scen}
+    up = [f"{sc} {gain[sc]:+.2f}" for sc in scen if gain[sc] > 0.02]
+    down = [f"{sc} {gain[sc]:+.2f}" for sc in scen if gain[sc] < -0.02]
+    same = [sc for sc in scen if abs(gain[sc]) <= 0.02]
+    lines = [render_issue12(data), "",
+             "Reading (ratio to the oracle, wider `fast` data minus headline data, teacher): "
+             f"better in {', '.join(up) or 'none'}; worse in {', '.join(down) or 'none'}; within 0.02 in "
+             f"{', '.join(same) or 'none'}."]
+    if "mlp-varying" in res[scen[0]]:
+        beats = [f"{sc} ({r(sc, 'mlp-varying'):.2f} vs {max(r(sc, 'teacher-varying'), r(sc, 'teacher-fast')):.2f})"
+                 for sc in scen if r(sc, "mlp-varying") > max(r(sc, "teacher-varying"), r(sc, "teacher-fast")) + 0.02]
+        lines.append(f"- the regression MLP on the headline data beats both teachers in {len(beats)} of {len(scen)} "
+                     f"scenarios{': ' + ', '.join(beats) if beats else ''}.")
+    return "\n".join(lines)
