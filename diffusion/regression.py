@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datagen.schema import InputError, git_commit, package_versions
+from datagen.errors import InputError
+from datagen.provenance import git_commit, package_versions
 
 __all__ = ["RegressionConfig", "train_regression", "RegressionController", "load_controller", "main"]
 
@@ -113,7 +114,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
     from safetensors.torch import save_file
 
     from .data import StepBatchSampler, load_data
-    from .train import _training_plants
+    from .run import training_plants
     from .presets import PRESETS, check_grid
 
     if cfg.network not in NETWORKS:
@@ -174,7 +175,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
         "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
         "train_loss": float(np.mean(losses[-50:])), "val_mse": val, "train_seconds": seconds, "train_cpu_seconds": cpu,
         "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist(),
-                 **_training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
+                 **training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
         "config": asdict(cfg), "seed": cfg.seed, "versions": package_versions(), "git_commit": git_commit(),
         "weights_sha256": _sha256(tmp / WEIGHTS),
     }

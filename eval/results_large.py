@@ -8,7 +8,7 @@ not below PID beyond the interval; above the regression baseline).
 
 from __future__ import annotations
 
-from .study import render_results
+from .study_report import render_results
 
 __all__ = ["render_results_large", "targets"]
 

@@ -47,11 +47,12 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     from datagen.generate import GenerateConfig, generate
-    from datagen.schema import git_commit, package_versions
+    from datagen.provenance import git_commit, package_versions
     from diffusion import DiffusionController
     from diffusion.distill import DistillConfig, distill
     from diffusion.train import TrainConfig, train
-    from eval.closedloop import ClosedLoopConfig, compare, heldout_plants
+    from eval.closedloop import ClosedLoopConfig, heldout_plants
+    from eval.compare import compare
 
     log = lambda m: print(time.strftime("%H:%M:%S"), m, flush=True)  # noqa: E731
     args.work.mkdir(parents=True, exist_ok=True)

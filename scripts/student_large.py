@@ -70,7 +70,8 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     from eval.protocol import Protocol
-    from eval.study import StudyConfig, _data_recipe, _hash, _train_recipe, study_markdown
+    from eval.study import StudyConfig, _data_recipe, _hash, _train_recipe
+    from eval.study_report import study_markdown
 
     seeds = tuple(args.seeds)
     students = tuple(str(args.work / "students" / f"seed{s}") for s in seeds)
