@@ -292,12 +292,15 @@ def _meta(cfg, teacher, tensors, step, train_loss, val_loss, val_mae, label_seco
 def _check_out(cfg: DistillConfig, out: Path) -> None:
     if not cfg.resume and ((out / "run.json").exists() or (out / "checkpoint").exists()):
         raise InputError(f"{out} already holds a run; add --resume to continue it, or pick another --out")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder {str(out.parent)!r} does not exist")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file; a run is a folder")
-    if not os.access(out if out.is_dir() else out.parent, os.W_OK):
-        raise InputError(f"output folder {str(out if out.is_dir() else out.parent)!r} is not writable")
+    if out.is_dir():
+        if not os.access(out, os.W_OK):
+            raise InputError(f"output folder {str(out)!r} is not writable")
+    else:
+        from datagen.outputs import check_output_parent
+
+        check_output_parent(out)  # missing parents are created (make_parents) once the teacher and data load
 
 
 def distill(cfg: DistillConfig) -> DistillResult:
@@ -351,7 +354,9 @@ def distill(cfg: DistillConfig) -> DistillResult:
     lmask = loss_mask(kmask, teacher.mode)
     a_idx = teacher.channels.index("a")
 
-    out.mkdir(exist_ok=True)
+    from datagen.outputs import make_parents
+
+    make_parents(out / "run.json")  # the run folder and its missing parents (issue 20)
     tensors, label_seconds = _targets(out, teacher, data, kmask, cfg, cfg.resume)
     if cfg.resume:
         label_seconds = float(read_run_json(out).get("distill", {}).get("label_seconds", 0.0))

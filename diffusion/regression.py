@@ -120,8 +120,9 @@ def train_regression(cfg: RegressionConfig) -> Path:
     out = Path(cfg.out)
     if out.exists():
         raise InputError(f"{out} already exists; pick another --out")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    from datagen.outputs import check_output_parent
+
+    check_output_parent(out)  # missing parents are created when the run is saved (issue 20)
     if cfg.steps < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise InputError("steps and batch size must be >= 1 and lr > 0")
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction, seed=cfg.seed)
@@ -164,6 +165,9 @@ def train_regression(cfg: RegressionConfig) -> Path:
             idx = np.unique(np.linspace(0, len(data.val) - 1, min(1024, len(data.val))).round().astype(np.int64))
             x = (data.val.__getitems__(idx) - mean) / std
             val = float(torch.nn.functional.mse_loss(net(x[:, known]), x[:, ia:ia + 1]))
+    from datagen.outputs import make_parents
+
+    make_parents(out)
     tmp = out.with_name(f".{out.name}.tmp.{os.getpid()}")
     tmp.mkdir()
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp / WEIGHTS))

@@ -151,7 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _OneLineParser(prog="python -m eval", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
 
-    b = sub.add_parser("bench", help="benchmarks of DESIGN §7 (JSON + table)")
+    b = sub.add_parser("bench", help="benchmarks of generation, training, control and closed loop (JSON + table)")
     b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
     b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop")
     b.add_argument("--out", default=None, help="write the JSON here")

@@ -94,7 +94,7 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sampler", default="ddim", choices=("ddim", "ddpm"), help="sampler of the DDPM controllers")
     p.add_argument("--steps", type=int, default=d["steps"], help="denoising steps (default 10)")
     p.add_argument("--samples", type=int, default=d["samples"], help="samples per control step (median)")
-    p.add_argument("--governor", action="store_true", help="reference governor on the requested setpoint (DESIGN §8)")
+    p.add_argument("--governor", action="store_true", help="reference governor: request at most a step_p95 step toward the setpoint")
     p.add_argument("--offline-windows", type=int, default=d["offline_windows"],
                    help="held-out windows for the offline methods (0: skip)")
     p.add_argument("--generalisation", action="store_true", help="also run closed loop on every topology")

@@ -123,7 +123,7 @@ def tracking_table(cmp: Comparison, controllers: Sequence[str] | None = None, *,
         rows=tuple(cmp.scenarios),
         columns=cols,
         cells=cells,
-        note=("Band reward (DESIGN §6): 1 inside |s - sp| <= 5% of the setpoint range, else 0.1; mean over cells "
+        note=("Band reward: 1 inside |s - sp| <= 5% of the setpoint range, else 0.1; mean over cells "
               "and steps t = 1 … T-1 of an episode, median over episodes; in brackets the ratio to the one-step "
               "oracle's median on the same episodes."),
         meta=_meta(cmp, **(meta or {})),

@@ -20,7 +20,7 @@ import re
 import shlex
 from pathlib import Path
 
-__all__ = ["blocks", "shell_commands", "python_snippets", "toy", "bash_steps", "TOY"]
+__all__ = ["blocks", "shell_commands", "python_snippets", "toy", "bash_steps", "result", "TOY"]
 
 SKIP = re.compile(r"<!--\s*readme-check:\s*skip:?\s*(.*?)\s*-->")
 
@@ -30,16 +30,22 @@ TOY = {
     "python -m diffusion sample": {"--steps": ("cap", 10), "--limit": ("cap", 64), "--count": ("cap", 16)},
     "python -m eval report": {"--episodes": ("cap", 2), "--plants": ("cap", 1), "--T": ("cap", 10),
                               "--samples": ("cap", 1), "--offline-windows": ("cap", 16)},
+    "python -m diffusion distill": {"--steps": ("div", 25)},
+    "python -m eval.plant_switch": {"--plants": ("cap", 2), "--episodes": ("cap", 2), "--train-steps": ("div", 25)},
+    "scripts/random_family.py": {"--steps": ("div", 25)},
     "scripts/cartpole_table3.py": {"--timesteps": ("cap", 2000), "--episodes": ("cap", 2)},
-    "scripts/study.py": {"--set train.steps=": ("div", 25)},
 }
 """Toy sizes: per command, option -> ("cap", m): min(value, m); ("div", d): max(2, value // d) (training
 steps keep their order, so a ``--resume`` to a larger step count still continues)."""
 
 TOY_APPEND = {"python -m eval bench": "--quick", "bash scripts/demo.sh": "--quick",
-              "scripts/study.py": "--plants 1 --episodes 2 --T 10 --set data.runs=32 --set data.plants=4 "
-                                  "--set data.steps=20 --set ctl.samples=1 --work runs/readme_check_study"}
-"""Toy: options added to a command that lacks them."""
+              "python -m diffusion distill": "--pool 64 --val-windows 16 --teacher-samples 1 --teacher-steps 2",
+              "python -m eval.plant_switch": "--topologies independent --switches redraw --work runs/readme_check_switch",
+              "scripts/random_family.py": "--plants 1 --episodes 2 --work runs/readme_check_random"}
+"""Toy: options added to a command that lacks them (not to a ``--resume``, ``--merge`` or ``--render`` line,
+which takes its settings from what it continues or reads)."""
+
+TOY_APPEND_UNLESS = ("--resume", "--merge", "--render")
 
 TOY_REPLACE = {"bash scripts/test.sh": "bash scripts/test.sh -q tests/test_schema.py"}
 """Toy: the whole test suite is CI's job; here only the install and a first test file."""
@@ -112,7 +118,7 @@ def toy(command: str) -> str:
                 return f"{opt}{n}" if opt.endswith("=") else f"{opt} {n}"
             code = re.sub(rf"{re.escape(opt)}{'' if opt.endswith('=') else r'[ ]+'}(\d+)\b", size, code)
     for prefix, extra in TOY_APPEND.items():
-        if prefix in code and extra.split()[0] not in code:
+        if prefix in code and extra.split()[0] not in code and not any(u in code for u in TOY_APPEND_UNLESS):
             code = code.rstrip() + " " + extra
     return code.rstrip()
 
@@ -138,15 +144,51 @@ def python_snippets(text: str) -> list[dict]:
 
 
 def bash_steps(commands: list[dict]) -> list[str]:
-    """Lines of the runner that ``scripts/readme_check.sh`` executes: ``step LINE COMMAND`` per command (a bash
-    function it defines), a ``skipped`` line per skipped one."""
+    """Lines of the runner that ``scripts/readme_check.sh`` executes: ``step LINE COMMAND README_TEXT`` per
+    command (a bash function it defines; COMMAND is what runs, README_TEXT the command as README writes it), a
+    ``skipped LINE README_TEXT WHY`` line per skipped one."""
     out = []
     for c in commands:
         if c["skip"]:
             out.append(f"skipped {c['line']} {shlex.quote(c['readme'])} {shlex.quote(c['skip'])}")
         else:
-            out.append(f"step {c['line']} {shlex.quote(c['run'])}")
+            out.append(f"step {c['line']} {shlex.quote(c['run'])} {shlex.quote(c['readme'])}")
     return out
+
+
+def result(tsv: str, *, commit: str, size: str, seconds: int, exit_code: int, venv: str, planned: int) -> dict:
+    """The JSON record of one ``scripts/readme_check.sh`` run from its per-command TSV lines
+    (``rc, seconds, line, run, readme`` for a command that ran; ``skip, -, line, -, readme, why`` for a skipped one).
+
+    ``not_reached`` counts the commands after the first failure (the check stops there)."""
+    import os
+    import platform
+    import time
+
+    commands = []
+    for row in Path(tsv).read_text().splitlines():
+        f = row.split("\t")
+        if f[0] == "skip":
+            commands.append({"line": int(f[2]), "readme": f[4], "skipped": f[5] if len(f) > 5 else "marked skip"})
+        else:
+            commands.append({"line": int(f[2]), "readme": f[4] if len(f) > 4 else f[3], "run": f[3],
+                             "exit_code": int(f[0]), "seconds": int(f[1])})
+    ran = [c for c in commands if "exit_code" in c]
+    failed = [c for c in ran if c["exit_code"] != 0]
+    ok = len(ran) - len(failed)
+    passed = exit_code == 0 and not failed and ok > 0
+    return {
+        "what": "bash scripts/readme_check.sh: every shell command of README.md, in order, in a fresh clone",
+        "commit": commit, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "size": size,
+        "result": "pass" if passed else "fail", "exit_code": exit_code, "wall_seconds": seconds,
+        "commands_ok": ok, "commands_failed": len(failed), "commands_skipped": len(commands) - len(ran),
+        "commands_not_reached": max(0, planned - len(commands)),
+        "first_failure": ({k: failed[0][k] for k in ("line", "readme", "exit_code")} if failed else None),
+        "machine": {"cores": os.cpu_count(), "platform": platform.platform(),
+                    "load_average_1min_at_end": round(os.getloadavg()[0], 1),
+                    "venv_reused_from": venv or None},
+        "commands": commands,
+    }
 
 
 def main() -> None:
@@ -154,7 +196,23 @@ def main() -> None:
     p.add_argument("readme", nargs="?", default="README.md")
     p.add_argument("--size", choices=("toy", "full"), default="toy")
     p.add_argument("--bash", action="store_true", help="print the runner's step lines instead of JSON")
+    p.add_argument("--result", metavar="TSV", help="(scripts/readme_check.sh) write the JSON record of a run to --out")
+    p.add_argument("--commit"), p.add_argument("--seconds", type=int), p.add_argument("--exit-code", type=int)
+    p.add_argument("--venv", default=""), p.add_argument("--planned", type=int, default=0), p.add_argument("--out")
     args = p.parse_args()
+    if args.result:
+        import os
+
+        rec = result(args.result, commit=args.commit, size=args.size, seconds=args.seconds,
+                     exit_code=args.exit_code, venv=args.venv, planned=args.planned)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(rec, indent=1, ensure_ascii=False) + "\n")
+        os.replace(tmp, out)
+        print(f"wrote {out}: {rec['result']}, {rec['commands_ok']} ok, {rec['commands_failed']} failed, "
+              f"{rec['commands_skipped']} skipped, {rec['commands_not_reached']} not reached")
+        raise SystemExit(0 if rec["result"] == "pass" else 1)
     commands = shell_commands(Path(args.readme).read_text(), args.size)
     if not any(c["run"] for c in commands):
         raise SystemExit(f"error: no shell command found in {args.readme}")
