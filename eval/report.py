@@ -18,7 +18,7 @@ from typing import Any, Mapping
 
 from datagen.schema import atomic_path
 
-__all__ = ["render_html", "write_report", "lookup", "fmt_number", "headline_html", "figure_caption",
+__all__ = ["render_html", "write_report", "lookup", "fmt_number", "headline_html", "split_sentence", "figure_caption",
            "NUMBER_FORMAT", "NOT_AVAILABLE", "DEFINITIONS"]
 
 NUMBER_FORMAT = "{:.3f}"
@@ -139,7 +139,40 @@ def headline_html(metrics: Mapping[str, Any]) -> str:
              f"{n} episodes; 95% interval: paired bootstrap over these episodes, which does not cover the spread "
              f"between plants or training seeds that eval.protocol's intervals include). ")
     items = "".join(f"<li>{t}</li>" for t in sentences)
-    return f'<div id="headline"><p>{intro}</p><ul>{items}</ul></div>'
+    split = split_sentence(metrics)
+    tail = f'<p id="split">{html.escape(split)}</p>' if split else ""
+    return f'<div id="headline"><p>{intro}</p><ul>{items}</ul>{tail}</div>'
+
+
+def _config(metrics: Mapping[str, Any]) -> dict:
+    raw = (metrics.get("provenance") or {}).get("config")
+    try:
+        val = json.loads(raw) if isinstance(raw, str) else raw
+    except json.JSONDecodeError:
+        return {}
+    return val if isinstance(val, dict) else {}
+
+
+def split_sentence(metrics: Mapping[str, Any]) -> str:
+    """Which split of the results protocol (``eval.protocol``) the closed loop ran on, and whether its size is
+    the protocol's published size; "" when the report records no seed."""
+    from .protocol import MIN_EPISODES, MIN_PLANTS, MIN_TRAINING_SEEDS, SPLITS
+
+    seed = (metrics.get("provenance") or {}).get("seed")
+    if seed is None:
+        return ""
+    split = next((s.name for s in SPLITS.values() if s.plant_seed == seed and s.episode_seed == seed), None)
+    where = (f"the {split} split of the results protocol (held-out plant seed {seed}, episode seed {seed})" if split
+             else f"seed {seed}, which is neither the protocol's validation split (1) nor its test split (2)")
+    cfg = _config(metrics)
+    plants, episodes = cfg.get("plants"), cfg.get("episodes")
+    size = (f"{plants} plant(s) × {episodes} episodes per scenario, each model one training seed"
+            if plants is not None and episodes is not None else "each model one training seed")
+    # a report evaluates each model as one training seed, so it is never the published size (>= 3 seeds)
+    verdict = (f"below the protocol's published size (≥ {MIN_PLANTS} plants × {MIN_EPISODES} episodes, "
+               f"≥ {MIN_TRAINING_SEEDS} training seeds per recipe, as `python -m eval study` runs), so these "
+               f"numbers illustrate; they are not published results")
+    return f"Closed loop on {where}; {size}: {verdict}."
 
 
 def _provenance_table(prov: Mapping[str, Any]) -> str:

@@ -4,6 +4,8 @@ import json
 import re
 import shutil
 import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -132,3 +134,77 @@ def test_opening_paragraph_in_the_browser_matches_metrics_json(tmp_path):
     )
     assert '<div id="headline">' in out.stdout, out.stderr[-2000:]
     _check_headline(out.stdout, json.loads((page.parent / "metrics.json").read_text()))
+
+
+class _Opening(HTMLParser):
+    """What a reader sees in ``<div id="headline">``: its text, and (key, shown text) of every element that names
+    a controller (``data-name-key``) or shows a number (``data-key``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.depth, self.key, self.claims, self.text = 0, None, [], []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if self.depth or (tag == "div" and a.get("id") == "headline"):
+            self.depth += tag == "div"
+            key = a.get("data-key") or a.get("data-name-key")
+            if key:
+                self.key, self.buf = key, ""
+
+    def handle_endtag(self, tag):
+        if self.depth and tag == "div":
+            self.depth -= 1
+        if self.key and tag in ("b", "span"):
+            self.claims.append((self.key, self.buf))
+            self.key = None
+
+    def handle_data(self, data):
+        if self.depth:
+            self.text.append(data)
+            if self.key:
+                self.buf += data
+
+
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample_report"
+
+
+def test_committed_sample_report_opening_paragraph_matches_its_metrics_json():
+    """data/sample_report as a browser parses it (html.parser): the opening paragraph names, per scenario, the
+    best controller and the best DDPM controller with their ratio and interval, each equal to metrics.json; it
+    says which split it ran on; the traces show the best DDPM, PID and the oracle; no `nan` is shown."""
+    page = (SAMPLE / "report.html").read_text()
+    metrics = json.loads((SAMPLE / "metrics.json").read_text())
+    parser = _Opening()
+    parser.feed(page)
+    claims = dict(parser.claims)
+    assert claims, "no opening paragraph"
+    for key, shown in parser.claims:
+        value = lookup(metrics, key)
+        assert shown == (value if isinstance(value, str) else fmt_number(value)), key
+    scen = metrics["headline"]["scenarios"]
+    assert set(scen) >= {"zero", "constant", "varying"}
+    for sc, entry in scen.items():
+        for role in ("best", "best_ddpm"):
+            name = entry[role]
+            assert claims[f"headline.scenarios.{sc}.{role}"] == name
+            for k in ("ratio_to_oracle", "ratio_ci95.0", "ratio_ci95.1"):
+                assert f"headline.scenarios.{sc}.{name}.{k}" in claims, (sc, name, k)
+        assert entry["best"] != "oracle"
+        assert metrics["models"].get(entry["best_ddpm"]), entry["best_ddpm"]  # a DDPM model of this report
+    text = " ".join(parser.text)
+    assert "test split" in text and "below the protocol's published size" in text
+    assert page.index('id="headline"') < page.index("<h2>")
+    assert metrics["figures_show"] == [metrics["headline"]["best_ddpm"], "pid", "oracle"]
+    visible = re.sub(r'src="data:[^"]+"', "", page)
+    assert not re.search(r"\bnan\b", visible, re.I)
+    assert 'id="provenance"' in visible and "corr-" not in re.sub(r'id="fig-[^"]+"', "", visible)
+
+
+def test_split_sentence_names_the_protocol_split():
+    from eval.report import split_sentence
+
+    assert "test split" in split_sentence({"provenance": {"seed": 2, "config": '{"plants": 8, "episodes": 16}'}})
+    assert "validation split" in split_sentence({"provenance": {"seed": 1}})
+    assert "neither" in split_sentence({"provenance": {"seed": 0}})
+    assert split_sentence({}) == ""
