@@ -288,8 +288,9 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     meta = json.loads((out / "regression.json").read_text())
-    print(f"{out}: {meta['arch']['network']} regression, train MSE {meta['train_loss']:.4f}, "
-          f"val MSE {meta['val_mse']}, {meta['train_cpu_seconds']:.0f} CPU-s")
+    val = "n/a" if meta["val_mse"] is None else f"{meta['val_mse']:.4g}"
+    print(f"{out}: {meta['arch']['network']} regression, train MSE {meta['train_loss']:.4g}, "
+          f"val MSE {val}, {meta['train_cpu_seconds']:.0f} CPU-s")
     return 0
 
 

@@ -56,6 +56,10 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "reliability": (("data/reliability.json",), "eval.reliability:render_reliability"),
     "bench_build": (("data/bench/bench_build.json",), "datagen.bench_build:render_bench_build"),
     "bench_quick": (("data/bench/bench_quick.json",), "eval.bench:render_bench_quick"),
+    "cartpole_table3": (("data/cartpole/table3_seed0.json", "data/cartpole/table3_seed1.json"),
+                        "eval.readme_status:render_cartpole_table3"),
+    "readme_check": (("data/readme_check.json",), "eval.readme_status:render_readme_check"),
+    "readme_timings": (("data/readme_timings.json",), "eval.readme_status:render_readme_timings"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 

@@ -30,7 +30,7 @@ TOY = {
     "python -m diffusion sample": {"--steps": ("cap", 10), "--limit": ("cap", 64), "--count": ("cap", 16)},
     "python -m eval report": {"--episodes": ("cap", 2), "--plants": ("cap", 1), "--T": ("cap", 10),
                               "--samples": ("cap", 1), "--offline-windows": ("cap", 16)},
-    "python -m diffusion distill": {"--steps": ("div", 25)},
+    "python -m diffusion distill": {"--steps": ("div", 100)},
     "python -m eval.plant_switch": {"--plants": ("cap", 2), "--episodes": ("cap", 2), "--train-steps": ("div", 25)},
     "scripts/random_family.py": {"--steps": ("div", 25)},
     "scripts/cartpole_table3.py": {"--timesteps": ("cap", 2000), "--episodes": ("cap", 2)},
@@ -39,7 +39,7 @@ TOY = {
 steps keep their order, so a ``--resume`` to a larger step count still continues)."""
 
 TOY_APPEND = {"python -m eval bench": "--quick", "bash scripts/demo.sh": "--quick",
-              "python -m diffusion distill": "--pool 64 --val-windows 16 --teacher-samples 1 --teacher-steps 2",
+              "python -m diffusion distill": "--pool 64 --val-windows 16 --batch-size 16 --teacher-samples 1 --teacher-steps 2",
               "python -m eval.plant_switch": "--topologies independent --switches redraw --work runs/readme_check_switch",
               "scripts/random_family.py": "--plants 1 --episodes 2 --work runs/readme_check_random"}
 """Toy: options added to a command that lacks them (not to a ``--resume``, ``--merge`` or ``--render`` line,

@@ -6,8 +6,8 @@
 #        README_CHECK_SIZE=full bash scripts/readme_check.sh   # every command as written (hours)
 #
 #   README_CHECK_SIZE  toy (default) | full. toy caps the size options of each command (scripts/readme_blocks.py,
-#                      TOY*): datagen --runs <= 32, --steps <= 20, --plants <= 4; train and distill --steps / 25
-#                      (distill also --pool 64, one 2-step teacher sample); sample --steps <= 10, --limit <= 64,
+#                      TOY*): datagen --runs <= 32, --steps <= 20, --plants <= 4; train --steps / 25; distill
+#                      --steps / 100 (and --pool 64, batch 16, one 2-step teacher sample); sample --steps <= 10, --limit <= 64,
 #                      --count <= 16; eval report --episodes <= 2, --plants 1, --T <= 10, --samples 1,
 #                      --offline-windows <= 16; eval bench --quick; demo --quick; plant_switch and random_family
 #                      at 1-2 plants x 2 episodes, training steps / 25; cartpole --timesteps <= 2000,

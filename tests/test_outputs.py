@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import sys
 import types
 from pathlib import Path
@@ -143,3 +144,28 @@ def test_failsafe_file_writes_a_normal_hdf5_file(tmp_path):
     assert raw.failed is None
     with h5py.File(tmp_path / "f.h5", "r") as f:
         assert f["a"][...].tolist() == list(np.arange(10.0)) and f.attrs["k"] == 3
+
+
+def test_distill_and_regression_create_the_parents_of_their_out(tmp_path, data, capsys):
+    """The two other run-writing commands (issue 20: 'distill ... should too'): a student and a regression
+    baseline written two folders below a fresh tmp_path."""
+    from diffusion.regression import main as regression_main
+
+    teacher = tmp_path / "t"
+    assert _main("diffusion")(["train", "--data", str(data), "--out", str(teacher), "--steps", "1", "--batch-size",
+                               "4", "--val-every", "0", "--no-progress"]) == 0
+    student = tmp_path / "new" / "deeper" / "student"
+    assert _main("diffusion")(["distill", "--model", str(teacher), "--data", str(data), "--out", str(student),
+                               "--steps", "1", "--pool", "8", "--val-windows", "4", "--batch-size", "4",
+                               "--teacher-steps", "1", "--teacher-samples", "1", "--no-progress"]) == 0
+    assert (student / "run.json").is_file()
+    reg = tmp_path / "r" / "s" / "reg"
+    assert regression_main(["--data", str(data), "--network", "mlp", "--steps", "1", "--batch-size", "4",
+                            "--out", str(reg)]) == 0
+    assert (reg / "regression.json").is_file()
+    out = capsys.readouterr().out
+    assert "val MSE" in out and not re.search(r"\d\.\d{6,}", out)  # numbers printed to 4 significant digits
+    (tmp_path / "file").write_text("x")
+    assert regression_main(["--data", str(data), "--network", "mlp", "--steps", "1",
+                            "--out", str(tmp_path / "file" / "reg")]) == 2
+    assert "cannot create output folder" in capsys.readouterr().err

@@ -10,6 +10,7 @@ test fails if README no longer holds the text it replaces.
 from __future__ import annotations
 
 import importlib.util
+import re
 from pathlib import Path
 
 import numpy as np
@@ -82,3 +83,65 @@ def test_readme_python_snippet_runs(snippet, walkthrough, monkeypatch, capsys):
     if "tracking_table" in code:
         out = capsys.readouterr().out
         assert all(sc in out for sc in ("zero", "constant", "varying")) and "ddpm" in out
+
+
+def _check_record(**kw) -> dict:
+    rec = {"commit": "0123456789abcdef", "date": "2026-12-16T20:00:00Z", "size": "toy", "result": "pass",
+           "exit_code": 0, "wall_seconds": 1445, "commands_ok": 30, "commands_failed": 0, "commands_skipped": 22,
+           "commands_not_reached": 0, "first_failure": None,
+           "machine": {"cores": 2, "load_average_1min_at_end": 6.1}, "commands": []}
+    return {**rec, **kw}
+
+
+def test_last_readme_check_line_says_pass_or_where_it_failed():
+    from eval.readme_status import render_readme_check
+
+    line = render_readme_check(_check_record())
+    assert "**pass**" in line and "30 of 30" in line and "22 lines skipped" in line and "24 min 5 s" in line
+    assert "`0123456789`" in line and "README_CHECK_SIZE=toy" in line
+    fail = render_readme_check(_check_record(result="fail", exit_code=2, commands_ok=7, commands_failed=1,
+                                             commands_not_reached=20, first_failure={"line": 205, "readme": "x",
+                                                                                     "exit_code": 2}))
+    assert "**FAIL**" in fail and "README line 205" in fail and "20 not reached" in fail and "pass" not in fail
+
+
+def test_committed_readme_check_record_is_consistent():
+    """data/readme_check.json as scripts/readme_check.sh writes it: the counts are those of its command list."""
+    import json
+
+    rec = json.loads((ROOT / "data" / "readme_check.json").read_text())
+    ran = [c for c in rec["commands"] if "exit_code" in c]
+    assert rec["commands_ok"] == sum(c["exit_code"] == 0 for c in ran)
+    assert rec["commands_failed"] == sum(c["exit_code"] != 0 for c in ran)
+    assert rec["commands_skipped"] == sum("skipped" in c for c in rec["commands"])
+    assert (rec["result"] == "pass") == (rec["exit_code"] == 0 and rec["commands_failed"] == 0 and rec["commands_ok"] > 0)
+    assert all(isinstance(c["seconds"], int) and c["seconds"] >= 0 for c in ran)
+
+
+def test_readme_timings_paragraph_from_its_json():
+    from eval.readme_status import render_readme_timings
+
+    e = {"commit": "abcdef0123456", "date": "2026-12-16T20:00:00Z", "install": "reused: x", "load_average_1min": [3.0, 7.5],
+         "exit_code": 0, "wall_seconds": 492.0, "cpu_seconds": 450.0}
+    text = render_readme_timings({"machine": {"cores": 2}, "commands": [
+        {**e, "name": "demo", "command": "bash scripts/demo.sh", "pipeline_seconds": 437.0},
+        {**e, "name": "test", "command": "bash scripts/test.sh", "pytest_summary": "235 passed, 1 skipped",
+         "pytest_seconds": 101.0, "test_run_cpu_minutes": 3.71}]})
+    assert "`bash scripts/demo.sh` 8 min 12 s wall, 7.50 CPU-min" in text and "pipeline after the install 7 min 17 s" in text
+    assert "235 passed, 1 skipped in 1 min 41 s" in text and "3.71 CPU-min" in text and "load average 3–7.5" in text
+    assert "downloaded nothing" in text
+    assert "FAILED (exit code 1)" in render_readme_timings({"machine": {"cores": 2}, "commands": [{**e, "exit_code": 1,
+                                                           "name": "test", "command": "bash scripts/test.sh"}]})
+
+
+def test_toy_sizes_leave_resume_lines_alone_and_cap_every_long_command():
+    cmds = readme_blocks.shell_commands((ROOT / "README.md").read_text(), "toy")
+    run = [c["run"] for c in cmds if c["run"]]
+    assert any("distill" in r and "--pool 64" in r for r in run)
+    assert all("--pool" not in r for r in run if "--resume" in r)  # a resume takes its settings from the run
+    for r in run:
+        for opt, cap in (("--steps", 1000), ("--episodes", 2), ("--runs", 32)):
+            for m in re.finditer(rf"{opt} (\d+)", r):
+                if "datagen" in r and opt == "--steps":
+                    continue
+                assert int(m.group(1)) <= cap, r
