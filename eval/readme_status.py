@@ -28,6 +28,11 @@ def render_readme_check(data: dict) -> str:
     if data["result"] == "pass":
         body = (f"**pass**: {data['commands_ok']} of {data['commands_ok']} commands run exited 0; {skipped} lines "
                 f"skipped as marked or as synopses (each listed with its reason in `data/readme_check.json`); {where}.")
+    elif data["result"] == "incomplete":
+        last = next((c for c in reversed(data.get("commands", [])) if "exit_code" in c), None)
+        body = (f"**incomplete** ({data.get('incomplete')}): {data['commands_ok']} commands exited 0, none failed"
+                + (f", the last README line {last['line']} (`{last['readme']}`)" if last else "")
+                + f"; {data['commands_not_reached']} not reached, {skipped} skipped; {where}.")
     else:
         f = data.get("first_failure") or {}
         at = (f"README line {f['line']} (`{f['readme']}`) exited {f['exit_code']}" if f

@@ -156,11 +156,14 @@ def bash_steps(commands: list[dict]) -> list[str]:
     return out
 
 
-def result(tsv: str, *, commit: str, size: str, seconds: int, exit_code: int, venv: str, planned: int) -> dict:
+def result(tsv: str, *, commit: str, size: str, seconds: int, exit_code: int, venv: str, planned: int,
+           incomplete: str = "") -> dict:
     """The JSON record of one ``scripts/readme_check.sh`` run from its per-command TSV lines
     (``rc, seconds, line, run, readme`` for a command that ran; ``skip, -, line, -, readme, why`` for a skipped one).
 
-    ``not_reached`` counts the commands after the first failure (the check stops there)."""
+    ``not_reached`` counts the commands after the first failure (the check stops there), or after the last one
+    that ran when the check was stopped before its end (``incomplete`` says why; the result is then
+    ``"incomplete"``, neither pass nor fail)."""
     import os
     import platform
     import time
@@ -180,7 +183,8 @@ def result(tsv: str, *, commit: str, size: str, seconds: int, exit_code: int, ve
     return {
         "what": "bash scripts/readme_check.sh: every shell command of README.md, in order, in a fresh clone",
         "commit": commit, "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "size": size,
-        "result": "pass" if passed else "fail", "exit_code": exit_code, "wall_seconds": seconds,
+        "result": ("incomplete" if incomplete and not failed else "pass" if passed else "fail"),
+        "incomplete": incomplete or None, "exit_code": exit_code, "wall_seconds": seconds,
         "commands_ok": ok, "commands_failed": len(failed), "commands_skipped": len(commands) - len(ran),
         "commands_not_reached": max(0, planned - len(commands)),
         "first_failure": ({k: failed[0][k] for k in ("line", "readme", "exit_code")} if failed else None),
@@ -199,12 +203,13 @@ def main() -> None:
     p.add_argument("--result", metavar="TSV", help="(scripts/readme_check.sh) write the JSON record of a run to --out")
     p.add_argument("--commit"), p.add_argument("--seconds", type=int), p.add_argument("--exit-code", type=int)
     p.add_argument("--venv", default=""), p.add_argument("--planned", type=int, default=0), p.add_argument("--out")
+    p.add_argument("--incomplete", default="", help="why the check was stopped before its end (by hand)")
     args = p.parse_args()
     if args.result:
         import os
 
         rec = result(args.result, commit=args.commit, size=args.size, seconds=args.seconds,
-                     exit_code=args.exit_code, venv=args.venv, planned=args.planned)
+                     exit_code=args.exit_code, venv=args.venv, planned=args.planned, incomplete=args.incomplete)
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
