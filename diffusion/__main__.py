@@ -16,11 +16,12 @@ import importlib.util
 
 from datagen.cli_errors import run_cli
 from datagen.outputs import claim_output
-from datagen.schema import InputError, parse_channels
+from datagen.schema import parse_channels
+from datagen.errors import InputError
 
 from .data import TARGETS
 from .presets import PRESETS
-from .run import MODES
+from .conditioning import MODES
 
 __all__ = ["main", "build_parser", "add_train_parser", "OneLineParser"]
 
@@ -101,7 +102,7 @@ def _train_command(args) -> int:
         return 0
     fmt = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731
     print(f"{r.run_dir}: {cfg.mode} {cfg.preset}, steps {r.start_step}->{r.step}, train loss {fmt(r.train_loss)}, "
-          f"val loss {fmt(r.val_loss)} (x0 from noise {fmt(r.val_x0_mse)}), {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%"
+          f"val loss {fmt(r.val_loss)}, {r.steps_per_s:.2f} steps/s, data wait {100 * r.data_wait_share:.1f}%"
           + (f", {r.threads} torch thread{'s' if r.threads != 1 else ''}" if r.threads else ""))
     return 0
 
@@ -117,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="python -m diffusion", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="{train,sample,distill}", parser_class=OneLineParser)
     add_train_parser(sub)
-    for name in ("diffusion.sample_cli", "diffusion.distill"):
+    for name in ("diffusion.sample_cli", "diffusion.distill_cli"):
         if importlib.util.find_spec(name) is not None:
             importlib.import_module(name).add_parser(sub)
     return parser

@@ -26,7 +26,7 @@ import re
 import sys
 from pathlib import Path
 
-from datagen.schema import InputError
+from datagen.errors import InputError
 
 __all__ = ["REGISTRY", "ROOT", "render_section", "render_text", "render_file"]
 
@@ -34,12 +34,12 @@ ROOT = Path(__file__).resolve().parent.parent
 """Repository root: README.md and the JSON paths of ``REGISTRY`` are relative to it."""
 
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
-    "results-student": (("data/results/study_gain8_student.json",), "eval.study:render_results"),
-    "results": (("data/results/study_gain8_k1.json",), "eval.study:render_results"),
+    "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
+    "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
-    "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench:render_datagen_scale"),
+    "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench_render:render_datagen_scale"),
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
     "issue12_large_test": (("data/results/issue12_large_test.json",), "eval.render_issue12:render_issue12"),
     "issue12_n8_test": (("data/results/issue12_n8_test.json",), "eval.render_issue12:render_issue12"),
@@ -49,7 +49,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_diffusion_per_cell_validation": (("data/results/issue12_diffusion_per_cell_validation.json",), "eval.render_issue12:render_issue12"),
     "issue12_noisy_target_validation": (("data/results/issue12_noisy_target_validation.json",), "eval.render_issue12:render_issue12"),
     "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
-    "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch:render_plant_switch"),
+    "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch_results:render_plant_switch"),
     "distill_closedloop": (("data/results/distill_closedloop.json",), "diffusion.distill_report:render_distill_closedloop"),
     "distill_bench": (("data/bench/bench_student.json",), "diffusion.distill_report:render_distill_bench"),
     "train_variants": (("data/bench/bench_train_variants.json",), "diffusion.distill_report:render_train_variants"),

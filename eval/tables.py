@@ -25,7 +25,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .baselines import BangBangController, OracleController, RandomController, ZeroController
-from .closedloop import ClosedLoopConfig, Comparison, compare, heldout_plants
+from .closedloop import ClosedLoopConfig, heldout_plants
+from .compare import Comparison, compare
 
 __all__ = [
     "TOPOLOGIES",
@@ -36,9 +37,7 @@ __all__ = [
     "baseline_controllers",
     "baseline_comparison",
     "reference",
-    "reference_tables",
     "render_reference",
-    "write_json",
 ]
 
 TOPOLOGIES: tuple[str, ...] = ("mimo", "independent", "diffusion", "random")
@@ -192,11 +191,11 @@ def baseline_controllers(family: str, topology: str = "independent", N: int = 8,
     name -> controller in table order (zero, random, bang-bang, pid, lqr, the learned ones, oracle) and
     name -> ``Tuning.to_dict()`` for the tuned ones.
     """
-    from .tuning import tune_lqr, tune_pid
+    from .tuning import tune
 
     tn = tune_N or N
-    pid = tune_pid(family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
-    lqr = tune_lqr(family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
+    pid = tune("pid", family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
+    lqr = tune("lqr", family, topology, tn, seed=seed, plant_kwargs=plant_kwargs)
     controllers = {
         "zero": ZeroController(),
         "random": RandomController(seed),
@@ -233,7 +232,7 @@ def reference(families: Sequence[str] = ("gain", "first-order"), topology: str =
     Returns a JSON-ready dict ``{"tables": {family: Table.to_dict()}, "tunings": {family: {pid, lqr}},
     "markdown": str, "provenance": {...}}``. Same arguments, same numbers.
     """
-    from datagen.schema import provenance
+    from datagen.provenance import provenance
 
     cfg = ClosedLoopConfig(episodes=episodes, T=T, seed=seed)
     tables, tunings, parts = {}, {}, []
@@ -252,12 +251,6 @@ def reference(families: Sequence[str] = ("gain", "first-order"), topology: str =
             "T": T, "seed": seed}
     prov = provenance(seed, args)
     return {"tables": tables, "tunings": tunings, "markdown": "\n\n".join(parts), "provenance": prov}
-
-
-def reference_tables(families: Sequence[str] = ("gain", "first-order"), topology: str = "independent", N: int = 16,
-                     **kwargs) -> str:
-    """Markdown of ``reference(...)``: the baseline tracking table of each family."""
-    return reference(families, topology, N, **kwargs)["markdown"]
 
 
 _REF_COLUMNS = (("zero", "zero"), ("random", "random"), ("bang-bang", "bang-bang"), ("pid", "PID"), ("lqr", "LQR"),
@@ -301,20 +294,3 @@ def render_reference(data: dict) -> str:
         lines.append(f"`{fam}`: the best baseline is within 0.5% of the oracle in {at_oracle} of {len(rows)} "
                      f"scenarios (" + ", ".join(f"{sc}: {b} {r:.2f}" for _, sc, b, r in rows) + ").")
     return "\n".join(lines)
-
-
-def write_json(path, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically (temporary name, then ``os.replace``)."""
-    import json
-    import os
-
-    from datagen.schema import atomic_path
-
-    tmp = atomic_path(path)
-    try:
-        with open(tmp, "w") as fh:
-            json.dump(obj, fh, indent=1, allow_nan=True)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()

@@ -29,7 +29,7 @@ def test_bench_quick_writes_json_with_positive_ratios(tmp_path, capsys):
     assert "== datagen" in printed and "== closedloop" in printed
     # issue 15: one worker and a pool of two give identical arrays; the README block renders from this JSON
     assert all(r["same_arrays"] is True and r["speedup_2w"] > 0 for r in dg)
-    from datagen.bench import render_datagen_scale
+    from datagen.bench_render import render_datagen_scale
 
     table = render_datagen_scale(res)
     assert table.count("| yes |") == 4 and "| diffusion |" in table
@@ -55,9 +55,15 @@ def test_build_table_reads_its_numbers():
     data = {"N": 32, "repeats": 3, "rows": rows, "load_average": 1.0, "threads": {"env": {"OMP_NUM_THREADS": None},
             "available_cores": 2}, "newcomer": {"command": "python -m datagen x", "seconds": 2.5, "target_s": 3.0}}
     md = render_bench_build({"stages": {"build": data}})
-    assert "| `gain` | diffusion | 0.200 | 2.00 | 10× |" in md
+    assert "| `gain` | diffusion | 0.200 | – | 2.00 | 10× |" in md
     assert "n/a: one MIMO system" in md and "nan" not in md
-    assert "within 0.3 s in 2 of 3" in md and "no thread environment variable set" in md
+    assert "≤ 0.3 s in every repeat in 2 of 3" in md and "no thread environment variable set" in md
+    assert "target not met" in md and "≤ 3 s met" in md and "commit not recorded" in md
+    # the verdicts come from the repeats: one slow repeat of the command is a miss
+    data.update(git_commit="0123456789abcdef", rows=rows[:2])
+    data["newcomer"].update(seconds_spread=[2.0, 2.5, 3.4], seconds_runs=[2.0, 2.5, 3.4])
+    md = render_bench_build(data)
+    assert "target met" in md and "≤ 3 s not met" in md and "max 3.40 s" in md and "`0123456789`" in md
 
 
 def test_quick_bench_line_says_what_was_measured():
@@ -67,7 +73,46 @@ def test_quick_bench_line_says_what_was_measured():
                                                    "torch_default_threads": 2}},
             "stages": {"datagen": {"wall_seconds": 50.0}, "control": {"wall_seconds": 100.0}}}
     md = render_bench_quick(data)
-    assert "| control | 100.0 |" in md and "took 150 s in all (over the 2-minute target)" in md
+    assert "| control | 100.0 |" in md and "took 150 s in all: 2-minute target not established" in md
+    data["stages"] = {s: {"wall_seconds": 20.0} for s in ("build", "datagen", "train", "control", "closedloop")}
+    assert "took 100 s in all: 2-minute target met" in render_bench_quick(data)
+    data["total_wall_seconds"] = 130.0  # the whole run, not only the stages, counts
+    assert "took 130 s in all: 2-minute target not met" in render_bench_quick(data)
     assert "no thread environment variable set, 2 cores" in md
     del data["machine"]["threads"]
     assert "thread settings not recorded" in render_bench_quick(data)
+
+
+def test_merge_keeps_other_stages_and_records_each_stages_commit(tmp_path, monkeypatch):
+    """``eval bench --merge``: a refreshed stage replaces its old self, the others are kept with their provenance;
+    ``datagen.bench --from-eval-bench`` writes the datagen stage of such a JSON with its commit."""
+    import sys
+    import types
+
+    from eval import bench
+
+    calls = []
+
+    def fake(name):
+        mod = types.ModuleType(f"_fake_{name}")
+        mod.run_bench = lambda quick: calls.append(name) or {"rows": [{"x": 1.0}], "value": len(calls)}
+        monkeypatch.setitem(sys.modules, mod.__name__, mod)
+        monkeypatch.setitem(bench.STAGES, name, mod.__name__)
+
+    for name in ("build", "datagen", "train", "control", "closedloop"):
+        fake(name)
+    out = tmp_path / "b.json"
+    out.write_text(json.dumps({"quick": False, "stages": {"train": {"rows": [], "value": "old"},
+                                                          "datagen": {"value": "old"}}}))
+    res = bench.run_all(["datagen"], quick=False, out=out, merge=True)
+    saved = json.loads(out.read_text())
+    assert calls == ["datagen"] and saved == json.loads(json.dumps(res))
+    assert saved["stages"]["train"] == {"rows": [], "value": "old"} and saved["merged_from"] == ["train"]
+    new = saved["stages"]["datagen"]
+    assert new["value"] == 1 and "measured_at" in new and "versions" in new and "git_commit" in new
+    md = bench.render_performance({**saved, "stages": {"kept": {}, "new": {"git_commit": "abcdef0123456", "measured_at": "T"}}})
+    assert "Stages by run: kept: commit not recorded; new: commit `abcdef0123`, T." in md
+    with pytest.raises(bench.InputError, match="run the same mode"):
+        bench.run_all(["datagen"], quick=True, out=out, merge=True)
+    assert main(["bench", "--only", "build", "--out", str(out)]) == 0  # without --merge: only what was run
+    assert set(json.loads(out.read_text())["stages"]) == {"build"}

@@ -10,11 +10,12 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from datagen import make_plant
-from datagen.schema import InputError
+from datagen.errors import InputError
 from datagen.setpoints import dc_gain, reachable_range
 from datagen.switching import switch_plant, switched_setpoints
 from eval.baselines import OracleController, PIDController
-from eval.closedloop import ClosedLoopConfig, compare, heldout_plants, run_closed_loop
+from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
+from eval.compare import compare
 from eval.metrics import band_reward_after, median_recovery, recovery_times
 
 
@@ -200,7 +201,8 @@ def _entry(rec, band_after, ratio):
 
 
 def test_render_plant_switch_table_and_readings():
-    from eval.plant_switch import PlantSwitchConfig, _targets, render_plant_switch
+    from eval.plant_switch import PlantSwitchConfig
+    from eval.plant_switch_results import _targets, render_plant_switch
 
     cells = [
         {"family": "gain", "topology": "independent", "switch": "gain-flip",
@@ -254,8 +256,9 @@ def test_plant_switch_quick_command(tmp_path):
 
 
 def test_merge_results_joins_families_and_recounts_targets():
-    from datagen.schema import InputError
-    from eval.plant_switch import PlantSwitchConfig, _config_dict, merge_results
+    from datagen.errors import InputError
+    from eval.plant_switch import PlantSwitchConfig, merge_results
+    from eval.plant_switch_results import _config_dict
 
     def part(family, rec):
         cfg = PlantSwitchConfig(families=(family,), history=(0,))
