@@ -24,6 +24,8 @@
 # The clone is of the committed HEAD (uncommitted changes are not checked). A line holding "..." is a synopsis
 # and is skipped, and so is a block after "<!-- readme-check: skip: why -->"; both are listed in the log.
 set -uo pipefail
+# the whole script is one function, read before it runs: editing this file during a check cannot change it
+main() {
 src="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 size="${README_CHECK_SIZE:-toy}"
 venv="${README_CHECK_VENV-$src/.venv}"
@@ -85,3 +87,6 @@ python3 "$src/scripts/readme_blocks.py" --result "$STEPS_TSV" --commit "$(git -C
     --planned "$(grep -c '^step \|^skipped ' "$runner")" --out "$json" || rc=1
 [ "${README_CHECK_KEEP:-0}" = 1 ] && echo "clone kept in $clone"
 exit $rc
+}
+main "$@"
+exit $?
