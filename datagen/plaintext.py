@@ -17,6 +17,8 @@ def format_table(rows: list[dict]) -> str:
     def fmt(v):
         if isinstance(v, float):
             return f"{v:.4g}"
+        if isinstance(v, (list, tuple)):  # repeats: each number to 4 significant digits too (issue 20)
+            return "[" + ", ".join(fmt(x) for x in v) + "]"
         return "" if v is None else str(v)
 
     cells = [[fmt(r.get(c)) for c in cols] for r in rows]

@@ -145,3 +145,10 @@ def test_toy_sizes_leave_resume_lines_alone_and_cap_every_long_command():
                 if "datagen" in r and opt == "--steps":
                     continue
                 assert int(m.group(1)) <= cap, r
+
+
+def test_printed_tables_show_4_significant_digits_also_inside_lists():
+    from datagen.plaintext import format_table
+
+    text = format_table([{"topology": "diffusion", "s": 0.05200888400031545, "repeats": [9882.547001985316, 0.5]}])
+    assert "0.05201" in text and "[9883, 0.5]" in text and "9882.547" not in text
