@@ -8,7 +8,7 @@ from diffusion.bench_control import TARGET_MS, run_bench
 def test_bench_control_rows():
     res = run_bench(quick=True, presets=("tiny",), batches=(1,), repeats=1, ddpm_measured_steps=2, student=False)
     rows = {(r["sampler"], r["dtype"]): r for r in res["rows"]}
-    assert set(rows) == {("ddim", "float32"), ("ddim", "bfloat16"), ("ddpm", "float32")}
+    assert set(rows) == {("ddim", "float32"), ("ddpm", "float32")}  # --quick: no bf16 row (full bench only)
     assert all(r["N"] == 32 and r["B"] == 1 and r["ms_per_control_step"] > 0 for r in rows.values())
     assert rows[("ddpm", "float32")]["extrapolated"] and rows[("ddpm", "float32")]["steps"] == 1000
     assert not rows[("ddim", "float32")]["extrapolated"]
