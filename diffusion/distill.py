@@ -197,6 +197,8 @@ def _meta(cfg, teacher, tensors, step, train_loss, val_loss, val_mae, label_seco
         "sampling": dict(STUDENT_SAMPLING),
         "teacher": {"path": str(teacher.path), "weights_sha256": tc.get("weights_sha256"), "step": tc.get("step"),
                     "sampler": cfg.teacher_sampler, "steps": cfg.teacher_steps, "samples": cfg.teacher_samples},
+        # the teacher's training plants and the labelled file's: evaluation refuses these plants (issue 11)
+        "data": _student_plants(tc, cfg.data),
         "distill": {"method": METHOD, "pool": int(len(tensors["train_windows"])),
                     "val_windows": int(len(tensors["val_windows"])), "val_action_mae": val_mae,
                     "label_seconds": label_seconds, "data": cfg.data},
@@ -205,15 +207,36 @@ def _meta(cfg, teacher, tensors, step, train_loss, val_loss, val_mae, label_seco
     }
 
 
+def _student_plants(teacher_config: dict, data_path: str) -> dict:
+    """run.json ``data`` of a student: what its teacher trained on, plus the plants of the file it was distilled on.
+
+    The student learnt from the teacher (whose weights it starts from) and from windows of ``data_path``, so the
+    held-out guard (``eval.study.check_heldout``, ``eval.evaluate.training_overlap``) must refuse both: the
+    teacher's ``data`` fields are kept as they are (``path``, ``grid``, ``generation_seed``, ``topology``,
+    ``family``) and ``plant_hashes`` is the union of the teacher's and the distillation file's.
+    """
+    from datagen.fingerprint import dataset_fingerprint
+
+    td = {k: v for k, v in (teacher_config.get("data") or {}).items() if k != "val_runs"}
+    fp = dataset_fingerprint(data_path)
+    hashes = list(dict.fromkeys([*(td.get("plant_hashes") or []), *fp["plant_hashes"]]))
+    return {**td, "plant_hashes": hashes,
+            "distill_data": {"path": str(data_path), "generation_seed": fp["seed"], "topology": fp["topology"],
+                             "family": fp["family"], "N": fp["N"], "plants": len(fp["plant_hashes"])}}
+
+
 def _check_out(cfg: DistillConfig, out: Path) -> None:
     if not cfg.resume and ((out / "run.json").exists() or (out / "checkpoint").exists()):
         raise InputError(f"{out} already holds a run; add --resume to continue it, or pick another --out")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder {str(out.parent)!r} does not exist")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} is a file; a run is a folder")
-    if not os.access(out if out.is_dir() else out.parent, os.W_OK):
-        raise InputError(f"output folder {str(out if out.is_dir() else out.parent)!r} is not writable")
+    if out.is_dir():
+        if not os.access(out, os.W_OK):
+            raise InputError(f"output folder {str(out)!r} is not writable")
+    else:
+        from datagen.outputs import check_output_parent
+
+        check_output_parent(out)  # missing parents are created (make_parents) once the teacher and data load
 
 
 def distill(cfg: DistillConfig) -> DistillResult:
@@ -267,7 +290,9 @@ def distill(cfg: DistillConfig) -> DistillResult:
     lmask = loss_mask(kmask, teacher.mode)
     a_idx = teacher.channels.index("a")
 
-    out.mkdir(exist_ok=True)
+    from datagen.outputs import make_parents
+
+    make_parents(out / "run.json")  # the run folder and its missing parents (issue 20)
     tensors, label_seconds = _targets(out, teacher, data, kmask, cfg, cfg.resume)
     if cfg.resume:
         label_seconds = float(read_run_json(out).get("distill", {}).get("label_seconds", 0.0))

@@ -114,6 +114,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
     from safetensors.torch import save_file
 
     from .data import StepBatchSampler, load_data
+    from .run import training_plants
     from .presets import PRESETS, check_grid
 
     if cfg.network not in NETWORKS:
@@ -121,8 +122,9 @@ def train_regression(cfg: RegressionConfig) -> Path:
     out = Path(cfg.out)
     if out.exists():
         raise InputError(f"{out} already exists; pick another --out")
-    if not out.parent.is_dir():
-        raise InputError(f"output folder {str(out.parent)!r} does not exist")
+    from datagen.outputs import check_output_parent
+
+    check_output_parent(out)  # missing parents are created when the run is saved (issue 20)
     if cfg.steps < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise InputError("steps and batch size must be >= 1 and lr > 0")
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction, seed=cfg.seed)
@@ -165,6 +167,9 @@ def train_regression(cfg: RegressionConfig) -> Path:
             idx = np.unique(np.linspace(0, len(data.val) - 1, min(1024, len(data.val))).round().astype(np.int64))
             x = (data.val.__getitems__(idx) - mean) / std
             val = float(torch.nn.functional.mse_loss(net(x[:, known]), x[:, ia:ia + 1]))
+    from datagen.outputs import make_parents
+
+    make_parents(out)
     tmp = out.with_name(f".{out.name}.tmp.{os.getpid()}")
     tmp.mkdir()
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp / WEIGHTS))
@@ -173,7 +178,8 @@ def train_regression(cfg: RegressionConfig) -> Path:
         "grid": data.grid, "history": cfg.history, "target": data.target, "step_p95": data.step_p95,
         "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
         "train_loss": float(np.mean(losses[-50:])), "val_mse": val, "train_seconds": seconds, "train_cpu_seconds": cpu,
-        "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist()},
+        "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist(),
+                 **training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
         "config": asdict(cfg), "seed": cfg.seed, "versions": package_versions(), "git_commit": git_commit(),
         "weights_sha256": _sha256(tmp / WEIGHTS),
     }
@@ -285,8 +291,9 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     meta = json.loads((out / "regression.json").read_text())
-    print(f"{out}: {meta['arch']['network']} regression, train MSE {meta['train_loss']:.4f}, "
-          f"val MSE {meta['val_mse']}, {meta['train_cpu_seconds']:.0f} CPU-s")
+    val = "n/a" if meta["val_mse"] is None else f"{meta['val_mse']:.4g}"
+    print(f"{out}: {meta['arch']['network']} regression, train MSE {meta['train_loss']:.4g}, "
+          f"val MSE {val}, {meta['train_cpu_seconds']:.0f} CPU-s")
     return 0
 
 

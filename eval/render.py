@@ -35,6 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
+    "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
+    "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.results_large:render_fastdiag"),
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
@@ -58,6 +60,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "reliability": (("data/reliability.json",), "eval.reliability:render_reliability"),
     "bench_build": (("data/bench/bench_build.json",), "datagen.bench_build:render_bench_build"),
     "bench_quick": (("data/bench/bench_quick.json",), "eval.bench:render_bench_quick"),
+    "cartpole_table3": (("data/cartpole/table3_seed0.json", "data/cartpole/table3_seed1.json"),
+                        "eval.readme_status:render_cartpole_table3"),
+    "readme_check": (("data/readme_check.json",), "eval.readme_status:render_readme_check"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 

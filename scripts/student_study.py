@@ -7,7 +7,9 @@ Recipe, declared before this run (the `distill` study's recipe, never tuned on a
 (independent `gain` N = 8, setpoint policy, varying setpoints, noise 0.3, 512 runs x 50 steps on 16 plants, data
 seed per training seed as `eval study` makes it), teacher `tiny` fixed-target with hindsight `s_next`, 1000
 steps at lr 1e-3; student `diffusion distill` of the teacher's median of 5 DDIM-10 samples, 2048 labelled
-windows, 1000 steps at lr 1e-3. Prints the student's run folder.
+windows, 1000 steps at lr 1e-3; beside them the regression baseline of issue 12 (``diffusion.regression``, a per-cell
+MLP of ``a`` from the other channels, same file, 1000 steps at lr 1e-3, ``--target s_next``). Prints the student's
+run folder; the teacher is under ``models/``, the regression baseline under ``regression/seed<S>``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--seed", type=int, required=True)
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "student_study")
+    p.add_argument("--data-scenario", default="varying",
+                   help="setpoint scenario of the training data (a variant of the recipe; the headline: varying)")
     args = p.parse_args(argv)
     import torch
 
@@ -29,14 +33,23 @@ def main(argv=None) -> int:
     from diffusion.distill import DistillConfig, distill
     from eval.study import StudyConfig, _data_recipe, _hash, _make_model
 
-    cfg = StudyConfig(work=str(args.work), train_steps=1000, out=str(args.work / "unused.json"))
+    cfg = StudyConfig(work=str(args.work), train_steps=1000, out=str(args.work / "unused.json"),
+                      data_scenario=args.data_scenario)
     teacher = _make_model(cfg, args.seed, print)
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
     student = args.work / "students" / f"seed{args.seed}"
     if not (student / "run.json").exists():
+        student.parent.mkdir(parents=True, exist_ok=True)
         distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
                               teacher_steps=10, teacher_samples=5, seed=args.seed, checkpoint_every=500,
                               val_every=250, progress=False, device="cpu"))
+    reg = args.work / "regression" / f"seed{args.seed}"
+    if not (reg / "regression.json").exists():
+        from diffusion.regression import RegressionConfig, train_regression
+
+        reg.parent.mkdir(parents=True, exist_ok=True)
+        train_regression(RegressionConfig(data=str(data), out=str(reg), network="mlp", steps=1000, lr=1e-3,
+                                          batch_size=64, target="s_next", seed=args.seed))
     print(student)
     return 0
 
