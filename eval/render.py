@@ -63,6 +63,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "cartpole_table3": (("data/cartpole/table3_seed0.json", "data/cartpole/table3_seed1.json"),
                         "eval.readme_status:render_cartpole_table3"),
     "readme_check": (("data/readme_check.json",), "eval.readme_status:render_readme_check"),
+    "readme_timings": (("data/readme_timings.json",), "eval.readme_status:render_readme_timings"),
 }
 """section -> (JSON paths relative to ``ROOT``, ``"module:function"``). Keep it a plain dict."""
 
