@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["ProbeController", "RLSController", "GainEstimator", "FixedGain", "NormalisedController",
+           "SignEstimator", "SignMirrorController",
            "normalised_windows"]
 
 
@@ -345,3 +346,108 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None)
         out_s[:, j] = S[:, t - 1 - H:t + 2] / units[:, t][:, None]
         out_a[:, j] = A[:, t - 1 - H:t + 1]
     return out_s.reshape((-1,) + out_s.shape[2:]), out_a.reshape((-1,) + out_a.shape[2:])
+
+
+class SignEstimator:
+    """Per-cell sign of the actuator, plant-blind, that follows a sign change: RLS with forgetting on
+    ``s_t = alpha s_{t-1} + beta a_{t-1} + c`` and a hysteresis on ``beta``.
+
+    Call ``update(s_prev, a_prev, s)`` once per step, then ``sign()`` (+1 or -1 per cell). Every cell starts
+    at ``+1`` (the training family's sign: the prior, not a reading of the plant) and switches to ``-1``
+    once ``beta_hat < -threshold`` (and back once ``beta_hat > +threshold``), only after ``min_updates``
+    equations (3 unknowns). Outputs are divided by a per-cell unit fixed at the first call
+    (``max(|s_0|, |s_1|)``), so the sign does not depend on the cell's scale. With forgetting ``lam`` < 1
+    old equations fade, so a flipped actuator's equations outweigh the old ones within a few steps.
+
+    Parameters
+    ----------
+    lam : float in (0, 1]
+        Forgetting factor.
+    threshold : float >= 0
+        Hysteresis on ``beta_hat`` (normalised output per unit action).
+    min_updates : int
+        Equations before the sign may leave ``+1``.
+    p0 : float
+        Initial covariance scale.
+    """
+
+    def __init__(self, lam: float = 0.8, threshold: float = 0.02, min_updates: int = 3, p0: float = 1e4):
+        if not 0 < lam <= 1:
+            raise ValueError(f"forgetting factor must be in (0, 1], got {lam}")
+        if threshold < 0 or int(min_updates) < 1:
+            raise ValueError("threshold must be >= 0 and min_updates >= 1")
+        self.lam, self.threshold, self.min_updates, self.p0 = float(lam), float(threshold), int(min_updates), float(p0)
+        self.reset()
+
+    def reset(self) -> None:
+        self._theta = None
+
+    def update(self, s_prev, a_prev, s) -> None:
+        s = np.asarray(s, np.float64)
+        s_prev = np.asarray(s_prev, np.float64).reshape(s.shape)
+        a_prev = np.asarray(a_prev, np.float64).reshape(s.shape)
+        self._shape = s.shape
+        s, s_prev, a_prev = s.ravel(), s_prev.ravel(), a_prev.ravel()
+        if self._theta is None or self._theta.shape[0] != s.size:
+            M = s.size
+            self._theta = np.zeros((M, 3))
+            self._P = np.broadcast_to(self.p0 * np.eye(3), (M, 3, 3)).copy()
+            unit = np.maximum(np.abs(s), np.abs(s_prev))
+            self._unit = np.where(unit > 0, unit, 1.0)
+            self._sign = np.ones(M)
+            self._n = 0
+        u = self._unit
+        phi = np.stack([s_prev / u, a_prev, np.ones_like(s)], axis=-1)
+        Pphi = np.einsum("mij,mj->mi", self._P, phi)
+        k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
+        err = s / u - np.einsum("mi,mi->m", self._theta, phi)
+        self._theta = self._theta + k * err[:, None]
+        P = (self._P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
+        self._P = P
+        self._n += 1
+        if self._n >= self.min_updates:
+            b = self._theta[:, 1]
+            self._sign = np.where(b < -self.threshold, -1.0, np.where(b > self.threshold, 1.0, self._sign))
+
+    def sign(self) -> np.ndarray:
+        """+1 / -1 per cell (float64, the shape of the last ``s``); +1 before any update."""
+        if self._theta is None:
+            raise RuntimeError("SignEstimator.sign() before any update()")
+        return self._sign.reshape(self._shape).copy()
+
+
+class SignMirrorController:
+    """Run a positive-gain ``inner`` controller on cells of either (possibly changing) sign: mirror its actions.
+
+    For a cell ``s_{t+1} = alpha s_t + b u_t`` with ``b < 0``, ``u' = -u`` makes it a positive-gain cell. At each
+    call the estimator (default ``SignEstimator()``) is updated with ``(s_{t-1}, a_{t-1}, s_t)``; with
+    ``m = estimator.sign()`` per cell, ``inner`` is asked ``act(s_prev, m a_prev, s, setpoint)`` and the answer
+    returned as ``m * u'``. Outputs and setpoints are not touched. Where ``m = +1`` (every cell of a
+    positive plant the estimator reads right) the actions are exactly ``inner``'s. A DDPM inner with history
+    channels gets its past actions from this wrapper, each mirrored by the *current* sign.
+    """
+
+    def __init__(self, inner, estimator=None, name: str | None = None):
+        self.inner = inner
+        self.estimator = estimator if estimator is not None else SignEstimator()
+        self.history = int(getattr(inner, "history", 0) or 0)
+        self.name = name or f"sign+{getattr(inner, 'name', type(inner).__name__)}"
+        self.reset()
+
+    def reset(self, batch: int | None = None) -> None:
+        self.estimator.reset()
+        self._past: list[tuple[np.ndarray, np.ndarray]] = []
+        if callable(getattr(self.inner, "reset", None)):
+            self.inner.reset(batch)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        self.estimator.update(s_prev, a_prev, s)
+        m = self.estimator.sign().astype(np.float32)
+        a_prev = np.asarray(a_prev, np.float32)
+        past = self._past
+        self._past = (past + [(np.asarray(s_prev, np.float32), a_prev)])[-max(self.history, 1):]
+        if self.history and hasattr(self.inner, "_past"):
+            self.inner._past = [(ps, m * pa) for ps, pa in past[-self.history:]]
+        u = self.inner.act(np.asarray(s_prev, np.float32), m * a_prev, np.asarray(s, np.float32),
+                           np.asarray(setpoint, np.float32))
+        return (m * np.asarray(u, np.float32)).astype(np.float32)

@@ -75,6 +75,13 @@ class PlantSwitchConfig:
     """Training seeds (data and model) per DDPM variant."""
     history: tuple[int, ...] = (0, 2)
     """DDPM variants: history steps (``--history``), 0 = the five channels only."""
+    sign_aware: bool = True
+    """Also run each DDPM variant inside ``eval.adaptive.SignMirrorController`` (rows ``sign-ddpm-h<H>``):
+    a plant-blind per-cell sign estimate (RLS with forgetting ``sign_lam``) mirrors its actions."""
+    sign_lam: float = 0.8
+    """Forgetting factor of the sign estimator (set a priori, not tuned on the test split)."""
+    rls_lam: float | None = 0.9
+    """Forgetting factor of the model-free ``eval.adaptive.RLSController`` row ``rls`` (None: no such row)."""
     train_topology: str = "independent"
     """Topology of the training data (one model per family serves every evaluated grid)."""
     data: dict = field(default_factory=lambda: dict(_DATA))
@@ -142,6 +149,7 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
     """
     from diffusion import DiffusionController
 
+    from .adaptive import RLSController, SignEstimator, SignMirrorController
     from .closedloop import ClosedLoopConfig, heldout_plants
     from .compare import compare
     from .protocol import Protocol
@@ -177,8 +185,14 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                 for i, seed in enumerate(cfg.train_seeds):
                     ctls = {f"ddpm-h{h}": DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed,
                                                                               **cfg.ctl) for h in cfg.history}
+                    if cfg.sign_aware:
+                        ctls.update({f"sign-ddpm-h{h}": SignMirrorController(
+                            DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed, **cfg.ctl),
+                            SignEstimator(lam=cfg.sign_lam)) for h in cfg.history})
                     if i == 0:
                         ctls.update(baselines)
+                        if cfg.rls_lam is not None:
+                            ctls["rls"] = RLSController(lam=cfg.rls_lam)
                     cmp = compare(ctls, plants, cl, progress=lambda s: log(f"{family} {topo} {kind} seed {seed} {s}"))
                     per_seed[seed] = cmp.to_dict()[cfg.scenario]
                     for name, res in cmp.results[cfg.scenario].items():
@@ -250,6 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--topologies", nargs="+", default=None)
     p.add_argument("--switches", nargs="+", default=None)
     p.add_argument("--history", type=int, nargs="+", default=None, help="DDPM history variants, e.g. 0 2")
+    p.add_argument("--no-sign", action="store_true", help="without the sign-aware DDPM rows")
+    p.add_argument("--no-rls", action="store_true", help="without the model-free RLS row")
+    p.add_argument("--ctl-steps", type=int, default=None, help="DDIM steps of the DDPM controllers")
     p.add_argument("--work", default=None, help="folder for training data and models")
     p.add_argument("--render", action="store_true", help="print the README block of --out and exit")
     p.add_argument("--merge", nargs="+", default=None, metavar="PART",
@@ -268,6 +285,12 @@ def config_from_args(args) -> PlantSwitchConfig:
     for name in ("families", "topologies", "switches", "history"):
         if getattr(args, name) is not None:
             kw[name] = tuple(getattr(args, name))
+    if args.no_sign:
+        kw["sign_aware"] = False
+    if args.no_rls:
+        kw["rls_lam"] = None
+    if args.ctl_steps is not None:
+        kw["ctl"] = dict(_CTL, steps=args.ctl_steps)
     if args.seeds is not None:
         kw["train_seeds"] = tuple(args.seeds)
     if args.train_steps is not None:

@@ -149,10 +149,15 @@ def _add_intervals(summary: dict, results: dict, proto, rng: np.random.Generator
 
 
 def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
-    """The issue's targets per DDPM variant: counts of table cells that meet each."""
+    """The issue's targets per learned / adaptive row (DDPM variants, sign-aware DDPMs, RLS): counts of table
+    cells that meet each."""
     out = {}
-    for h in cfg.history:
-        name = f"ddpm-h{h}"
+    names = [f"ddpm-h{h}" for h in cfg.history]
+    if getattr(cfg, "sign_aware", False):
+        names += [f"sign-ddpm-h{h}" for h in cfg.history]
+    if getattr(cfg, "rls_lam", None) is not None:
+        names.append("rls")
+    for name in [n for n in names if any(n in c["controllers"] for c in cells)]:
         rec = [c for c in cells if name in c["controllers"]]
         within3 = sum(1 for c in rec if c["controllers"][name]["median_recovery"] is not None
                       and c["controllers"][name]["median_recovery"] <= 3)
@@ -167,7 +172,7 @@ def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
     return out
 
 
-_ORDER = ("ddpm-h0", "ddpm-h2", "pid", "lqr", "bang-bang", "oracle")
+_ORDER = ("ddpm-h0", "ddpm-h2", "sign-ddpm-h0", "sign-ddpm-h2", "rls", "pid", "lqr", "bang-bang", "oracle")
 
 
 def _rec(v) -> str:

@@ -221,3 +221,100 @@ def test_render_random_family_validation_reads_the_committed_json():
         assert f"| {r['variant']} |" in md
         assert " | ".join(f"{v:.2f}" for v in r["ratio_to_oracle"].values()) in md
     assert f"Chosen: {data['chosen']['variant']}" in md
+
+
+# --- sign-aware wrapper (issue 16: a DDPM that follows a gain flip) ------------------------------------
+
+
+class _Inverse:
+    """Toy plant-blind positive-gain controller: the one-step inverse of ``s' = 0.8 s + 0.4 u``."""
+
+    history = 0
+
+    def act(self, s_prev, a_prev, s, sp):
+        return np.clip((sp - 0.8 * s) / 0.4, -1, 1).astype(np.float32)
+
+
+def _toy_loop(ctl, T=40, K=15, seed=0, flip_share=0.5):
+    """Closed loop on cells ``s' = 0.8 s + 0.4 g u`` (g in [0.5, 2]); a share of the cells' g -> -g at step K."""
+    rng = np.random.default_rng(seed)
+    g = rng.uniform(0.5, 2, (2, 8, 8))
+    flip = rng.random((2, 8, 8)) < flip_share
+    sp = rng.uniform(-0.5, 0.5, (2, 8, 8)).astype(np.float32)
+    s_prev = a_prev = s = np.zeros_like(sp)
+    ctl.reset(2)
+    S, A, signs = [], [], []
+    for t in range(T):
+        a = ctl.act(s_prev, a_prev, s, sp)
+        s_next = (0.8 * s + 0.4 * np.where(flip & (t >= K), -g, g) * a).astype(np.float32)
+        S.append(s), A.append(a)
+        if hasattr(ctl, "estimator"):
+            signs.append(ctl.estimator.sign())
+        s_prev, a_prev, s = s, a, s_next
+    return np.array(S), np.array(A), np.array(signs), flip, sp
+
+
+def test_sign_mirror_on_a_positive_plant_gives_the_ddpm_own_actions_exactly(tmp_path):
+    """Positive cells (no flip): the wrapped DDPM (history 2, buffer refilled by the wrapper) acts exactly
+    as the DDPM alone on the same closed-loop observations, and the sign estimate never leaves +1."""
+    from diffusion import DiffusionController
+    from eval.adaptive import SignMirrorController
+
+    run = _random_ddpm_run(tmp_path / "h2")
+    plain = DiffusionController.from_pretrained(run, steps=3, seed=4)
+    wrapped = SignMirrorController(DiffusionController.from_pretrained(run, steps=3, seed=4))
+    S, A, _, _, sp = _toy_loop(plain, T=8, flip_share=0.0)  # the DDPM's own closed loop
+    wrapped.reset(2)
+    zero = np.zeros_like(sp)
+    for t in range(8):
+        a2 = wrapped.act(S[t - 1] if t else zero, A[t - 1] if t else zero, S[t], sp)
+        np.testing.assert_array_equal(a2, A[t])
+        assert np.all(wrapped.estimator.sign() == 1)
+    assert np.abs(A).max() > 0.05
+
+
+def test_sign_mirror_follows_a_gain_flip_within_three_steps():
+    """Half the cells flip sign at K = 15: their sign estimate is -1 from K + 2 on (the others stay +1), the
+    wrapper's actions there are the negatives of the inner's on mirrored inputs, and they are back at the
+    setpoint, where the inner alone runs away."""
+    from eval.adaptive import SignMirrorController
+
+    K = 15
+    S, A, sg, flip, sp = _toy_loop(SignMirrorController(_Inverse()), K=K)
+    assert np.all(sg[:K + 1] == 1)
+    assert np.all(sg[K + 2:][:, flip] == -1) and np.all(sg[:, ~flip] == 1)
+    inner = _Inverse()
+    for t in range(K + 3, 40):
+        np.testing.assert_allclose(A[t][flip], -inner.act(S[t - 1], -A[t - 1], S[t], sp)[flip], atol=1e-6)
+    err = np.abs(S - sp)
+    assert err[-5:][:, flip].max() < 0.1  # recovered
+    S0, _, _, _, _ = _toy_loop(_Inverse_reset(), K=K)
+    assert np.abs(S0[-1] - sp)[flip].min() > 0.5  # the plain inner does not
+
+
+def _Inverse_reset():
+    c = _Inverse()
+    c.reset = lambda batch=None: None
+    return c
+
+
+def test_sign_estimator_is_scale_invariant_and_checks_its_arguments():
+    from eval.adaptive import SignEstimator, SignMirrorController
+
+    S, A, sg, flip, sp = _toy_loop(SignMirrorController(_Inverse()), K=15)
+    for k in (1e-3, 1e3):
+        est = SignEstimator()
+        out = []
+        for t in range(1, 40):
+            est.update(k * S[t - 1], A[t - 1], k * S[t])
+            out.append(est.sign())
+        ref = SignEstimator()
+        ref_out = []
+        for t in range(1, 40):
+            ref.update(S[t - 1], A[t - 1], S[t])
+            ref_out.append(ref.sign())
+        np.testing.assert_array_equal(np.array(out), np.array(ref_out))
+    with pytest.raises(ValueError, match="forgetting"):
+        SignEstimator(lam=0)
+    with pytest.raises(RuntimeError):
+        SignEstimator().sign()
