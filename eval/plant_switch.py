@@ -209,25 +209,32 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
 
 
 def merge_results(parts: list[dict]) -> dict:
-    """One results dict from runs of the same config over disjoint families (``--families`` split).
+    """One results dict from runs of the same config over disjoint families or topologies (``--families`` /
+    ``--topologies`` split).
 
-    Raises ``InputError`` when the parts' configs differ in anything but ``families``.
+    Raises ``InputError`` when the parts' configs differ in anything but ``families`` and ``topologies``, or
+    when two parts hold the same (family, topology) pair.
     """
     from datagen.errors import InputError
 
     if not parts:
         raise InputError("nothing to merge")
-    strip = [{k: v for k, v in p["config"].items() if k != "families"} for p in parts]
+    split = ("families", "topologies")
+    strip = [{k: v for k, v in p["config"].items() if k not in split} for p in parts]
     if any(s != strip[0] for s in strip[1:]):
-        raise InputError("results to merge differ in their config beyond families")
-    fams = [f for p in parts for f in p["config"]["families"]]
-    if len(set(fams)) != len(fams):
-        raise InputError(f"results to merge overlap in families {fams}")
+        raise InputError("results to merge differ in their config beyond families and topologies")
+    pairs = [(c["family"], c["topology"], c["switch"]) for p in parts for c in p["cells"]]
+    if len(set(pairs)) != len(pairs):
+        raise InputError(f"results to merge overlap in families {[p['config']['families'] for p in parts]} "
+                         f"x topologies {[p['config']['topologies'] for p in parts]}")
     out = json.loads(json.dumps(parts[0]))
-    out["config"]["families"] = fams
+    for key in split:
+        out["config"][key] = list(dict.fromkeys(v for p in parts for v in p["config"][key]))
     for p in parts[1:]:
         out["cells"] += p["cells"]
-        out["models"].update(p["models"])
+        for fam, infos in p["models"].items():
+            seen = out["models"].setdefault(fam, [])
+            seen += [i for i in infos if i not in seen]
         out["tunings"].update(p["tunings"])
         out["wall_seconds"] = max(out["wall_seconds"], p["wall_seconds"])
         out["cpu_seconds"] += p["cpu_seconds"]
@@ -270,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--work", default=None, help="folder for training data and models")
     p.add_argument("--render", action="store_true", help="print the README block of --out and exit")
     p.add_argument("--merge", nargs="+", default=None, metavar="PART",
-                   help="merge results JSONs of disjoint --families into --out and exit")
+                   help="merge results JSONs of disjoint --families or --topologies into --out and exit")
     return p
 
 

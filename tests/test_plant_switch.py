@@ -299,3 +299,30 @@ def test_grouped_and_per_plant_runs_switch_alike():
     assert_array_equal(grouped.recovery, single.recovery)
     plain = run_closed_loop(_Constant(), plants, "constant", **{**kw, "switch_at": None})
     assert not np.allclose(plain.traces["s"][:, 8:], grouped.traces["s"][:, 8:])
+
+
+def test_merge_over_topologies_counts_the_sign_aware_and_rls_rows():
+    """A --topologies split merges; the targets and the rendered readings cover sign-ddpm-h0 and rls,
+    computed from the entries (met in one of two gain-flip rows, above PID in both)."""
+    from eval.plant_switch import PlantSwitchConfig, merge_results
+    from eval.plant_switch_results import _config_dict, render_plant_switch
+
+    def part(topo, rec):
+        cfg = PlantSwitchConfig(families=("gain",), topologies=(topo,), switches=("gain-flip",), history=(0,))
+        ctl = {"ddpm-h0": _entry(None, 0.15, 0.15), "sign-ddpm-h0": _entry(rec, 0.95, 0.95),
+               "rls": _entry(5.0, 0.6, 0.6), "pid": _entry(None, 0.1, 0.1), "oracle": _entry(1.0, 1.0, 1.0)}
+        cell = {"family": "gain", "topology": topo, "switch": "gain-flip", "controllers": ctl}
+        return {"config": _config_dict(cfg), "cells": [cell], "models": {"gain": [{"seed": 0}]}, "tunings": {},
+                "wall_seconds": 10.0, "cpu_seconds": 5.0, "provenance": {"git_commit": "abc"}, "targets": {},
+                "protocol": {"switch_at": 25, "T": 50, "scenario": "constant", "split": "TEST", "plants": 8,
+                             "episodes": 16, "training_seeds": [0, 1, 2], "not_met": []}}
+
+    out = merge_results([part("independent", 2.0), part("diffusion", 4.0)])
+    assert out["config"]["topologies"] == ["independent", "diffusion"] and out["models"] == {"gain": [{"seed": 0}]}
+    t = out["targets"]
+    assert t["sign-ddpm-h0"] == {"cells": 2, "recovery_within_3": 1, "band_after_ge_0.9_oracle": 2,
+                                 "gain_flip_cells": 2, "gain_flip_band_after_above_pid": 2, "gain_flip_recovered": 2}
+    assert t["rls"]["recovery_within_3"] == 0 and t["ddpm-h0"]["gain_flip_recovered"] == 0
+    text = render_plant_switch(out)
+    assert "| sign-ddpm-h0 | rls |" in text.split("\n")[2].replace("| family | grid | switch ", "")
+    assert "`sign-ddpm-h0`: recovery within 3 steps in 1 of 2 rows" in text
