@@ -350,7 +350,7 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None)
 
 class SignEstimator:
     """Per-cell sign of the actuator, plant-blind, that follows a sign change: RLS with forgetting on
-    ``s_t = alpha s_{t-1} + beta a_{t-1} + c`` and a hysteresis on ``beta``.
+    ``s_t = alpha s_{t-1} + beta a_{t-1}`` (``+ c`` with ``bias=True``) and a hysteresis on ``beta``.
 
     Call ``update(s_prev, a_prev, s)`` once per step, then ``sign()`` (+1 or -1 per cell). Every cell starts
     at ``+1`` (the training family's sign: the prior, not a reading of the plant) and switches to ``-1``
@@ -369,14 +369,19 @@ class SignEstimator:
         Equations before the sign may leave ``+1``.
     p0 : float
         Initial covariance scale.
+    bias : bool
+        Add a constant term. Off by default: a saturated controller's constant action is collinear with it,
+        which leaves ``beta`` unidentified for many steps (seen on the validation split).
     """
 
-    def __init__(self, lam: float = 0.8, threshold: float = 0.02, min_updates: int = 3, p0: float = 1e4):
+    def __init__(self, lam: float = 0.6, threshold: float = 0.02, min_updates: int = 3, p0: float = 1e4,
+                 bias: bool = False):
         if not 0 < lam <= 1:
             raise ValueError(f"forgetting factor must be in (0, 1], got {lam}")
         if threshold < 0 or int(min_updates) < 1:
             raise ValueError("threshold must be >= 0 and min_updates >= 1")
         self.lam, self.threshold, self.min_updates, self.p0 = float(lam), float(threshold), int(min_updates), float(p0)
+        self.bias = bool(bias)
         self.reset()
 
     def reset(self) -> None:
@@ -390,20 +395,20 @@ class SignEstimator:
         s, s_prev, a_prev = s.ravel(), s_prev.ravel(), a_prev.ravel()
         if self._theta is None or self._theta.shape[0] != s.size:
             M = s.size
-            self._theta = np.zeros((M, 3))
-            self._P = np.broadcast_to(self.p0 * np.eye(3), (M, 3, 3)).copy()
+            d = 3 if self.bias else 2
+            self._theta = np.zeros((M, d))
+            self._P = np.broadcast_to(self.p0 * np.eye(d), (M, d, d)).copy()
             unit = np.maximum(np.abs(s), np.abs(s_prev))
             self._unit = np.where(unit > 0, unit, 1.0)
             self._sign = np.ones(M)
             self._n = 0
         u = self._unit
-        phi = np.stack([s_prev / u, a_prev, np.ones_like(s)], axis=-1)
+        phi = np.stack([s_prev / u, a_prev] + ([np.ones_like(s)] if self.bias else []), axis=-1)
         Pphi = np.einsum("mij,mj->mi", self._P, phi)
         k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
         err = s / u - np.einsum("mi,mi->m", self._theta, phi)
         self._theta = self._theta + k * err[:, None]
-        P = (self._P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
-        self._P = P
+        self._P = (self._P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
         self._n += 1
         if self._n >= self.min_updates:
             b = self._theta[:, 1]

@@ -78,10 +78,11 @@ class PlantSwitchConfig:
     sign_aware: bool = True
     """Also run each DDPM variant inside ``eval.adaptive.SignMirrorController`` (rows ``sign-ddpm-h<H>``):
     a plant-blind per-cell sign estimate (RLS with forgetting ``sign_lam``) mirrors its actions."""
-    sign_lam: float = 0.8
-    """Forgetting factor of the sign estimator (set a priori, not tuned on the test split)."""
-    rls_lam: float | None = 0.9
-    """Forgetting factor of the model-free ``eval.adaptive.RLSController`` row ``rls`` (None: no such row)."""
+    sign_lam: float = 0.6
+    """Forgetting factor of the sign estimator (chosen on the VALIDATION split from 0.6, 0.8, 0.95)."""
+    rls_lam: float | None = 0.8
+    """Forgetting factor of the model-free ``eval.adaptive.RLSController`` row ``rls`` (None: no such row;
+    chosen on the VALIDATION split from 0.8, 0.9, 0.98)."""
     train_topology: str = "independent"
     """Topology of the training data (one model per family serves every evaluated grid)."""
     data: dict = field(default_factory=lambda: dict(_DATA))
