@@ -252,7 +252,10 @@ def test_plant_switch_quick_command(tmp_path):
     assert data["provenance"]["versions"]["numpy"] and data["config"]["switch_at"] == 25
     (cell,) = data["cells"]
     assert cell["controllers"]["oracle"]["median_recovery"] == 1.0
-    assert set(cell["controllers"]) == {"ddpm-h0", "ddpm-h2", "pid", "lqr", "bang-bang", "oracle"}
+    assert set(cell["controllers"]) == {"ddpm-h0", "ddpm-h2", "sign-ddpm-h0", "sign-ddpm-h2", "rls", "pid", "lqr",
+                                        "bang-bang", "oracle"}
+    assert set(data["targets"]) == {"ddpm-h0", "ddpm-h2", "sign-ddpm-h0", "sign-ddpm-h2", "rls"}
+    assert data["config"]["sign_lam"] == 0.6 and data["config"]["rls_lam"] == 0.8
 
 
 def test_merge_results_joins_families_and_recounts_targets():
