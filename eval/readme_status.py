@@ -27,7 +27,8 @@ def render_readme_check(data: dict) -> str:
              f"{data['machine']['load_average_1min_at_end']} at the end)")
     if data["result"] == "pass":
         body = (f"**pass**: {data['commands_ok']} of {data['commands_ok']} commands run exited 0; {skipped} lines "
-                f"skipped as marked or as synopses (each listed with its reason in `data/readme_check.json`); {where}.")
+                f"skipped as marked or as synopses (each listed with its reason in `data/readme_check.json`); {where}."
+                + _quick_times(data))
     elif data["result"] == "incomplete":
         last = next((c for c in reversed(data.get("commands", [])) if "exit_code" in c), None)
         body = (f"**incomplete** ({data.get('incomplete')}): {data['commands_ok']} commands exited 0, none failed"
@@ -40,6 +41,14 @@ def render_readme_check(data: dict) -> str:
         body = (f"**FAIL**: {at} after {data['commands_ok']} commands exited 0; {data['commands_not_reached']} "
                 f"not reached, {skipped} skipped; {where}.")
     return head + body
+
+
+def _quick_times(data: dict) -> str:
+    """The ``--quick`` presets' wall times in this check (what a user waits for them), or nothing."""
+    quick = [c for c in data.get("commands", []) if "--quick" in str(c.get("run", "")) and c.get("exit_code") == 0]
+    if not quick:
+        return ""
+    return " The `--quick` presets in this run: " + "; ".join(f"`{c['run']}` {c['seconds']} s" for c in quick) + "."
 
 
 def _one(e: dict) -> str:
