@@ -71,6 +71,8 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
                       batches: tuple[int, ...] = (1, 64), variants: tuple[str, ...] | None = None,
                       repeats: int | None = None, device: torch.device | None = None, skip_slow: bool = True) -> dict:
     """``{"rows": [...], "notes": [...]}``: one row per grid, batch and variant (see the module docstring)."""
+    from datagen.threads import resolve_threads, torch_threads
+
     from .bench_train import bench_device
     from .controller import DiffusionController
 
@@ -105,7 +107,9 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
                     if kw.get("channels_last"):
                         x = x.contiguous(memory_format=torch.channels_last)
                     t = torch.tensor(999, device=device)
-                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=kw["unet_dtype"] == "bfloat16"):
+                    n_threads = resolve_threads(ctrl.threads, B * N * N)
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=kw["unet_dtype"] == "bfloat16"), \
+                            torch_threads(n_threads):  # the bare forward with the controller's own thread count
                         forward(x, t)
                         bare_s, bare_min = _median_time(lambda: forward(x, t), reps, device)
                     rows.append({
@@ -113,7 +117,7 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
                         "act_ms": 1e3 * act_s, "act_min_ms": 1e3 * act_min, "bare_unet_ms": 1e3 * bare_s,
                         "bare_min_ms": 1e3 * bare_min, "ratio_to_bare": act_s / bare_s,
                         "us_per_cell": 1e6 * act_s / (B * N * N), "cell_actions_per_ms": B * N * N / (1e3 * act_s),
-                        "repeats": reps,
+                        "repeats": reps, "threads": n_threads,
                     })
                     if skip_slow and name != "fp32" and act_s > SLOW_SKIP * fp32_s:
                         skip.add(name)

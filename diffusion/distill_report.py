@@ -43,9 +43,14 @@ def render_distill_bench(data: dict) -> str:
         best = max(b64, key=lambda r: r["cell_actions_per_ms"])
         read.append(f"N = 32, B = 64: best {best['variant']} {best['cell_actions_per_ms']:.0f} cell-actions per ms "
                     f"(target >= 500: {'met' if best['cell_actions_per_ms'] >= 500 else 'missed'})")
-    load = data.get("load_average")
-    if load is not None:
-        read.append(f"{data.get('threads', '?')} torch thread(s), 1-min load average {load:.1f} on "
+    stage = data.get("stages", {}).get("student")
+    if stage is not None:  # a ``python -m eval bench --only student`` JSON
+        cores = data.get("machine", {}).get("threads", {}).get("available_cores", "?")
+        read.append(f"threads: the controller's own choice per row (the bare forward with the same count); "
+                    f"1-min load average {stage.get('load_average_start', float('nan')):.1f} on {cores} cores at "
+                    f"the start, commit `{str(stage.get('git_commit'))[:10]}`")
+    elif data.get("load_average") is not None:
+        read.append(f"{data.get('threads', '?')} torch thread(s), 1-min load average {data['load_average']:.1f} on "
                     f"{data.get('cpu_count', '?')} CPUs at the end")
     return "\n".join(lines) + "\n\n" + "; ".join(read) + "."
 
