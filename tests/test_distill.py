@@ -174,6 +174,10 @@ def test_renderers_read_their_numbers_from_the_data():
                                  "load_average": 3.0, "threads": 1, "cpu_count": 2})
     assert "| 32 | 1 | fp32 | 1 | 12.50 | 10.00 | 1.25 |" in text
     assert "<= 20 ms: met" in text and "328 cell-actions per ms (target >= 500: missed)" in text
+    staged = render_distill_bench({"machine": {"threads": {"available_cores": 2}},  # eval bench --only student
+                                   "stages": {"student": {"rows": [row], "load_average_start": 0.5,
+                                                          "git_commit": "0123456789abcdef"}}})
+    assert "| 32 | 1 | fp32 | 1 | 12.50 | 10.00 | 1.25 |" in staged and "commit `0123456789`" in staged
 
     def r(m, ref):
         return {"median_band_reward": m, "ratio_to_teacher": m / ref}
