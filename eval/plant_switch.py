@@ -79,7 +79,8 @@ class PlantSwitchConfig:
     """Also run each DDPM variant inside ``eval.adaptive.SignMirrorController`` (rows ``sign-ddpm-h<H>``):
     a plant-blind per-cell sign estimate (RLS with forgetting ``sign_lam``) mirrors its actions."""
     sign_lam: float = 0.6
-    """Forgetting factor of the sign estimator (chosen on the VALIDATION split from 0.6, 0.8, 0.95)."""
+    """Forgetting factor of the sign estimator (chosen on the VALIDATION split, 2 plants x 4 episodes: 0.6 and 0.8
+    without the bias term, 0.8 and 0.95 with it)."""
     rls_lam: float | None = 0.8
     """Forgetting factor of the model-free ``eval.adaptive.RLSController`` row ``rls`` (None: no such row;
     chosen on the VALIDATION split from 0.8, 0.9, 0.98)."""
