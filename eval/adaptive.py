@@ -39,6 +39,12 @@ __all__ = ["ProbeController", "RLSController", "GainEstimator", "FixedGain", "No
            "normalised_windows"]
 
 
+
+def _cells(s_prev, a_prev, s):
+    """``(shape, (s_prev, a_prev, s))``: the three channels as flat float64 per-cell vectors, and the shape of ``s``."""
+    s = np.asarray(s, np.float64)
+    return s.shape, tuple(np.asarray(x, np.float64).reshape(s.shape).ravel() for x in (s_prev, a_prev, s))
+
 class ProbeController:
     """Apply ``+amplitude`` on the first call after ``reset``, then delegate every call to ``inner``.
 
@@ -181,11 +187,7 @@ class GainEstimator:
         self._theta = None
 
     def update(self, s_prev, a_prev, s) -> None:
-        s = np.asarray(s, np.float64)
-        s_prev = np.asarray(s_prev, np.float64).reshape(s.shape)
-        a_prev = np.asarray(a_prev, np.float64).reshape(s.shape)
-        self._shape = s.shape
-        s, s_prev, a_prev = s.ravel(), s_prev.ravel(), a_prev.ravel()
+        self._shape, (s_prev, a_prev, s) = _cells(s_prev, a_prev, s)
         if self._theta is None or self._theta.shape[0] != s.size:
             M = s.size
             self._theta = np.zeros((M, 4))
@@ -388,11 +390,7 @@ class SignEstimator:
         self._theta = None
 
     def update(self, s_prev, a_prev, s) -> None:
-        s = np.asarray(s, np.float64)
-        s_prev = np.asarray(s_prev, np.float64).reshape(s.shape)
-        a_prev = np.asarray(a_prev, np.float64).reshape(s.shape)
-        self._shape = s.shape
-        s, s_prev, a_prev = s.ravel(), s_prev.ravel(), a_prev.ravel()
+        self._shape, (s_prev, a_prev, s) = _cells(s_prev, a_prev, s)
         if self._theta is None or self._theta.shape[0] != s.size:
             M = s.size
             d = 3 if self.bias else 2
