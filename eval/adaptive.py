@@ -374,16 +374,34 @@ class SignEstimator:
     bias : bool
         Add a constant term. Off by default: a saturated controller's constant action is collinear with it,
         which leaves ``beta`` unidentified for many steps (seen on the validation split).
+    flip_test : float or None
+        One-step flip test (None: off). Before each update, with the current estimate, the action's observed
+        effect ``e = s_t - alpha_hat s_{t-1}`` is compared with its predicted effect ``p = beta_hat a_{t-1}``:
+        where ``|a_{t-1}| >= min_action``, ``|beta_hat| > threshold`` and ``e`` has the opposite sign of ``p``
+        with ``|e| >= flip_test |p|``, the actuator is taken to have flipped at once: ``beta_hat`` is
+        mirrored, the cell's covariance restarts at ``p0`` (its old equations are forgotten) and its sign
+        flips. The first output after a flip then decides it, instead of the several equations the
+        forgetting factor needs to outweigh the old ones.
+    min_action : float
+        Smallest ``|a_{t-1}|`` the flip test reads (a near-zero action carries no sign information).
+    flip_z : float
+        The flip test also needs the surprise ``|e - p|`` above ``flip_z`` times the cell's running RMS
+        one-step prediction error (exponential average, weight 0.1), so output noise alone does not flip.
     """
 
     def __init__(self, lam: float = 0.6, threshold: float = 0.02, min_updates: int = 3, p0: float = 1e4,
-                 bias: bool = False):
+                 bias: bool = False, flip_test: float | None = None, min_action: float = 0.05,
+                 flip_z: float = 3.0):
         if not 0 < lam <= 1:
             raise ValueError(f"forgetting factor must be in (0, 1], got {lam}")
         if threshold < 0 or int(min_updates) < 1:
             raise ValueError("threshold must be >= 0 and min_updates >= 1")
+        if flip_test is not None and not flip_test > 0:
+            raise ValueError(f"flip test ratio must be > 0 or None, got {flip_test}")
         self.lam, self.threshold, self.min_updates, self.p0 = float(lam), float(threshold), int(min_updates), float(p0)
         self.bias = bool(bias)
+        self.flip_test = None if flip_test is None else float(flip_test)
+        self.min_action, self.flip_z = float(min_action), float(flip_z)
         self.reset()
 
     def reset(self) -> None:
@@ -399,9 +417,23 @@ class SignEstimator:
             unit = np.maximum(np.abs(s), np.abs(s_prev))
             self._unit = np.where(unit > 0, unit, 1.0)
             self._sign = np.ones(M)
+            self._res2 = np.zeros(M)
             self._n = 0
         u = self._unit
         phi = np.stack([s_prev / u, a_prev] + ([np.ones_like(s)] if self.bias else []), axis=-1)
+        if self.flip_test is not None and self._n >= self.min_updates:
+            th = self._theta
+            pred = th[:, 1] * a_prev
+            surprise = s / u - np.einsum("mi,mi->m", th, phi)
+            seen = surprise + pred  # s_t - alpha_hat s_{t-1} (- c_hat)
+            flip = ((np.abs(a_prev) >= self.min_action) & (np.abs(th[:, 1]) > self.threshold)
+                    & (seen * pred < 0) & (np.abs(seen) >= self.flip_test * np.abs(pred))
+                    & (surprise ** 2 > self.flip_z ** 2 * self._res2))
+            self._res2 = np.where(flip, self._res2, 0.9 * self._res2 + 0.1 * surprise ** 2)
+            if flip.any():
+                self._theta[flip, 1] *= -1.0
+                self._P[flip] = self.p0 * np.eye(self._P.shape[-1])
+                self._sign = np.where(flip, -self._sign, self._sign)
         Pphi = np.einsum("mij,mj->mi", self._P, phi)
         k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
         err = s / u - np.einsum("mi,mi->m", self._theta, phi)

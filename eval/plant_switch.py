@@ -78,6 +78,12 @@ class PlantSwitchConfig:
     sign_aware: bool = True
     """Also run each DDPM variant inside ``eval.adaptive.SignMirrorController`` (rows ``sign-ddpm-h<H>``):
     a plant-blind per-cell sign estimate (RLS with forgetting ``sign_lam``) mirrors its actions."""
+    sign_history: tuple[int, ...] | None = None
+    """History variants that also get a sign-aware row (None: every one of ``history``)."""
+    sign_samples: int | None = None
+    """Samples (median of k) of the sign-aware rows (None: ``ctl``'s)."""
+    sign_flip_test: float | None = None
+    """``SignEstimator(flip_test=...)``: the one-step flip test of the sign-aware rows (None: off)."""
     sign_lam: float = 0.6
     """Forgetting factor of the sign estimator (chosen on the VALIDATION split, 2 plants x 4 episodes: 0.6 and 0.8
     without the bias term, 0.8 and 0.95 with it)."""
@@ -127,11 +133,14 @@ def _model(cfg: PlantSwitchConfig, family: str, history: int, seed: int, log) ->
     tkey = dict(train_kw, data=data.name)
     out = work / "models" / _hash(tkey)
     info = {"family": family, "history": history, "seed": seed, "data": dkey, "train": tkey, "run": str(out)}
-    if not (out / "run.json").exists():
+    run_json = out / "run.json"
+    if not run_json.exists() or not json.loads(run_json.read_text()).get("complete", True):
+        # missing, or left by an interrupted training (run.json "complete": false): train, resuming its checkpoint
         out.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         res = train(TrainConfig(data=str(data), out=str(out), val_every=max(1, cfg.train["steps"] // 3),
-                                checkpoint_every=10**9, progress=False, device="cpu", **train_kw))
+                                checkpoint_every=10**9, progress=False, device="cpu",
+                                resume=(out / "checkpoint").exists(), **train_kw))
         log(f"trained {family} h{history} seed {seed}: {res.step} steps, {time.perf_counter() - t0:.0f} s, "
             f"loss {res.train_loss:.4f}")
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
@@ -188,9 +197,11 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                     ctls = {f"ddpm-h{h}": DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed,
                                                                               **cfg.ctl) for h in cfg.history}
                     if cfg.sign_aware:
+                        sctl = dict(cfg.ctl, samples=cfg.sign_samples or cfg.ctl.get("samples", 1))
+                        sh = cfg.history if cfg.sign_history is None else cfg.sign_history
                         ctls.update({f"sign-ddpm-h{h}": SignMirrorController(
-                            DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed, **cfg.ctl),
-                            SignEstimator(lam=cfg.sign_lam)) for h in cfg.history})
+                            DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed, **sctl),
+                            SignEstimator(lam=cfg.sign_lam, flip_test=cfg.sign_flip_test)) for h in sh})
                     if i == 0:
                         ctls.update(baselines)
                         if cfg.rls_lam is not None:
@@ -276,6 +287,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-sign", action="store_true", help="without the sign-aware DDPM rows")
     p.add_argument("--no-rls", action="store_true", help="without the model-free RLS row")
     p.add_argument("--ctl-steps", type=int, default=None, help="DDIM steps of the DDPM controllers")
+    p.add_argument("--samples", type=int, default=None, help="samples (median of k) of the plain DDPM rows")
+    p.add_argument("--sign-samples", type=int, default=None, help="samples of the sign-aware DDPM rows")
+    p.add_argument("--sign-history", type=int, nargs="+", default=None,
+                   help="history variants with a sign-aware row (default: all of --history)")
+    p.add_argument("--flip-test", type=float, default=None,
+                   help="one-step flip test ratio of the sign estimator (eval.adaptive.SignEstimator)")
+    p.add_argument("--split", choices=("test", "validation"), default="test",
+                   help="held-out plants and episodes: test (seed 2, the table) or validation (seed 1, recipe choice)")
     p.add_argument("--work", default=None, help="folder for training data and models")
     p.add_argument("--render", action="store_true", help="print the README block of --out and exit")
     p.add_argument("--merge", nargs="+", default=None, metavar="PART",
@@ -298,8 +317,17 @@ def config_from_args(args) -> PlantSwitchConfig:
         kw["sign_aware"] = False
     if args.no_rls:
         kw["rls_lam"] = None
-    if args.ctl_steps is not None:
-        kw["ctl"] = dict(_CTL, steps=args.ctl_steps)
+    if args.ctl_steps is not None or args.samples is not None:
+        kw["ctl"] = dict(_CTL, **({"steps": args.ctl_steps} if args.ctl_steps is not None else {}),
+                         **({"samples": args.samples} if args.samples is not None else {}))
+    if args.sign_samples is not None:
+        kw["sign_samples"] = args.sign_samples
+    if args.sign_history is not None:
+        kw["sign_history"] = tuple(args.sign_history)
+    if args.flip_test is not None:
+        kw["sign_flip_test"] = args.flip_test
+    if args.split == "validation":
+        kw["plant_seed"] = kw["episode_seed"] = 1
     if args.seeds is not None:
         kw["train_seeds"] = tuple(args.seeds)
     if args.train_steps is not None:

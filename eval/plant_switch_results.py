@@ -46,7 +46,8 @@ def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, co
     return {
         "section": "plant_switch",
         "protocol": {
-            "split": "TEST (held-out plant seed %d, episode seed %d)" % (cfg.plant_seed, cfg.episode_seed),
+            "split": "%s (held-out plant seed %d, episode seed %d)" % (
+                "TEST" if met["test_split"] else "VALIDATION", cfg.plant_seed, cfg.episode_seed),
             "plants": cfg.plants, "episodes": cfg.episodes, "T": cfg.T, "training_seeds": list(cfg.train_seeds),
             "scenario": cfg.scenario, "switch_at": cfg.switch_at, "switch_share": cfg.switch_share,
             "switch_scale": cfg.switch_scale,
@@ -65,7 +66,11 @@ def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, co
             "eval_protocol": proto.to_dict(),
             "met": met,
             "not_met": [k for k, v in met.items() if not v],
-            "note": ("affordable setting for a 2-core CPU budget: DDIM-10, 1 sample, tiny preset trained "
+            "note": (f"affordable setting for a 2-core CPU budget: DDIM-{cfg.ctl.get('steps', 10)}, "
+                     f"{cfg.ctl.get('samples', 1)} sample(s) per action for the plain DDPM rows, "
+                     f"{getattr(cfg, 'sign_samples', None) or cfg.ctl.get('samples', 1)} (median) for the sign-aware "
+                     f"rows, sign estimator forgetting {cfg.sign_lam}, flip test "
+                     f"{getattr(cfg, 'sign_flip_test', None) or 'off'}; tiny preset trained "
                      f"{cfg.train['steps']} steps on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
         },
         "config": _config_dict(cfg),
@@ -154,7 +159,8 @@ def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
     out = {}
     names = [f"ddpm-h{h}" for h in cfg.history]
     if getattr(cfg, "sign_aware", False):
-        names += [f"sign-ddpm-h{h}" for h in cfg.history]
+        sh = cfg.history if getattr(cfg, "sign_history", None) is None else cfg.sign_history
+        names += [f"sign-ddpm-h{h}" for h in sh]
     if getattr(cfg, "rls_lam", None) is not None:
         names.append("rls")
     for name in [n for n in names if any(n in c["controllers"] for c in cells)]:

@@ -292,6 +292,49 @@ def test_sign_mirror_follows_a_gain_flip_within_three_steps():
     assert np.abs(S0[-1] - sp)[flip].min() > 0.5  # the plain inner does not
 
 
+def test_flip_test_decides_a_gain_flip_from_the_first_output_after_it():
+    """With the one-step flip test the flipped cells' sign is -1 from K + 1 (one step before the forgetting
+    alone, K + 2), no other cell ever leaves +1, and the flipped cells are back at the setpoint one step sooner."""
+    from eval.adaptive import SignEstimator, SignMirrorController
+
+    K = 15
+    S, A, sg, flip, sp = _toy_loop(SignMirrorController(_Inverse(), SignEstimator(flip_test=0.5)), K=K)
+    S0, _, sg0, _, _ = _toy_loop(SignMirrorController(_Inverse()), K=K)
+    moved = flip & (np.abs(A[K]) >= 0.05)  # flipped cells whose action at K carries sign information
+    assert np.all(sg[:K + 1] == 1) and np.all(sg[K + 2:][:, flip] == -1) and np.all(sg[:, ~flip] == 1)
+    assert moved.sum() > 10 and np.all(sg[K + 1][moved] == -1)
+    assert np.all(sg0[K + 1][flip] == 1)  # without the test: one step later
+    err, err0 = np.abs(S - sp)[:, flip], np.abs(S0 - sp)[:, flip]
+    assert err[K + 2].mean() < 0.5 * err0[K + 2].mean()  # s_{K+2}: the test's cells are already heading back
+    assert err[-5:].max() < 0.1
+
+
+def test_flip_test_fires_rarely_on_noisy_positive_cells():
+    """Positive cells under an output disturbance of 1% of the setpoint range, 40 steps x 128 cells x 5 seeds:
+    the sign estimate is wrong in under 1% of the cell-steps, and the flip test adds under a fifth to the
+    forgetting estimator's own wrong share."""
+    from eval.adaptive import SignEstimator
+
+    share = {}
+    for ft in (None, 0.5):
+        wrong = []
+        for seed in range(5):
+            rng = np.random.default_rng(seed)
+            g = rng.uniform(0.5, 2, (2, 8, 8))
+            sp = rng.uniform(-0.5, 0.5, (2, 8, 8))
+            est, inner = SignEstimator(flip_test=ft), _Inverse()
+            s_prev = a_prev = s = np.zeros_like(sp)
+            for t in range(40):
+                est.update(s_prev, a_prev, s)
+                wrong.append(est.sign() != 1)
+                a = inner.act(s_prev, a_prev, s, sp) if t else np.full_like(sp, 0.5)
+                s_prev, a_prev, s = s, a, 0.8 * s + 0.4 * g * a + 0.01 * rng.standard_normal(sp.shape)
+        share[ft] = float(np.mean(wrong))
+    assert share[0.5] < 0.01 and share[0.5] < 1.2 * share[None]
+    with pytest.raises(ValueError, match="flip test"):
+        SignEstimator(flip_test=0)
+
+
 def _Inverse_reset():
     c = _Inverse()
     c.reset = lambda batch=None: None
