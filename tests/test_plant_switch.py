@@ -329,3 +329,37 @@ def test_merge_over_topologies_counts_the_sign_aware_and_rls_rows():
     text = render_plant_switch(out)
     assert "| sign-ddpm-h0 | rls |" in text.split("\n")[2].replace("| family | grid | switch ", "")
     assert "`sign-ddpm-h0`: recovery within 3 steps in 1 of 2 rows" in text
+
+
+def test_study_resumes_a_model_an_interrupted_run_left_incomplete(tmp_path, monkeypatch):
+    """A model folder whose run.json says ``complete: false`` (training killed) is trained again with
+    ``resume=True``, not used; a complete one is used as it is."""
+    import json
+
+    import diffusion.train as dtrain
+    from eval.plant_switch import PlantSwitchConfig, _hash, _model
+
+    cfg = PlantSwitchConfig(work=str(tmp_path))
+    dkey = dict(cfg.data, topology=cfg.train_topology, grid=cfg.N, family="gain", seed=0)
+    data = tmp_path / "data" / f"{_hash(dkey)}.h5"
+    data.parent.mkdir(parents=True)
+    data.write_bytes(b"")  # exists: not generated again
+    out = tmp_path / "models" / _hash(dict(cfg.train, history=0, seed=0, data=data.name))
+    (out / "checkpoint").mkdir(parents=True)
+    (out / "metrics.jsonl").write_text('{"step": 1, "train_loss": 1.0, "seconds": 1.0}\n')
+    calls = []
+
+    class _Res:
+        step, train_loss = cfg.train["steps"], 0.5
+
+    def fake_train(c):
+        calls.append(c)
+        (out / "run.json").write_text(json.dumps({"complete": True}))
+        return _Res()
+
+    monkeypatch.setattr(dtrain, "train", fake_train)
+    (out / "run.json").write_text(json.dumps({"complete": False}))
+    _model(cfg, "gain", 0, 0, log=lambda s: None)
+    assert len(calls) == 1 and calls[0].resume is True and calls[0].steps == cfg.train["steps"]
+    _model(cfg, "gain", 0, 0, log=lambda s: None)
+    assert len(calls) == 1  # complete now: used as it is
