@@ -222,24 +222,25 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
 
 
 def merge_results(parts: list[dict]) -> dict:
-    """One results dict from runs of the same config over disjoint families or topologies (``--families`` /
-    ``--topologies`` split).
+    """One results dict from runs of the same config over disjoint families, topologies or switches
+    (``--families`` / ``--topologies`` / ``--switches`` split).
 
-    Raises ``InputError`` when the parts' configs differ in anything but ``families`` and ``topologies``, or
-    when two parts hold the same (family, topology) pair.
+    Raises ``InputError`` when the parts' configs differ in anything but ``families``, ``topologies`` and
+    ``switches``, or when two parts hold the same (family, topology, switch) row.
     """
     from datagen.errors import InputError
 
     if not parts:
         raise InputError("nothing to merge")
-    split = ("families", "topologies")
+    split = ("families", "topologies", "switches")
     strip = [{k: v for k, v in p["config"].items() if k not in split} for p in parts]
     if any(s != strip[0] for s in strip[1:]):
-        raise InputError("results to merge differ in their config beyond families and topologies")
+        raise InputError("results to merge differ in their config beyond families, topologies and switches")
     pairs = [(c["family"], c["topology"], c["switch"]) for p in parts for c in p["cells"]]
     if len(set(pairs)) != len(pairs):
         raise InputError(f"results to merge overlap in families {[p['config']['families'] for p in parts]} "
-                         f"x topologies {[p['config']['topologies'] for p in parts]}")
+                         f"x topologies {[p['config']['topologies'] for p in parts]} "
+                         f"x switches {[p['config']['switches'] for p in parts]}")
     out = json.loads(json.dumps(parts[0]))
     for key in split:
         out["config"][key] = list(dict.fromkeys(v for p in parts for v in p["config"][key]))
@@ -297,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="held-out plants and episodes: test (seed 2, the table) or validation (seed 1, recipe choice)")
     p.add_argument("--work", default=None, help="folder for training data and models")
     p.add_argument("--render", action="store_true", help="print the README block of --out and exit")
+    p.add_argument("--validation-summary", nargs="+", default=None, metavar="PART",
+                   help="collect VALIDATION-split runs of different recipes into --out and exit")
     p.add_argument("--merge", nargs="+", default=None, metavar="PART",
                    help="merge results JSONs of disjoint --families or --topologies into --out and exit")
     return p
@@ -339,6 +342,13 @@ def _main(argv) -> int:
     args = build_parser().parse_args(argv)
     if args.render:
         print(render_plant_switch(json.loads(Path(args.out).read_text())))
+        return 0
+    if args.validation_summary:
+        from .plant_switch_results import render_plant_switch_validation, validation_summary
+
+        data = validation_summary([json.loads(Path(f).read_text()) for f in args.validation_summary])
+        print(render_plant_switch_validation(data))
+        print(f"wrote {write_results(data, args.out)}")
         return 0
     if args.merge:
         data = merge_results([json.loads(Path(f).read_text()) for f in args.merge])

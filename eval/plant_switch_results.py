@@ -229,3 +229,49 @@ def render_plant_switch(data: dict) -> str:
 
 # --------------------------------------------------------------------------------------------------------
 # command line
+
+
+def validation_summary(parts: list[dict]) -> dict:
+    """One JSON of VALIDATION-split plant-switch runs that differ in their recipe (training steps, samples of
+    the sign-aware rows, flip test): per run its recipe and, per family x grid x switch, every row's median
+    recovery and band-after ratio. Raises ``InputError`` when a part is not on the validation split."""
+    from datagen.errors import InputError
+    from datagen.provenance import package_versions
+
+    runs = []
+    for p in parts:
+        if not p["protocol"]["split"].startswith("VALIDATION"):
+            raise InputError(f"not a validation-split run: {p['protocol']['split']}")
+        c = p["config"]
+        runs.append({
+            "recipe": {"train_steps": c["train"]["steps"], "plain_samples": c["ctl"].get("samples", 1),
+                       "sign_samples": c.get("sign_samples") or c["ctl"].get("samples", 1),
+                       "flip_test": c.get("sign_flip_test"), "sign_lam": c["sign_lam"]},
+            "size": f"{c['plants']} plants x {c['episodes']} episodes, training seeds {c['train_seeds']}",
+            "git_commit": p["provenance"].get("git_commit"),
+            "cells": [{"family": x["family"], "topology": x["topology"], "switch": x["switch"],
+                       "rows": {n: {"median_recovery": v["median_recovery"],
+                                    "band_after_ratio_to_oracle": v["band_after_ratio_to_oracle"]}
+                                for n, v in x["controllers"].items()}} for x in p["cells"]],
+        })
+    return {"section": "plant_switch_validation",
+            "not_test": "VALIDATION numbers (plant seed 1, episode seed 1) for choosing the recipe: not test results",
+            "runs": runs, "provenance": {"versions": package_versions(), "parts": len(parts)}}
+
+
+def render_plant_switch_validation(data: dict) -> str:
+    """Markdown for the README block ``plant_switch_validation``: one row per recipe x family x grid, the
+    sign-aware DDPM's "recovery / band-after ratio" (and the plain DDPM's)."""
+    lines = ["VALIDATION split (plant seed 1, episode seed 1), not test results. Each cell: median recovery steps / "
+             "band reward over the 20 steps after K as a ratio to the oracle.", "",
+             "| training steps | samples (sign rows) | flip test | family | grid | switch | ddpm-h0 | sign-ddpm-h0 | size |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in data["runs"]:
+        rc = r["recipe"]
+        for c in r["cells"]:
+            cells = [c["rows"].get(n) for n in ("ddpm-h0", "sign-ddpm-h0")]
+            vals = ["" if v is None else f"{_rec(v['median_recovery'])} / {v['band_after_ratio_to_oracle']:.2f}"
+                    for v in cells]
+            lines.append(f"| {rc['train_steps']} | {rc['sign_samples']} | {rc['flip_test'] or 'off'} | "
+                         f"`{c['family']}` | {c['topology']} | {c['switch']} | {' | '.join(vals)} | {r['size']} |")
+    return "\n".join(lines)

@@ -55,6 +55,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
     "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch_results:render_plant_switch"),
     "plant_switch_flip": (("data/results/plant_switch_flip.json",), "eval.plant_switch_results:render_plant_switch"),
+    "plant_switch_validation": (("data/results/plant_switch_validation.json",),
+                                "eval.plant_switch_results:render_plant_switch_validation"),
     "distill_closedloop": (("data/results/distill_closedloop.json",), "diffusion.distill_report:render_distill_closedloop"),
     "distill_bench": (("data/bench/bench_student.json",), "diffusion.distill_report:render_distill_bench"),
     "train_variants": (("data/bench/bench_train_variants.json",), "diffusion.distill_report:render_train_variants"),

@@ -263,9 +263,9 @@ def test_merge_results_joins_families_and_recounts_targets():
     from eval.plant_switch import PlantSwitchConfig, merge_results
     from eval.plant_switch_results import _config_dict
 
-    def part(family, rec):
-        cfg = PlantSwitchConfig(families=(family,), history=(0,))
-        cell = {"family": family, "topology": "independent", "switch": "gain-flip",
+    def part(family, rec, switch="gain-flip"):
+        cfg = PlantSwitchConfig(families=(family,), history=(0,), switches=(switch,))
+        cell = {"family": family, "topology": "independent", "switch": switch,
                 "controllers": {"ddpm-h0": _entry(rec, 0.5, 0.5), "pid": _entry(None, 0.1, 0.1),
                                 "oracle": _entry(1.0, 1.0, 1.0)}}
         return {"config": _config_dict(cfg), "cells": [cell], "models": {family: []}, "tunings": {},
@@ -277,6 +277,9 @@ def test_merge_results_joins_families_and_recounts_targets():
     assert out["targets"]["ddpm-h0"]["recovery_within_3"] == 1 and out["targets"]["ddpm-h0"]["cells"] == 2
     with pytest.raises(InputError, match="overlap"):
         merge_results([part("gain", 2.0), part("gain", 2.0)])
+    both = merge_results([part("gain", 2.0), part("gain", 3.0, switch="redraw")])  # a --switches split
+    assert both["config"]["switches"] == ["gain-flip", "redraw"] and len(both["cells"]) == 2
+    assert both["targets"]["ddpm-h0"]["gain_flip_cells"] == 1 and both["targets"]["ddpm-h0"]["recovery_within_3"] == 2
 
 
 class _Constant:
@@ -363,3 +366,28 @@ def test_study_resumes_a_model_an_interrupted_run_left_incomplete(tmp_path, monk
     assert len(calls) == 1 and calls[0].resume is True and calls[0].steps == cfg.train["steps"]
     _model(cfg, "gain", 0, 0, log=lambda s: None)
     assert len(calls) == 1  # complete now: used as it is
+
+
+def test_validation_summary_keeps_each_recipe_and_refuses_test_runs():
+    from datagen.errors import InputError
+    from eval.plant_switch import PlantSwitchConfig
+    from eval.plant_switch_results import _config_dict, render_plant_switch_validation, validation_summary
+
+    def part(steps, ft, split="VALIDATION (held-out plant seed 1, episode seed 1)"):
+        cfg = PlantSwitchConfig(families=("gain",), history=(0,), switches=("gain-flip",), plant_seed=1,
+                                episode_seed=1, sign_flip_test=ft, sign_samples=5,
+                                train=dict(PlantSwitchConfig().train, steps=steps))
+        cell = {"family": "gain", "topology": "independent", "switch": "gain-flip",
+                "controllers": {"ddpm-h0": _entry(None, 0.2, 0.2), "sign-ddpm-h0": _entry(2.0, 0.9, 0.93),
+                                "oracle": _entry(1.0, 1.0, 1.0)}}
+        return {"protocol": {"split": split}, "config": _config_dict(cfg), "cells": [cell],
+                "provenance": {"git_commit": "abc"}}
+
+    data = validation_summary([part(300, None), part(1000, 0.5)])
+    assert [r["recipe"]["train_steps"] for r in data["runs"]] == [300, 1000]
+    assert data["runs"][1]["recipe"]["flip_test"] == 0.5 and data["runs"][1]["recipe"]["sign_samples"] == 5
+    md = render_plant_switch_validation(data)
+    assert "| 300 | 5 | off | `gain` | independent | gain-flip | never / 0.20 | 2 / 0.93 |" in md
+    assert "| 1000 | 5 | 0.5 |" in md and "not test results" in md
+    with pytest.raises(InputError, match="not a validation"):
+        validation_summary([part(300, None, split="TEST (held-out plant seed 2, episode seed 2)")])
