@@ -221,7 +221,12 @@ def render_plant_switch(data: dict) -> str:
             f"{t['gain_flip_cells']} rows, median cell recovered at all in {t.get('gain_flip_recovered', 'n/a')} of "
             f"{t['gain_flip_cells']}.")
     if not data.get("complete", True):
-        lines.append(f"- Incomplete run: {len(cells)} rows finished of the configured ones (the rest not run).")
+        cfg = data.get("config", {})
+        done = {(c["family"], c["topology"], c["switch"]) for c in cells}
+        missing = [f"{f} {t} {k}" for f in cfg.get("families", []) for t in cfg.get("topologies", [])
+                   for k in cfg.get("switches", []) if (f, t, k) not in done]
+        lines.append(f"- Incomplete run: {len(cells)} rows finished; not run (stopped for the CPU budget): "
+                     f"{', '.join(missing) or 'none named in the config'}.")
     if p.get("not_met"):
         lines.append(f"- Protocol not met: {', '.join(p['not_met'])} ({p.get('note', '')}).")
     return "\n".join(lines)

@@ -54,7 +54,6 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_noisy_target_validation": (("data/results/issue12_noisy_target_validation.json",), "eval.render_issue12:render_issue12"),
     "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
     "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch_results:render_plant_switch"),
-    "plant_switch_flip": (("data/results/plant_switch_flip.json",), "eval.plant_switch_results:render_plant_switch"),
     "plant_switch_validation": (("data/results/plant_switch_validation.json",),
                                 "eval.plant_switch_results:render_plant_switch_validation"),
     "distill_closedloop": (("data/results/distill_closedloop.json",), "diffusion.distill_report:render_distill_closedloop"),

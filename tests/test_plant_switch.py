@@ -391,3 +391,17 @@ def test_validation_summary_keeps_each_recipe_and_refuses_test_runs():
     assert "| 1000 | 5 | 0.5 |" in md and "not test results" in md
     with pytest.raises(InputError, match="not a validation"):
         validation_summary([part(300, None, split="TEST (held-out plant seed 2, episode seed 2)")])
+
+
+def test_render_names_the_rows_an_incomplete_run_did_not_reach():
+    from eval.plant_switch import PlantSwitchConfig
+    from eval.plant_switch_results import _config_dict, render_plant_switch
+
+    cfg = PlantSwitchConfig(families=("gain",), topologies=("independent", "diffusion"), switches=("redraw",),
+                            history=(0,))
+    cell = {"family": "gain", "topology": "independent", "switch": "redraw",
+            "controllers": {"ddpm-h0": _entry(1.0, 0.9, 0.9), "oracle": _entry(1.0, 1.0, 1.0)}}
+    data = {"config": _config_dict(cfg), "cells": [cell], "complete": False, "targets": {},
+            "protocol": {"switch_at": 25, "T": 50, "scenario": "constant", "split": "TEST", "plants": 8,
+                         "episodes": 16, "training_seeds": [0, 1, 2]}}
+    assert "not run (stopped for the CPU budget): gain diffusion redraw." in render_plant_switch(data)
