@@ -42,8 +42,8 @@ TOY_APPEND = {"python -m eval bench": "--quick", "bash scripts/demo.sh": "--quic
               "python -m diffusion distill": "--pool 64 --val-windows 16 --batch-size 16 --teacher-samples 1 --teacher-steps 2",
               "python -m eval.plant_switch": "--topologies independent --switches redraw --work runs/readme_check_switch",
               "scripts/random_family.py": "--plants 1 --episodes 2 --work runs/readme_check_random"}
-"""Toy: options added to a command that lacks them (not to a ``--resume``, ``--merge`` or ``--render`` line,
-which takes its settings from what it continues or reads)."""
+"""Toy: options added to a command, each only where the command lacks it (not to a ``--resume``, ``--merge`` or
+``--render`` line, which takes its settings from what it continues or reads)."""
 
 TOY_APPEND_UNLESS = ("--resume", "--merge", "--render")
 
@@ -118,8 +118,11 @@ def toy(command: str) -> str:
                 return f"{opt}{n}" if opt.endswith("=") else f"{opt} {n}"
             code = re.sub(rf"{re.escape(opt)}{'' if opt.endswith('=') else r'[ ]+'}(\d+)\b", size, code)
     for prefix, extra in TOY_APPEND.items():
-        if prefix in code and extra.split()[0] not in code and not any(u in code for u in TOY_APPEND_UNLESS):
-            code = code.rstrip() + " " + extra
+        if prefix not in code or any(u in code for u in TOY_APPEND_UNLESS):
+            continue
+        for group in re.findall(r"--\S+(?:\s+(?!--)\S+)*", extra):  # each option with its values
+            if not re.search(rf"(?<!\S){re.escape(group.split()[0])}(?!\S)", code):
+                code = code.rstrip() + " " + group
     return code.rstrip()
 
 

@@ -152,3 +152,12 @@ def test_printed_tables_show_4_significant_digits_also_inside_lists():
 
     text = format_table([{"topology": "diffusion", "s": 0.05200888400031545, "repeats": [9882.547001985316, 0.5]}])
     assert "0.05201" in text and "[9883, 0.5]" in text and "9882.547" not in text
+
+
+def test_toy_appends_only_the_options_a_command_lacks():
+    """A README command that names ``--switches`` keeps its own; the toy ``--topologies`` / ``--work`` are added."""
+    r = readme_blocks.toy("python -m eval.plant_switch --families gain --switches gain-flip --train-steps 1000 --out a.json")
+    assert "--switches gain-flip" in r and "--switches redraw" not in r
+    assert "--topologies independent" in r and "--work runs/readme_check_switch" in r and "--train-steps 40" in r
+    r = readme_blocks.toy("python -m eval.plant_switch --plants 4 --out a.json")
+    assert r.endswith("--topologies independent --switches redraw --work runs/readme_check_switch")
