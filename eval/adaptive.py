@@ -40,6 +40,26 @@ __all__ = ["ProbeController", "RLSController", "GainEstimator", "FixedGain", "No
 
 
 
+def _rls_init(M: int, d: int, p0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell RLS state for ``d`` unknowns: ``theta`` (M, d) zeros and ``P`` (M, d, d) = ``p0 I``."""
+    return np.zeros((M, d)), np.broadcast_to(p0 * np.eye(d), (M, d, d)).copy()
+
+
+def _rls_step(theta, P, phi, y, lam: float) -> tuple[np.ndarray, np.ndarray]:
+    """One recursive-least-squares update per cell with forgetting ``lam``: regressors ``phi`` (M, d), outputs
+    ``y`` (M,); returns the new ``(theta, P)``."""
+    Pphi = np.einsum("mij,mj->mi", P, phi)
+    k = Pphi / (lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
+    err = y - np.einsum("mi,mi->m", theta, phi)
+    return theta + k * err[:, None], (P - np.einsum("mi,mj->mij", k, Pphi)) / lam
+
+
+def _first_unit(*xs) -> np.ndarray:
+    """Per-cell unit fixed at an episode's first call: the largest ``|x|`` over ``xs``, 1 where all are 0."""
+    unit = np.max(np.abs(np.stack(xs)), axis=0)
+    return np.where(unit > 0, unit, 1.0)
+
+
 def _cells(s_prev, a_prev, s):
     """``(shape, (s_prev, a_prev, s))``: the three channels as flat float64 per-cell vectors, and the shape of ``s``."""
     s = np.asarray(s, np.float64)
@@ -122,13 +142,11 @@ class RLSController:
         sp = np.asarray(setpoint, np.float64).ravel()
         M = s.size
         if self._theta is None or self._theta.shape[0] != M:
-            self._theta = np.zeros((M, 5))
-            self._P = np.broadcast_to(self.p0 * np.eye(5), (M, 5, 5)).copy()
+            self._theta, self._P = _rls_init(M, 5, self.p0)
             self._prev = None
             # unit of each cell's outputs, fixed at the episode's first call: makes the estimate (and so the
             # actions) exactly invariant to the gain's sign and size, which the prior theta = 0 would not be
-            self._unit = np.maximum(np.abs(s), np.maximum(np.abs(s_prev), np.abs(sp)))
-            self._unit = np.where(self._unit > 0, self._unit, 1.0)
+            self._unit = _first_unit(s, s_prev, sp)
             self._scale = np.ones(M)
             self._calls = 0
         s, s_prev, sp = s / self._unit, s_prev / self._unit, sp / self._unit
@@ -136,13 +154,7 @@ class RLSController:
         self._scale = np.maximum(self._scale, np.abs(s))
         if self._prev is not None:
             # the last call's regressor phi_{t-1} = [s_{t-1}, s_{t-2}, a_{t-1}, a_{t-2}, 1] predicts s_t
-            phi = self._prev
-            P = self._P
-            Pphi = np.einsum("mij,mj->mi", P, phi)
-            k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
-            err = s - np.einsum("mi,mi->m", self._theta, phi)
-            self._theta = self._theta + k * err[:, None]
-            self._P = (P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
+            self._theta, self._P = _rls_step(self._theta, self._P, self._prev, s, self.lam)
         th = self._theta
         rest = th[:, 0] * s + th[:, 1] * s_prev + th[:, 3] * a_prev + th[:, 4]
         ok = np.abs(th[:, 2]) > 1e-6 * self._scale
@@ -190,19 +202,13 @@ class GainEstimator:
         self._shape, (s_prev, a_prev, s) = _cells(s_prev, a_prev, s)
         if self._theta is None or self._theta.shape[0] != s.size:
             M = s.size
-            self._theta = np.zeros((M, 4))
-            self._P = np.broadcast_to(self.p0 * np.eye(4), (M, 4, 4)).copy()
-            unit = np.maximum(np.abs(s), np.abs(s_prev))
-            self._unit = np.where(unit > 0, unit, 1.0)
+            self._theta, self._P = _rls_init(M, 4, self.p0)
+            self._unit = _first_unit(s, s_prev)
             self._n = 0
         else:
             u = self._unit
             phi = np.stack([s_prev / u, self._s2 / u, a_prev, self._a2], axis=-1)
-            Pphi = np.einsum("mij,mj->mi", self._P, phi)
-            k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
-            err = s / u - np.einsum("mi,mi->m", self._theta, phi)
-            self._theta = self._theta + k * err[:, None]
-            self._P = (self._P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
+            self._theta, self._P = _rls_step(self._theta, self._P, phi, s / u, self.lam)
             self._n += 1
         self._s2, self._a2 = s_prev, a_prev
 
@@ -411,11 +417,8 @@ class SignEstimator:
         self._shape, (s_prev, a_prev, s) = _cells(s_prev, a_prev, s)
         if self._theta is None or self._theta.shape[0] != s.size:
             M = s.size
-            d = 3 if self.bias else 2
-            self._theta = np.zeros((M, d))
-            self._P = np.broadcast_to(self.p0 * np.eye(d), (M, d, d)).copy()
-            unit = np.maximum(np.abs(s), np.abs(s_prev))
-            self._unit = np.where(unit > 0, unit, 1.0)
+            self._theta, self._P = _rls_init(M, 3 if self.bias else 2, self.p0)
+            self._unit = _first_unit(s, s_prev)
             self._sign = np.ones(M)
             self._res2 = np.zeros(M)
             self._n = 0
@@ -434,11 +437,7 @@ class SignEstimator:
                 self._theta[flip, 1] *= -1.0
                 self._P[flip] = self.p0 * np.eye(self._P.shape[-1])
                 self._sign = np.where(flip, -self._sign, self._sign)
-        Pphi = np.einsum("mij,mj->mi", self._P, phi)
-        k = Pphi / (self.lam + np.einsum("mi,mi->m", phi, Pphi))[:, None]
-        err = s / u - np.einsum("mi,mi->m", self._theta, phi)
-        self._theta = self._theta + k * err[:, None]
-        self._P = (self._P - np.einsum("mi,mj->mij", k, Pphi)) / self.lam
+        self._theta, self._P = _rls_step(self._theta, self._P, phi, s / u, self.lam)
         self._n += 1
         if self._n >= self.min_updates:
             b = self._theta[:, 1]

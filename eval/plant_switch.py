@@ -101,6 +101,16 @@ class PlantSwitchConfig:
     work: str = "runs/plant_switch"
     """Folder for the training data and models (cached by recipe)."""
 
+    @property
+    def sign_variants(self) -> tuple[int, ...]:
+        """History variants with a sign-aware row."""
+        return self.history if self.sign_history is None else self.sign_history
+
+    @property
+    def sign_ctl(self) -> dict:
+        """``from_pretrained`` arguments of the sign-aware rows (``ctl`` with ``sign_samples``)."""
+        return dict(self.ctl, samples=self.sign_samples or self.ctl.get("samples", 1))
+
     def __post_init__(self):
         from datagen.errors import InputError
         from datagen.switching import SWITCHES
@@ -197,11 +207,9 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
                     ctls = {f"ddpm-h{h}": DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed,
                                                                               **cfg.ctl) for h in cfg.history}
                     if cfg.sign_aware:
-                        sctl = dict(cfg.ctl, samples=cfg.sign_samples or cfg.ctl.get("samples", 1))
-                        sh = cfg.history if cfg.sign_history is None else cfg.sign_history
                         ctls.update({f"sign-ddpm-h{h}": SignMirrorController(
-                            DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed, **sctl),
-                            SignEstimator(lam=cfg.sign_lam, flip_test=cfg.sign_flip_test)) for h in sh})
+                            DiffusionController.from_pretrained(str(runs[(h, seed)]), seed=seed, **cfg.sign_ctl),
+                            SignEstimator(lam=cfg.sign_lam, flip_test=cfg.sign_flip_test)) for h in cfg.sign_variants})
                     if i == 0:
                         ctls.update(baselines)
                         if cfg.rls_lam is not None:
@@ -320,9 +328,9 @@ def config_from_args(args) -> PlantSwitchConfig:
         kw["sign_aware"] = False
     if args.no_rls:
         kw["rls_lam"] = None
-    if args.ctl_steps is not None or args.samples is not None:
-        kw["ctl"] = dict(_CTL, **({"steps": args.ctl_steps} if args.ctl_steps is not None else {}),
-                         **({"samples": args.samples} if args.samples is not None else {}))
+    ctl = {k: v for k, v in (("steps", args.ctl_steps), ("samples", args.samples)) if v is not None}
+    if ctl:
+        kw["ctl"] = dict(_CTL, **ctl)
     if args.sign_samples is not None:
         kw["sign_samples"] = args.sign_samples
     if args.sign_history is not None:

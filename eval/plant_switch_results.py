@@ -68,9 +68,9 @@ def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, co
             "not_met": [k for k, v in met.items() if not v],
             "note": (f"affordable setting for a 2-core CPU budget: DDIM-{cfg.ctl.get('steps', 10)}, "
                      f"{cfg.ctl.get('samples', 1)} sample(s) per action for the plain DDPM rows, "
-                     f"{getattr(cfg, 'sign_samples', None) or cfg.ctl.get('samples', 1)} (median) for the sign-aware "
+                     f"{cfg.sign_ctl['samples']} (median) for the sign-aware "
                      f"rows, sign estimator forgetting {cfg.sign_lam}, flip test "
-                     f"{getattr(cfg, 'sign_flip_test', None) or 'off'}; tiny preset trained "
+                     f"{cfg.sign_flip_test or 'off'}; tiny preset trained "
                      f"{cfg.train['steps']} steps on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
         },
         "config": _config_dict(cfg),
@@ -159,8 +159,7 @@ def _targets(cells: list, cfg: PlantSwitchConfig) -> dict:
     out = {}
     names = [f"ddpm-h{h}" for h in cfg.history]
     if getattr(cfg, "sign_aware", False):
-        sh = cfg.history if getattr(cfg, "sign_history", None) is None else cfg.sign_history
-        names += [f"sign-ddpm-h{h}" for h in sh]
+        names += [f"sign-ddpm-h{h}" for h in cfg.sign_variants]
     if getattr(cfg, "rls_lam", None) is not None:
         names.append("rls")
     for name in [n for n in names if any(n in c["controllers"] for c in cells)]:
