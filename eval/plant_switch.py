@@ -76,7 +76,7 @@ class PlantSwitchConfig:
     history: tuple[int, ...] = (0, 2)
     """DDPM variants: history steps (``--history``), 0 = the five channels only."""
     sign_aware: bool = True
-    """Also run each DDPM variant inside ``eval.adaptive.SignMirrorController`` (rows ``sign-ddpm-h<H>``):
+    """Also run each DDPM variant inside ``eval.sign.SignMirrorController`` (rows ``sign-ddpm-h<H>``):
     a plant-blind per-cell sign estimate (RLS with forgetting ``sign_lam``) mirrors its actions."""
     sign_history: tuple[int, ...] | None = None
     """History variants that also get a sign-aware row (None: every one of ``history``)."""
@@ -170,7 +170,8 @@ def run_plant_switch(cfg: PlantSwitchConfig, progress: Callable[[str], None] | N
     """
     from diffusion import DiffusionController
 
-    from .adaptive import RLSController, SignEstimator, SignMirrorController
+    from .adaptive import RLSController
+    from .sign import SignEstimator, SignMirrorController
     from .closedloop import ClosedLoopConfig, heldout_plants
     from .compare import compare
     from .protocol import Protocol
@@ -301,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sign-history", type=int, nargs="+", default=None,
                    help="history variants with a sign-aware row (default: all of --history)")
     p.add_argument("--flip-test", type=float, default=None,
-                   help="one-step flip test ratio of the sign estimator (eval.adaptive.SignEstimator)")
+                   help="one-step flip test ratio of the sign estimator (eval.sign.SignEstimator)")
     p.add_argument("--split", choices=("test", "validation"), default="test",
                    help="held-out plants and episodes: test (seed 2, the table) or validation (seed 1, recipe choice)")
     p.add_argument("--work", default=None, help="folder for training data and models")

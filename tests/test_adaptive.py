@@ -258,7 +258,7 @@ def test_sign_mirror_on_a_positive_plant_gives_the_ddpm_own_actions_exactly(tmp_
     """Positive cells (no flip): the wrapped DDPM (history 2, buffer refilled by the wrapper) acts exactly
     as the DDPM alone on the same closed-loop observations, and the sign estimate never leaves +1."""
     from diffusion import DiffusionController
-    from eval.adaptive import SignMirrorController
+    from eval.sign import SignMirrorController
 
     run = _random_ddpm_run(tmp_path / "h2")
     plain = DiffusionController.from_pretrained(run, steps=3, seed=4)
@@ -277,7 +277,7 @@ def test_sign_mirror_follows_a_gain_flip_within_three_steps():
     """Half the cells flip sign at K = 15: their sign estimate is -1 from K + 2 on (the others stay +1), the
     wrapper's actions there are the negatives of the inner's on mirrored inputs, and they are back at the
     setpoint, where the inner alone runs away."""
-    from eval.adaptive import SignMirrorController
+    from eval.sign import SignMirrorController
 
     K = 15
     S, A, sg, flip, sp = _toy_loop(SignMirrorController(_Inverse()), K=K)
@@ -295,7 +295,7 @@ def test_sign_mirror_follows_a_gain_flip_within_three_steps():
 def test_flip_test_decides_a_gain_flip_from_the_first_output_after_it():
     """With the one-step flip test the flipped cells' sign is -1 from K + 1 (one step before the forgetting
     alone, K + 2), no other cell ever leaves +1, and the flipped cells are back at the setpoint one step sooner."""
-    from eval.adaptive import SignEstimator, SignMirrorController
+    from eval.sign import SignEstimator, SignMirrorController
 
     K = 15
     S, A, sg, flip, sp = _toy_loop(SignMirrorController(_Inverse(), SignEstimator(flip_test=0.5)), K=K)
@@ -313,7 +313,7 @@ def test_flip_test_fires_rarely_on_noisy_positive_cells():
     """Positive cells under an output disturbance of 1% of the setpoint range, 40 steps x 128 cells x 5 seeds:
     the sign estimate is wrong in under 1% of the cell-steps, and the flip test adds under a fifth to the
     forgetting estimator's own wrong share."""
-    from eval.adaptive import SignEstimator
+    from eval.sign import SignEstimator
 
     share = {}
     for ft in (None, 0.5):
@@ -342,7 +342,7 @@ def _Inverse_reset():
 
 
 def test_sign_estimator_is_scale_invariant_and_checks_its_arguments():
-    from eval.adaptive import SignEstimator, SignMirrorController
+    from eval.sign import SignEstimator, SignMirrorController
 
     S, A, sg, flip, sp = _toy_loop(SignMirrorController(_Inverse()), K=15)
     for k in (1e-3, 1e3):
