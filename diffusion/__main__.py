@@ -21,6 +21,7 @@ from datagen.errors import InputError
 
 from .data import TARGETS
 from .presets import PRESETS
+from .run import PREDICTIONS
 from .conditioning import MODES
 
 __all__ = ["main", "build_parser", "add_train_parser", "OneLineParser"]
@@ -34,7 +35,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
                  "val_fraction", "target", "history", "seed", "device", "num_workers", "lr_warmup_steps",
-                 "num_train_timesteps", "beta_schedule", "ema_decay", "grad_clip", "noisy_target_max_ratio",
+                 "num_train_timesteps", "beta_schedule", "prediction", "ema_decay", "grad_clip", "noisy_target_max_ratio",
                  "noisy_target_clean_share",
                  "mixed_precision", "in_memory", "log_every", "threads")
 
@@ -68,6 +69,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--in-memory", choices=("auto", "yes", "no"), help="hold the dataset in memory (default auto)")
     p.add_argument("--num-train-timesteps", type=int, help="DDPM steps (default 1000)")
     p.add_argument("--beta-schedule", help="DDPM beta schedule (default linear)")
+    p.add_argument("--prediction", choices=PREDICTIONS,
+                   help="what the UNet predicts: epsilon (the noise), sample (x0) or v_prediction (default epsilon)")
     p.add_argument("--ema-decay", type=float, help="EMA maximum decay (default 0.9999)")
     p.add_argument("--grad-clip", type=float, help="gradient norm clip (default 1.0; 0 off)")
     p.add_argument("--noisy-target-max-ratio", type=float, help="noisy-target r ~ U(0, this) (default 0.5)")

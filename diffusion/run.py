@@ -49,6 +49,7 @@ __all__ = [
     "load_run",
     "sign_run_json",
     "BETA_SCHEDULES",
+    "PREDICTIONS",
     "replace_dir",
     "recover_dir",
     "trim_metrics",
@@ -57,6 +58,8 @@ __all__ = [
 ]
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "sigmoid")
+PREDICTIONS = ("epsilon", "sample", "v_prediction")
+"""What a UNet may be trained to predict (diffusers' ``prediction_type``): the noise, x0, or v = sqrt(abar) eps - sqrt(1 - abar) x0."""
 """``DDPMScheduler`` beta schedules a run may use."""
 
 CONFIG_FILES = ("unet/config.json", "scheduler/scheduler_config.json")
@@ -311,9 +314,9 @@ def _check_scheduler(run_dir: Path, scheduler) -> None:
     if c.get("beta_schedule") not in BETA_SCHEDULES:
         raise InputError(f"{where}: unknown beta_schedule {c.get('beta_schedule')!r}; schedules are "
                          f"{','.join(BETA_SCHEDULES)}")
-    if c.get("prediction_type", "epsilon") not in ("epsilon", "sample"):
-        raise InputError(f"{where}: prediction_type {c.get('prediction_type')!r}; this toolkit trains epsilon "
-                         f"prediction and distils students that predict the sample (x0)")
+    if c.get("prediction_type", "epsilon") not in PREDICTIONS:
+        raise InputError(f"{where}: prediction_type {c.get('prediction_type')!r}; this toolkit trains and samples "
+                         f"{', '.join(PREDICTIONS)}")
     if not (_finite(c.get("beta_start")) and _finite(c.get("beta_end")) and 0 < c["beta_start"] < c["beta_end"] < 1):
         raise InputError(f"{where}: beta_start {c.get('beta_start')!r}, beta_end {c.get('beta_end')!r} must satisfy "
                          f"0 < beta_start < beta_end < 1")

@@ -70,20 +70,35 @@ class TrainResult:
     threads: int | None = None
 
 
+def prediction_target(scheduler, x0, noise, timesteps):
+    """What the UNet learns to output for ``x_t = sqrt(abar) x0 + sqrt(1 - abar) noise``, by the scheduler's
+    ``prediction_type``: the noise, ``x0``, or ``v = sqrt(abar) noise - sqrt(1 - abar) x0``."""
+    kind = scheduler.config.prediction_type
+    if kind == "epsilon":
+        return noise
+    if kind == "sample":
+        return x0
+    if kind == "v_prediction":
+        return scheduler.get_velocity(x0, noise, timesteps)
+    raise ValueError(f"unknown prediction_type {kind!r}")
+
+
 def diffusion_loss(unet, x0, noise, timesteps, known, mode, scheduler, generator=None, *, max_ratio=0.5,
                    clean_share=0.0):
-    """Training loss of one batch: MSE between ``unet``'s noise prediction and ``noise`` on the loss channels.
+    """Training loss of one batch: MSE between ``unet``'s output and ``prediction_target`` (the noise by
+    default) on the loss channels.
 
     x0, noise: (B, C, N, N) normalised windows and standard normal noise; timesteps (B,) long; known (C,)
     bool. The input is ``conditioning_input`` of the mode; the loss is on ``loss_mask(known, mode)``.
     """
     x_in = conditioning_input(x0, noise, timesteps, known, mode, scheduler, generator, max_ratio=max_ratio,
                               clean_share=clean_share)
-    return masked_mse(unet(x_in, timesteps).sample, noise, loss_mask(known, mode))
+    target = prediction_target(scheduler, x0, noise, timesteps)
+    return masked_mse(unet(x_in, timesteps).sample, target, loss_mask(known, mode))
 
 
 def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
-    """Fixed validation inputs (x_in, t, noise) at random t as in training, drawn once from a generator of
+    """Fixed validation inputs (x_in, t, target) at random t as in training, drawn once from a generator of
     their own, in batches of ``cfg.batch_size``."""
     if data.val is None:
         return []
@@ -95,7 +110,8 @@ def _val_batches(cfg, data: WindowData, mean, std, known, scheduler, device):
     t = torch.randint(0, cfg.num_train_timesteps, (len(x0),), generator=g)
     x_in = conditioning_input(x0, noise, t, known, cfg.mode, scheduler, g, max_ratio=cfg.noisy_target_max_ratio,
                               clean_share=cfg.noisy_target_clean_share)
-    return [tuple(v[i:i + cfg.batch_size].to(device) for v in (x_in, t, noise)) for i in range(0, len(x0), cfg.batch_size)]
+    target = prediction_target(scheduler, x0, noise, t)
+    return [tuple(v[i:i + cfg.batch_size].to(device) for v in (x_in, t, target)) for i in range(0, len(x0), cfg.batch_size)]
 
 
 @dataclass
@@ -193,7 +209,8 @@ def setup(cfg: TrainConfig, stack: contextlib.ExitStack) -> TrainState:
     optimizer = torch.optim.AdamW(unet.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warm = cfg.lr_warmup_steps
     lr_sched = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: min(1.0, (k + 1) / warm) if warm > 0 else 1.0)
-    scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule)
+    scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule,
+                              prediction_type=cfg.prediction)
     unet, optimizer = accelerator.prepare(unet, optimizer)
     ema.to(device)
     gen = torch.Generator(device).manual_seed(rank_seed(cfg.seed, accelerator.process_index))
@@ -246,7 +263,7 @@ def _close(state: TrainState) -> None:
 
 
 def train_step(state: TrainState, batch: torch.Tensor) -> None:
-    """One optimiser step on ``batch`` ((B, C, N, N) raw windows): masked noise MSE, AdamW, clipping, EMA."""
+    """One optimiser step on ``batch`` ((B, C, N, N) raw windows): masked MSE of the prediction, AdamW, clipping, EMA."""
     cfg, device = state.cfg, state.accelerator.device
     x0 = (batch.to(device, non_blocking=True) - state.mean) / state.std
     noise = torch.randn(x0.shape, generator=state.gen, device=device)
@@ -271,8 +288,8 @@ def validate(state: TrainState) -> float | None:
         return None
     state.ema.copy_to(state.ema_unet.parameters())
     total, count = 0.0, 0
-    for x_in, t, noise in state.val:
-        total += float(masked_mse(state.ema_unet(x_in, t).sample, noise, state.lmask)) * len(x_in)
+    for x_in, t, target in state.val:
+        total += float(masked_mse(state.ema_unet(x_in, t).sample, target, state.lmask)) * len(x_in)
         count += len(x_in)
     return total / count
 

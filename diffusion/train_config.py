@@ -20,7 +20,7 @@ from datagen.outputs import check_output_parent
 from .conditioning import MODES
 from .data import TARGETS
 from .presets import PRESETS
-from .run import BETA_SCHEDULES, read_run_json
+from .run import BETA_SCHEDULES, PREDICTIONS, read_run_json
 
 __all__ = ["TrainConfig", "RESUMABLE_CHANGES", "resume_config", "check_resumable", "check_config", "check_out"]
 
@@ -55,6 +55,9 @@ class TrainConfig:
     """DDPMScheduler training steps."""
     beta_schedule: str = "linear"
     """DDPMScheduler beta schedule (``linear``, ``scaled_linear``, ``squaredcos_cap_v2``)."""
+    prediction: str = "epsilon"
+    """What the UNet predicts: ``epsilon`` (the noise, DDPM's eq. 14), ``sample`` (x0 itself) or ``v_prediction``
+    (Salimans & Ho 2022); the run's ``scheduler/`` records it as ``prediction_type`` and the samplers follow it."""
     ema_decay: float = 0.9999
     """EMAModel's maximum decay; its default warm-up (1+k)/(10+k) makes it ~0.99 after 1000 steps."""
     noisy_target_max_ratio: float = 0.5
@@ -175,6 +178,8 @@ def check_config(cfg: TrainConfig) -> None:
         raise InputError(f"lr must be > 0 and <= 1, got {cfg.lr}")
     if cfg.beta_schedule not in BETA_SCHEDULES:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
+    if cfg.prediction not in PREDICTIONS:
+        raise InputError(f"unknown prediction {cfg.prediction!r}; predictions are {','.join(PREDICTIONS)}")
     if not 0 <= cfg.val_fraction < 1:
         raise InputError(f"val-fraction must be in [0, 1), got {cfg.val_fraction}")
     if cfg.threads is not None and cfg.threads < 1:

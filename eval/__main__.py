@@ -48,8 +48,9 @@ def _study(args) -> int:
                       family=args.family, data_runs=args.data_runs, data_plants=args.data_plants,
                       data_steps=args.data_steps, policy=args.policy, data_scenario=args.data_scenario,
                       noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
-                      batch_size=args.batch_size, target=args.target, history=args.history, sampler=args.sampler,
-                      sampler_steps=args.sampler_steps, samples=args.samples, governor=args.governor, tiling=args.tiling,
+                      batch_size=args.batch_size, target=args.target, history=args.history, prediction=args.prediction,
+                      sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples,
+                      governor=args.governor, tiling=args.tiling,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
                       allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice,
                       workers=args.workers)
@@ -93,6 +94,8 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--batch-size", type=int, default=d("batch_size"))
     s.add_argument("--target", default=d("target"))
     s.add_argument("--history", type=int, default=d("history"))
+    s.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=d("prediction"),
+                   help="what the UNet predicts (default epsilon)")
     s.add_argument("--sampler", default=d("sampler"))
     s.add_argument("--sampler-steps", type=int, default=d("sampler_steps"))
     s.add_argument("--samples", type=int, default=d("samples"))

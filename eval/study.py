@@ -84,6 +84,8 @@ class StudyConfig:
     """What channel s_next holds in training (``s_next``: hindsight, ``setpoint``, ``mix``, ``auto``)."""
     history: int = 0
     """Extra history steps."""
+    prediction: str = "epsilon"
+    """What the UNet predicts (``TrainConfig.prediction``): epsilon, sample (x0) or v_prediction."""
     sampler: str = "ddim"
     """Controller sampler."""
     sampler_steps: int = 10
@@ -138,8 +140,11 @@ def _data_recipe(cfg: StudyConfig, seed: int) -> dict:
 
 
 def _train_recipe(cfg: StudyConfig, seed: int) -> dict:
-    return dict(mode=cfg.mode, preset=cfg.preset, steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size,
-                target=cfg.target, history=cfg.history, seed=seed)
+    recipe = dict(mode=cfg.mode, preset=cfg.preset, steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size,
+                  target=cfg.target, history=cfg.history, seed=seed)
+    if cfg.prediction != "epsilon":  # only then: the cache keys of epsilon models stay as they were
+        recipe["prediction"] = cfg.prediction
+    return recipe
 
 
 def _make_model(cfg: StudyConfig, seed: int, log: Callable[[str], None]) -> Path:

@@ -119,7 +119,9 @@ def render_results(doc: dict) -> str:
     else:
         lines.append(f"Recipe: `{cfg['policy']}` policy data ({cfg['data_scenario']} setpoints, noise {cfg['noise']}, "
                      f"{cfg['data_runs']} runs × {cfg['data_steps']} steps on {cfg['data_plants']} plants per training "
-                     f"seed), `{cfg['mode']}` `{cfg['preset']}`, channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
+                     f"seed), `{cfg['mode']}` `{cfg['preset']}`"
+                     + (f" predicting {cfg['prediction']}" if cfg.get("prediction", "epsilon") != "epsilon" else "")
+                     + f", channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
                      f"steps at lr {cfg['lr']:g}, batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
                      f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){', governor' if cfg['governor'] else ''}. "
                      f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")

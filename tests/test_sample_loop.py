@@ -158,3 +158,34 @@ def test_config_and_conditioning_errors():
         resolve_conditioning("trained", "full", known, known)
     with pytest.raises(InputError, match="unknown conditioning"):
         resolve_conditioning("magic", "full", known, known)
+
+
+class _AsPrediction(torch.nn.Module):
+    """The exact noise predictor re-expressed as a network trained for ``kind`` (x0 or v instead of the noise)."""
+
+    def __init__(self, eps_model, scheduler, kind):
+        super().__init__()
+        self.eps_model, self.ac, self.kind = eps_model, scheduler.alphas_cumprod.double(), kind
+        self.dummy = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, x, t):
+        a = self.ac[int(t)]
+        eps = self.eps_model(x, t).sample.double()
+        x0 = (x.double() - (1 - a).sqrt() * eps) / a.sqrt()
+        out = x0 if self.kind == "sample" else a.sqrt() * eps - (1 - a).sqrt() * x0
+        return SimpleNamespace(sample=out.float())
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+@pytest.mark.parametrize("kind", ["sample", "v_prediction"])
+def test_a_network_trained_for_x0_or_v_samples_what_the_noise_predictor_samples(sched, x0, kind, sampler):
+    # The samplers follow the run's prediction_type: the same exact model, parametrised three ways, draws the
+    # same conditional windows (same seed) to float tolerance.
+    eps_model = GaussianEps(sched, COV, KNOWN)
+    other = DDPMScheduler.from_config(sched.config, prediction_type=kind)
+    cfg = SamplerConfig(sampler, steps=10 if sampler == "ddim" else None)
+    run = lambda model, s: sample(model, s, x0, KNOWN, mode="fixed-target", config=cfg, conditioning="trained",
+                                  generator=torch.Generator().manual_seed(2))
+    ref, got = run(eps_model, sched), run(_AsPrediction(eps_model, sched, kind), other)
+    torch.testing.assert_close(got, ref, atol=2e-4, rtol=0)
+    assert float((ref[:, 1] - x0[:, 1]).abs().mean()) > 0.1  # a real sample, not a copy of x0

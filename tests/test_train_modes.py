@@ -143,3 +143,30 @@ def test_noisy_target_trains_the_clean_level_a_fixed_share_of_the_time(batch):
     from diffusion.train import TrainConfig
 
     assert TrainConfig().noisy_target_clean_share == 0.5
+
+
+@pytest.mark.parametrize("kind", ["epsilon", "sample", "v_prediction"])
+def test_the_loss_is_zero_for_the_exact_prediction_of_its_type_and_learns(batch, kind):
+    # A network that outputs exactly what --prediction names has zero loss on the a channel; the tiny UNet
+    # drives the loss of each type down on a fixed batch.
+    x0, noise, t, known, _ = batch
+    sch = DDPMScheduler(num_train_timesteps=1000, prediction_type=kind)
+    abar = sch.alphas_cumprod[t].view(-1, 1, 1, 1)
+    exact = {"epsilon": noise, "sample": x0, "v_prediction": abar.sqrt() * noise - (1 - abar).sqrt() * x0}[kind]
+
+    class Exact(torch.nn.Module):
+        def forward(self, x, tt):
+            return type("Out", (), {"sample": exact})()
+
+    assert diffusion_loss(Exact(), x0, noise, t, known, "fixed-target", sch).item() < 1e-10
+    torch.manual_seed(0)
+    unet = make_unet("tiny", 5, 8)
+    opt = torch.optim.AdamW(unet.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(20):
+        loss = diffusion_loss(unet, x0, noise, t, known, "fixed-target", sch)
+        losses.append(loss.item())
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+    assert losses[-1] < 0.5 * losses[0], losses

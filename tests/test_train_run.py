@@ -238,3 +238,24 @@ def test_run_json_is_complete_only_when_training_ends(tmp_path, data, monkeypatc
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         DiffusionController.from_pretrained(tmp_path / "run")
+
+
+def test_prediction_is_recorded_loaded_and_fixed_on_resume(tmp_path, data, capsys):
+    out = tmp_path / "x0"
+    code = main(["train", "--data", str(data), "--out", str(out), "--steps", "2", "--batch-size", "16",
+                 "--prediction", "sample", "--checkpoint-every", "1", "--no-progress"])
+    assert code == 0
+    assert load_run(out).scheduler.config.prediction_type == "sample"
+    assert json.loads((out / "run.json").read_text())["config"]["prediction"] == "sample"
+    from diffusion import DiffusionController
+
+    ctrl = DiffusionController.from_pretrained(out, steps=2)
+    z = np.zeros((2, 8, 8), np.float32)
+    a = ctrl.act(z, z, z, z + 0.1)
+    assert a.shape == (2, 8, 8) and np.all(np.abs(a) <= 1)
+    capsys.readouterr()
+    code, err = _cli(capsys, "train", "--out", str(out), "--resume", "--steps", "3", "--prediction", "epsilon")
+    assert code == 2 and len(err) == 1 and "prediction='sample'" in err[0], err
+    code, err = _cli(capsys, "train", "--data", str(data), "--out", str(tmp_path / "bad"), "--steps", "2",
+                     "--prediction", "x1", "--no-progress")
+    assert code == 2 and len(err) == 1 and "invalid choice: 'x1'" in err[0], err
