@@ -298,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rls", action="store_true", help="without the model-free RLS row")
     p.add_argument("--ctl-steps", type=int, default=None, help="DDIM steps of the DDPM controllers")
     p.add_argument("--samples", type=int, default=None, help="samples (median of k) of the plain DDPM rows")
+    p.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=None,
+                   help="what the DDPMs' UNet predicts (train --prediction; default epsilon)")
     p.add_argument("--sign-samples", type=int, default=None, help="samples of the sign-aware DDPM rows")
     p.add_argument("--sign-history", type=int, nargs="+", default=None,
                    help="history variants with a sign-aware row (default: all of --history)")
@@ -344,6 +346,8 @@ def config_from_args(args) -> PlantSwitchConfig:
         kw["train_seeds"] = tuple(args.seeds)
     if args.train_steps is not None:
         kw["train"] = dict(kw.get("train", _TRAIN), steps=args.train_steps)
+    if args.prediction not in (None, "epsilon"):  # only then in the recipe: epsilon models keep their cache keys
+        kw["train"] = dict(kw.get("train", _TRAIN), prediction=args.prediction)
     return PlantSwitchConfig(**kw)
 
 

@@ -193,6 +193,19 @@ def _read_model_json(run_dir: Path) -> dict:
     return json.loads(reg.read_text()) if reg.is_file() else read_run_json(Path(run_dir))
 
 
+def _train_time(run_dir: Path, key: str) -> float | None:
+    """Wall or CPU seconds the model's training took (its metrics.jsonl's last line; None when not recorded)."""
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    try:
+        value = json.loads(lines[-1]).get(key) if lines else None
+    except ValueError:
+        return None
+    return float(value) if isinstance(value, (int, float)) else None
+
+
 def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
     rj = _read_model_json(Path(run_dir))
     hit = check_heldout(plants, rj, str(run_dir))
@@ -203,7 +216,9 @@ def _guard(plants, run_dir: Path, allow: bool, log) -> dict:
     if hit:
         log(f"WARNING: held-out plants {hit} are training plants of {run_dir} (--allow-train-data)")
     return {"run_dir": str(run_dir), "training_plants_recorded": has, "overlapping_plants": hit,
-            "seed": rj.get("seed"), "grid": rj.get("grid"),
+            "seed": rj.get("seed"), "grid": rj.get("grid"), "step": rj.get("step"),
+            "train_seconds": _train_time(Path(run_dir), "seconds"),
+            "train_cpu_seconds": _train_time(Path(run_dir), "cpu_seconds"),
             "data": {k: v for k, v in (rj.get("data") or {}).items() if k not in ("val_runs", "train_runs")}}
 
 

@@ -39,6 +39,7 @@ def test_study_json_declares_protocol_provenance_and_cells(toy):
     assert doc["config"]["train_steps"] == 3 and doc["seeds"]["training"] == [0, 1]
     assert doc["complete"] and len(doc["models"]) == 2 and len(doc["heldout_plants"]) == 2
     assert all(m["training_plants_recorded"] and m["overlapping_plants"] == [] for m in doc["models"])
+    assert all(m["step"] == 3 and 0 < m["train_cpu_seconds"] < 600 for m in doc["models"])  # the table states it
     for sc in ("constant", "per-cell"):
         cells = doc["cells"][sc]
         assert list(cells) == ["zero", "bang-bang", "oracle", "ddpm"]

@@ -1,0 +1,92 @@
+"""One table from several VALIDATION-split ``eval study`` JSONs that differ in one recipe choice each.
+
+    from eval.recipe_sweep import render_recipe_sweep
+    print(render_recipe_sweep({"a_validation.json": doc_a, "b_validation.json": doc_b}))
+
+Each study becomes a row: its DDPM column's ratio to the oracle per scenario, with the 95% interval; the recipe
+fields in which it differs from the first study (the base); and its models' training CPU-seconds. Baselines come
+from the first study (they do not depend on the recipe). Refuses studies of other splits, plants or episodes, so
+a sweep is always read on the same validation episodes.
+"""
+
+from __future__ import annotations
+
+from datagen.errors import InputError
+
+__all__ = ["render_recipe_sweep", "RECIPE_FIELDS"]
+
+RECIPE_FIELDS = ("family", "topology", "N", "data_scenario", "noise", "data_runs", "mode", "preset", "train_steps",
+                 "lr", "batch_size", "target", "history", "prediction", "sampler", "sampler_steps", "samples",
+                 "governor")
+"""Study config fields that make a recipe (the others name files or sizes)."""
+
+_SAME = ("split", "n_plants", "episodes", "T", "plant_seed", "episode_seed")
+
+
+def _ddpm_column(doc: dict) -> str:
+    return doc["config"]["name"]
+
+
+def _diff(base: dict, cfg: dict) -> str:
+    out = [f"{k} {cfg.get(k, 'epsilon' if k == 'prediction' else None)}" for k in RECIPE_FIELDS
+           if cfg.get(k, "epsilon" if k == "prediction" else None)
+           != base.get(k, "epsilon" if k == "prediction" else None)]
+    return ", ".join(out) if out else "base"
+
+
+def _train_cpu_s(doc: dict) -> float | None:
+    vals = [m.get("train_cpu_seconds") for m in doc.get("models", [])]
+    vals = [v for v in vals if isinstance(v, (int, float))]
+    return sum(vals) / len(vals) if vals else None
+
+
+def render_recipe_sweep(docs: dict) -> str:
+    """Markdown: one row per study of ``docs`` (path -> study JSON), in the given order."""
+    items = list(docs.items())
+    if not items:
+        raise InputError("a recipe sweep needs at least one study JSON")
+    base_path, base = items[0]
+    proto0 = base["protocol"]
+    for path, doc in items:
+        if doc.get("kind") != "study":
+            raise InputError(f"{path}: not an eval study JSON")
+        p = doc["protocol"]
+        if p.get("split") != "validation":
+            raise InputError(f"{path}: a recipe sweep reads VALIDATION studies only, this one is {p.get('split')!r}")
+        bad = [k for k in _SAME if p.get(k) != proto0.get(k)]
+        if bad:
+            raise InputError(f"{path}: {bad[0]} {p.get(bad[0])!r} differs from {base_path}'s {proto0.get(bad[0])!r}")
+    scenarios = [s for s in proto0["scenarios"] if all(s in d["cells"] for _, d in items)]
+    cfg0 = base["config"]
+    head = (f"{cfg0['topology']} `{cfg0['family']}`, N = {cfg0['N']}, VALIDATION split (plant seed "
+            f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results): ratio of the DDPM's "
+            f"median band reward to the oracle's [95% interval], {proto0['n_plants']} plants x {proto0['episodes']} "
+            f"episodes, T = {proto0['T']}, training seeds {', '.join(map(str, proto0['training_seeds']))}.")
+    lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios) + " | train CPU-s |",
+             "|---" * (len(scenarios) + 2) + "|"]
+    for path, doc in items:
+        cells = doc["cells"]
+        name = _ddpm_column(doc)
+        row = []
+        for s in scenarios:
+            c = cells[s].get(name)
+            if c is None:
+                row.append("n/a")
+                continue
+            lo, hi = c.get("ratio_ci") or (None, None)
+            row.append(f"{c['ratio_to_oracle']:.2f}" + (f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""))
+        cpu = _train_cpu_s(doc)
+        lines.append(f"| {_diff(cfg0, doc['config'])} | " + " | ".join(row) + f" | {cpu:.0f} |" if cpu is not None
+                     else f"| {_diff(cfg0, doc['config'])} | " + " | ".join(row) + " | n/a |")
+    baselines = [b for b in cells_names(base) if b != _ddpm_column(base)]
+    lines.append("")
+    lines.append("Baselines on the same episodes (ratio to the oracle): " + "; ".join(
+        f"{b} " + ", ".join(f"{s} {base['cells'][s][b]['ratio_to_oracle']:.2f}" for s in scenarios)
+        for b in baselines if b != "oracle") + ".")
+    return "\n".join(lines) + "\n"
+
+
+def cells_names(doc: dict) -> list[str]:
+    """Column names of a study's cells (its first scenario's), in order."""
+    first = next(iter(doc["cells"].values()))
+    return list(first)

@@ -1,0 +1,42 @@
+"""The recipe-sweep table (eval.recipe_sweep): one row per validation study, its change from the first, its ratios."""
+
+import copy
+
+import pytest
+
+from datagen.errors import InputError
+from eval.recipe_sweep import render_recipe_sweep
+
+
+def _study(name, ratio, **cfg):
+    proto = dict(split="validation", n_plants=4, episodes=8, T=50, plant_seed=1, episode_seed=1,
+                 training_seeds=[0], scenarios=["zero", "fast"])
+    cell = lambda r: {"ratio_to_oracle": r, "ratio_ci": [r - 0.01, r + 0.01], "median_band_reward": r}
+    base = dict(name=name, topology="independent", family="gain", N=8, train_steps=600, prediction="epsilon")
+    return {"kind": "study", "protocol": proto, "config": dict(base, **cfg),
+            "models": [{"train_cpu_seconds": 70.0}],
+            "cells": {s: {"pid": cell(1.0), "oracle": cell(1.0), name: cell(ratio[i])}
+                      for i, s in enumerate(proto["scenarios"])}}
+
+
+def test_each_study_is_a_row_named_by_its_change_from_the_first():
+    docs = {"a_validation.json": _study("eps", (0.91, 0.5)),
+            "b_validation.json": _study("v", (0.996, 0.74), prediction="v_prediction", train_steps=1500)}
+    text = render_recipe_sweep(docs)
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert rows[0].startswith("| recipe (change from the first row) | zero | fast | train CPU-s |")
+    assert rows[1] == "| base | 0.91 [0.90, 0.92] | 0.50 [0.49, 0.51] | 70 |"
+    assert rows[2].startswith("| train_steps 1500, prediction v_prediction | 1.00 [0.99, 1.01] | 0.74")
+    assert "VALIDATION split" in text and "pid zero 1.00, fast 1.00" in text
+
+
+def test_a_test_split_or_other_episodes_are_refused():
+    a = _study("eps", (0.9, 0.5))
+    b = copy.deepcopy(a)
+    b["protocol"]["split"] = "test"
+    with pytest.raises(InputError, match="VALIDATION studies only"):
+        render_recipe_sweep({"a": a, "b": b})
+    c = copy.deepcopy(a)
+    c["protocol"]["episodes"] = 16
+    with pytest.raises(InputError, match="episodes 16 differs"):
+        render_recipe_sweep({"a": a, "c": c})
