@@ -298,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rls", action="store_true", help="without the model-free RLS row")
     p.add_argument("--ctl-steps", type=int, default=None, help="DDIM steps of the DDPM controllers")
     p.add_argument("--samples", type=int, default=None, help="samples (median of k) of the plain DDPM rows")
+    p.add_argument("--governor", action="store_true",
+                   help="the DDPM rows' reference governor (DiffusionController governor=True; DESIGN §8)")
     p.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=None,
                    help="what the DDPMs' UNet predicts (train --prediction; default epsilon)")
     p.add_argument("--sign-samples", type=int, default=None, help="samples of the sign-aware DDPM rows")
@@ -332,6 +334,8 @@ def config_from_args(args) -> PlantSwitchConfig:
     if args.no_rls:
         kw["rls_lam"] = None
     ctl = {k: v for k, v in (("steps", args.ctl_steps), ("samples", args.samples)) if v is not None}
+    if args.governor:
+        ctl["governor"] = True
     if ctl:
         kw["ctl"] = dict(_CTL, **ctl)
     if args.sign_samples is not None:

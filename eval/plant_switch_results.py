@@ -70,8 +70,12 @@ def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, co
                      f"{cfg.ctl.get('samples', 1)} sample(s) per action for the plain DDPM rows, "
                      f"{cfg.sign_ctl['samples']} (median) for the sign-aware "
                      f"rows, sign estimator forgetting {cfg.sign_lam}, flip test "
-                     f"{cfg.sign_flip_test or 'off'}; tiny preset trained "
-                     f"{cfg.train['steps']} steps on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
+                     f"{cfg.sign_flip_test or 'off'}"
+                     + (", reference governor" if cfg.ctl.get("governor") else "")
+                     + f"; tiny preset trained {cfg.train['steps']} steps"
+                     + (f", predicting {cfg.train['prediction']}" if cfg.train.get("prediction", "epsilon") != "epsilon"
+                        else "")
+                     + f", on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
         },
         "config": _config_dict(cfg),
         "provenance": {"git_commit": commit, "versions": package_versions(),

@@ -3,8 +3,9 @@
     from eval.recipe_sweep import render_recipe_sweep
     print(render_recipe_sweep({"a_validation.json": doc_a, "b_validation.json": doc_b}))
 
-Each study becomes a row: its DDPM column's ratio to the oracle per scenario, with the 95% interval; the recipe
-fields in which it differs from the first study (the base); and its models' training CPU-seconds. Baselines come
+Each study becomes a row: its DDPM column's ratio to the oracle per scenario, with the 95% interval, and their
+mean; the recipe fields in which it differs from the first study (the base); and its models' training
+CPU-seconds. The row with the highest mean ratio is marked chosen (the selection rule of the README's recipes). Baselines come
 from the first study (they do not depend on the recipe). Refuses studies of other splits, plants or episodes, so
 a sweep is always read on the same validation episodes.
 """
@@ -27,10 +28,16 @@ def _ddpm_column(doc: dict) -> str:
     return doc["config"]["name"]
 
 
+def _field(cfg: dict, key: str):
+    return cfg.get(key, "epsilon" if key == "prediction" else None)
+
+
 def _diff(base: dict, cfg: dict) -> str:
-    out = [f"{k} {cfg.get(k, 'epsilon' if k == 'prediction' else None)}" for k in RECIPE_FIELDS
-           if cfg.get(k, "epsilon" if k == "prediction" else None)
-           != base.get(k, "epsilon" if k == "prediction" else None)]
+    out = []
+    for k in RECIPE_FIELDS:
+        v = _field(cfg, k)
+        if v != _field(base, k):
+            out.append(k if v is True else f"no {k}" if v is False else f"{k} {v}")
     return ", ".join(out) if out else "base"
 
 
@@ -62,22 +69,29 @@ def render_recipe_sweep(docs: dict) -> str:
             f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results): ratio of the DDPM's "
             f"median band reward to the oracle's [95% interval], {proto0['n_plants']} plants x {proto0['episodes']} "
             f"episodes, T = {proto0['T']}, training seeds {', '.join(map(str, proto0['training_seeds']))}.")
-    lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios) + " | train CPU-s |",
-             "|---" * (len(scenarios) + 2) + "|"]
+    lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios) + " | mean | train CPU-s |",
+             "|---" * (len(scenarios) + 3) + "|"]
+    rows, means = [], []
     for path, doc in items:
         cells = doc["cells"]
         name = _ddpm_column(doc)
-        row = []
+        row, ratios = [], []
         for s in scenarios:
             c = cells[s].get(name)
             if c is None:
                 row.append("n/a")
                 continue
+            ratios.append(c["ratio_to_oracle"])
             lo, hi = c.get("ratio_ci") or (None, None)
             row.append(f"{c['ratio_to_oracle']:.2f}" + (f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""))
+        means.append(sum(ratios) / len(ratios) if len(ratios) == len(scenarios) else float("-inf"))
         cpu = _train_cpu_s(doc)
-        lines.append(f"| {_diff(cfg0, doc['config'])} | " + " | ".join(row) + f" | {cpu:.0f} |" if cpu is not None
-                     else f"| {_diff(cfg0, doc['config'])} | " + " | ".join(row) + " | n/a |")
+        rows.append((_diff(cfg0, doc["config"]), row, f"{cpu:.0f}" if cpu is not None else "n/a"))
+    best = max(range(len(rows)), key=lambda i: means[i])
+    for i, (what, row, cpu) in enumerate(rows):
+        mean = f"{means[i]:.3f}" if means[i] != float("-inf") else "n/a"
+        what = f"**{what} (chosen)**" if i == best else what
+        lines.append(f"| {what} | " + " | ".join(row) + f" | {mean} | {cpu} |")
     baselines = [b for b in cells_names(base) if b != _ddpm_column(base)]
     lines.append("")
     lines.append("Baselines on the same episodes (ratio to the oracle): " + "; ".join(

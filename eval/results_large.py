@@ -46,6 +46,11 @@ def render_results_large(doc: dict) -> str:
     if grids and grids != [cfg["N"]]:
         lines.append(f"Size: the models were trained on N = {', '.join(map(str, grids))} and control N = {cfg['N']} "
                      f"({how}); PID and LQR are tuned on N = {cfg['N']} training plants.")
+    cpu = [m["train_cpu_seconds"] for m in doc.get("models", []) if isinstance(m.get("train_cpu_seconds"), (int, float))]
+    if cpu:
+        steps = sorted({m.get("step") for m in doc["models"] if m.get("step") is not None})
+        lines.append(f"Training: {', '.join(map(str, steps))} steps per model, {max(cpu) / 60:.1f} CPU-minutes at most "
+                     f"({len(cpu)} model(s), from each run's metrics.jsonl; issue 12's budget: 30 per model).")
     miss = targets(doc)
     n = len(cells)
     say = lambda k: "met" if not miss[k] else f"not met ({', '.join(miss[k])})"  # noqa: E731

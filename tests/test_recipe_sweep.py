@@ -24,9 +24,9 @@ def test_each_study_is_a_row_named_by_its_change_from_the_first():
             "b_validation.json": _study("v", (0.996, 0.74), prediction="v_prediction", train_steps=1500)}
     text = render_recipe_sweep(docs)
     rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln]
-    assert rows[0].startswith("| recipe (change from the first row) | zero | fast | train CPU-s |")
-    assert rows[1] == "| base | 0.91 [0.90, 0.92] | 0.50 [0.49, 0.51] | 70 |"
-    assert rows[2].startswith("| train_steps 1500, prediction v_prediction | 1.00 [0.99, 1.01] | 0.74")
+    assert rows[0].startswith("| recipe (change from the first row) | zero | fast | mean | train CPU-s |")
+    assert rows[1] == "| base | 0.91 [0.90, 0.92] | 0.50 [0.49, 0.51] | 0.705 | 70 |"
+    assert rows[2].startswith("| **train_steps 1500, prediction v_prediction (chosen)** | 1.00 [0.99, 1.01] | 0.74")
     assert "VALIDATION split" in text and "pid zero 1.00, fast 1.00" in text
 
 
