@@ -240,19 +240,26 @@ def render_plant_switch(data: dict) -> str:
 
 
 def validation_summary(parts: list[dict]) -> dict:
-    """One JSON of VALIDATION-split plant-switch runs that differ in their recipe (training steps, samples of
-    the sign-aware rows, flip test): per run its recipe and, per family x grid x switch, every row's median
-    recovery and band-after ratio. Raises ``InputError`` when a part is not on the validation split."""
+    """One JSON of VALIDATION-split plant-switch runs that differ in their recipe (training steps, what the UNet
+    predicts, the governor, samples of the sign-aware rows, flip test): per run its recipe and, per family x grid
+    x switch, every row's median recovery and band-after ratio. A part that is itself a summary contributes its
+    runs unchanged, so a new run can be added to a committed summary. Raises ``InputError`` when a part is not on
+    the validation split."""
     from datagen.errors import InputError
     from datagen.provenance import package_versions
 
     runs = []
     for p in parts:
+        if p.get("section") == "plant_switch_validation":
+            runs.extend(p["runs"])
+            continue
         if not p["protocol"]["split"].startswith("VALIDATION"):
             raise InputError(f"not a validation-split run: {p['protocol']['split']}")
         c = p["config"]
         runs.append({
-            "recipe": {"train_steps": c["train"]["steps"], "plain_samples": c["ctl"].get("samples", 1),
+            "recipe": {"train_steps": c["train"]["steps"], "prediction": c["train"].get("prediction", "epsilon"),
+                       "governor": bool(c["ctl"].get("governor", False)),
+                       "plain_samples": c["ctl"].get("samples", 1),
                        "sign_samples": c.get("sign_samples") or c["ctl"].get("samples", 1),
                        "flip_test": c.get("sign_flip_test"), "sign_lam": c["sign_lam"]},
             "size": f"{c['plants']} plants x {c['episodes']} episodes, training seeds {c['train_seeds']}",
@@ -264,22 +271,32 @@ def validation_summary(parts: list[dict]) -> dict:
         })
     return {"section": "plant_switch_validation",
             "not_test": "VALIDATION numbers (plant seed 1, episode seed 1) for choosing the recipe: not test results",
-            "runs": runs, "provenance": {"versions": package_versions(), "parts": len(parts)}}
+            "runs": runs, "provenance": {"versions": package_versions(), "parts": len(runs)}}
+
+
+def _ddpm_rows(runs: list[dict]) -> list[str]:
+    """The DDPM row names present in any run: plain ``ddpm-h<H>`` first, then ``sign-ddpm-h<H>``, by H."""
+    names = {n for r in runs for c in r["cells"] for n in c["rows"] if n.startswith(("ddpm-", "sign-ddpm-"))}
+    return sorted(names, key=lambda n: (n.startswith("sign-"), int(n.rsplit("-h", 1)[1])))
 
 
 def render_plant_switch_validation(data: dict) -> str:
-    """Markdown for the README block ``plant_switch_validation``: one row per recipe x family x grid, the
-    sign-aware DDPM's "recovery / band-after ratio" (and the plain DDPM's)."""
+    """Markdown for the README block ``plant_switch_validation``: one row per recipe x family x grid, every
+    DDPM row's "recovery / band-after ratio" (plain and sign-aware, per history variant)."""
+    cols = _ddpm_rows(data["runs"])
     lines = ["VALIDATION split (plant seed 1, episode seed 1), not test results. Each cell: median recovery steps / "
-             "band reward over the 20 steps after K as a ratio to the oracle.", "",
-             "| training steps | samples (sign rows) | flip test | family | grid | switch | ddpm-h0 | sign-ddpm-h0 | size |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "band reward over the 20 steps after K as a ratio to the oracle. DDPM: what the UNet predicts "
+             "(ε: epsilon, v: v-prediction) and whether the reference governor is on.", "",
+             "| training steps | DDPM | samples (sign rows) | flip test | family | grid | switch | "
+             + " | ".join(cols) + " | size |",
+             "|---" * (8 + len(cols)) + "|"]
     for r in data["runs"]:
         rc = r["recipe"]
+        ddpm = {"epsilon": "ε", "v_prediction": "v", "sample": "x0"}[rc.get("prediction", "epsilon")]
+        ddpm += ", governor" if rc.get("governor") else ""
         for c in r["cells"]:
-            cells = [c["rows"].get(n) for n in ("ddpm-h0", "sign-ddpm-h0")]
-            vals = ["" if v is None else f"{_rec(v['median_recovery'])} / {v['band_after_ratio_to_oracle']:.2f}"
-                    for v in cells]
-            lines.append(f"| {rc['train_steps']} | {rc['sign_samples']} | {rc['flip_test'] or 'off'} | "
+            vals = ["" if (v := c["rows"].get(n)) is None
+                    else f"{_rec(v['median_recovery'])} / {v['band_after_ratio_to_oracle']:.2f}" for n in cols]
+            lines.append(f"| {rc['train_steps']} | {ddpm} | {rc['sign_samples']} | {rc['flip_test'] or 'off'} | "
                          f"`{c['family']}` | {c['topology']} | {c['switch']} | {' | '.join(vals)} | {r['size']} |")
     return "\n".join(lines)

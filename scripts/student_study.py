@@ -1,6 +1,7 @@
 """Headline study under the protocol with the one-pass distilled student (issues 11 and 13).
 
     nice -n 5 python scripts/student_study.py --seed S        # one training seed: data -> teacher -> student
+    python scripts/student_study.py --seed S --prediction v_prediction --train-steps 600 --work runs/student_v
     python -m eval study --split test --model <student0>,<student1>,<student2> ...   # then the test split
 
 Recipe, declared before this run (the `distill` study's recipe, never tuned on a split): the study's data recipe
@@ -10,6 +11,10 @@ steps at lr 1e-3; student `diffusion distill` of the teacher's median of 5 DDIM-
 windows, 1000 steps at lr 1e-3; beside them the regression baseline of issue 12 (``diffusion.regression``, a per-cell
 MLP of ``a`` from the other channels, same file, 1000 steps at lr 1e-3, ``--target s_next``). Prints the student's
 run folder; the teacher is under ``models/``, the regression baseline under ``regression/seed<S>``.
+
+``--prediction v_prediction --train-steps 600`` makes the teacher the v-prediction recipe of issue 12 (the README's
+headline, chosen on the validation split); the student is distilled from it in the same way. The reference
+governor is a control-time option (``governor=True``), so the same student runs with and without it.
 """
 
 from __future__ import annotations
@@ -26,6 +31,9 @@ def main(argv=None) -> int:
     p.add_argument("--work", type=Path, default=ROOT / "runs" / "student_study")
     p.add_argument("--data-scenario", default="varying",
                    help="setpoint scenario of the training data (a variant of the recipe; the headline: varying)")
+    p.add_argument("--prediction", default="epsilon", choices=("epsilon", "sample", "v_prediction"),
+                   help="what the teacher's UNet predicts")
+    p.add_argument("--train-steps", type=int, default=1000, help="teacher training steps")
     args = p.parse_args(argv)
     import torch
 
@@ -33,8 +41,8 @@ def main(argv=None) -> int:
     from diffusion.distill import DistillConfig, distill
     from eval.study import StudyConfig, _data_recipe, _hash, _make_model
 
-    cfg = StudyConfig(work=str(args.work), train_steps=1000, out=str(args.work / "unused.json"),
-                      data_scenario=args.data_scenario)
+    cfg = StudyConfig(work=str(args.work), train_steps=args.train_steps,
+                      out=str(args.work / "unused.json"), data_scenario=args.data_scenario, prediction=args.prediction)
     teacher = _make_model(cfg, args.seed, print)
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
     student = args.work / "students" / f"seed{args.seed}"

@@ -373,10 +373,10 @@ def test_validation_summary_keeps_each_recipe_and_refuses_test_runs():
     from eval.plant_switch import PlantSwitchConfig
     from eval.plant_switch_results import _config_dict, render_plant_switch_validation, validation_summary
 
-    def part(steps, ft, split="VALIDATION (held-out plant seed 1, episode seed 1)"):
+    def part(steps, ft, split="VALIDATION (held-out plant seed 1, episode seed 1)", **train):
         cfg = PlantSwitchConfig(families=("gain",), history=(0,), switches=("gain-flip",), plant_seed=1,
                                 episode_seed=1, sign_flip_test=ft, sign_samples=5,
-                                train=dict(PlantSwitchConfig().train, steps=steps))
+                                train=dict(PlantSwitchConfig().train, steps=steps, **train))
         cell = {"family": "gain", "topology": "independent", "switch": "gain-flip",
                 "controllers": {"ddpm-h0": _entry(None, 0.2, 0.2), "sign-ddpm-h0": _entry(2.0, 0.9, 0.93),
                                 "oracle": _entry(1.0, 1.0, 1.0)}}
@@ -387,8 +387,14 @@ def test_validation_summary_keeps_each_recipe_and_refuses_test_runs():
     assert [r["recipe"]["train_steps"] for r in data["runs"]] == [300, 1000]
     assert data["runs"][1]["recipe"]["flip_test"] == 0.5 and data["runs"][1]["recipe"]["sign_samples"] == 5
     md = render_plant_switch_validation(data)
-    assert "| 300 | 5 | off | `gain` | independent | gain-flip | never / 0.20 | 2 / 0.93 |" in md
-    assert "| 1000 | 5 | 0.5 |" in md and "not test results" in md
+    assert "| 300 | ε | 5 | off | `gain` | independent | gain-flip | never / 0.20 | 2 / 0.93 |" in md
+    assert "| 1000 | ε | 5 | 0.5 |" in md and "not test results" in md
+    # a committed summary plus a new run of another recipe: the old runs unchanged, the new one after them
+    newer = part(2000, 0.5, prediction="v_prediction")
+    newer["config"]["ctl"]["governor"] = True
+    both = validation_summary([data, newer])
+    assert both["runs"][:2] == data["runs"] and both["runs"][2]["recipe"]["prediction"] == "v_prediction"
+    assert "| 2000 | v, governor | 5 | 0.5 | `gain` |" in render_plant_switch_validation(both)
     with pytest.raises(InputError, match="not a validation"):
         validation_summary([part(300, None, split="TEST (held-out plant seed 2, episode seed 2)")])
 
