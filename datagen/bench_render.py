@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-__all__ = ["render_datagen_scale"]
+__all__ = ["render_datagen_scale", "render_datagen_ceiling"]
 
 
 def render_datagen_scale(data: dict) -> str:
@@ -85,4 +85,32 @@ def render_datagen_scale(data: dict) -> str:
     if loads:
         lines.append(f"- Load average during the timings: {min(loads):.1f}–{max(loads):.1f} on "
                      f"{data.get('cpu_count', '?')} cores (other jobs share the machine).")
+    return "\n".join(lines)
+
+
+def render_datagen_ceiling(data: dict) -> str:
+    """Markdown for the README block ``datagen_ceiling`` (``scripts/datagen_ceiling.py``'s JSON): what each stage
+    of generation reaches alone, as a ratio to python-control, beside what issue 15's 100x would need."""
+    c = data["config"]
+    lines = [f"N = {c['N']}, T = {c['T']}, {c['runs']} runs, median of {c['repeats']} (interleaved), commit "
+             f"`{(data.get('git_commit') or 'unknown')[:10]}`, load average {data['load_average']:.1f} on "
+             f"{data['cores']} cores. Windows/s of each stage alone and its ratio to python-control:", "",
+             "| topology | python-control | writer only | ratio | memory copy only | ratio | simulator only | ratio "
+             "| 100× needs | GB/s needed | writer GB/s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['topology']} | {r['ref_wps']:,.0f} | {r['write_wps']:,.0f} | {r['write_ratio']:.0f}× | "
+                     f"{r['copy_wps']:,.0f} | {r['copy_ratio']:.0f}× | {r['sim_wps']:,.0f} | {r['sim_ratio']:.0f}× | "
+                     f"{r['needed_wps']:,.0f} | {r['needed_gb_per_s']:.2f} | {r['write_gb_per_s']:.2f} |")
+    lines.append("")
+    below = [r["topology"] for r in data["rows"] if 2 * r["write_ratio"] < 100]
+    lines.append(f"- The writer alone, with no simulation, and counting two writers as twice one: below 100× "
+                 f"python-control in {len(below)} of {len(data['rows'])} topologies"
+                 + (f" ({', '.join(below)})" if below else "") + ".")
+    mimo = next((r for r in data["rows"] if "flop_per_window" in r), None)
+    if mimo:
+        lines.append(f"- `mimo`: {mimo['flop_per_window'] / 1e6:.2f} MFLOP per window (dense `A x + B u`, `C x`); "
+                     f"the simulator does {mimo['sim_gflops']:.0f} GFLOP/s, 100× python-control needs "
+                     f"{mimo['needed_gflops']:.0f} GFLOP/s; this machine's float32 GEMM on one thread: "
+                     f"{data['sgemm_gflops_one_thread']:.0f} GFLOP/s.")
     return "\n".join(lines)

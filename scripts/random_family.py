@@ -136,6 +136,8 @@ def main(argv=None) -> int:
                    help="control with a one-pass student distilled for STEPS steps from each DDPM (0: the DDPM)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=600, help="training steps per model")
+    p.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default="epsilon",
+                   help="what the UNet predicts (train --prediction)")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
@@ -158,7 +160,7 @@ def main(argv=None) -> int:
     t_start, c_start = time.perf_counter(), time.process_time()
     settings = {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds, "norm": args.norm,
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
-                "split": args.split, "distill": args.distill}
+                "split": args.split, "distill": args.distill, "prediction": args.prediction}
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -177,10 +179,12 @@ def main(argv=None) -> int:
     log(f"data {train_data}")
     runs = []
     for s in args.seeds:
-        out = work / f"ddpm_{args.norm}_steps{args.steps}_seed{s}"
+        pred = "" if args.prediction == "epsilon" else f"_{args.prediction}"  # epsilon runs keep their names
+        out = work / f"ddpm_{args.norm}_steps{args.steps}{pred}_seed{s}"
         if not (out / "run.json").exists():
             train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**6,
-                              checkpoint_every=10**9, progress=False, device="cpu", **TRAIN))
+                              checkpoint_every=10**9, progress=False, device="cpu", prediction=args.prediction,
+                              **TRAIN))
         if args.distill:
             from diffusion.distill import DistillConfig, distill
 
@@ -229,7 +233,7 @@ def main(argv=None) -> int:
     result = {
         "section": "random_family",
         "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()},
-                    "train": dict(TRAIN, steps=args.steps), "seeds": args.seeds,
+                    "train": dict(TRAIN, steps=args.steps, prediction=args.prediction), "seeds": args.seeds,
                     "normalisation": {"norm": args.norm, "estimator": "eval.adaptive.GainEstimator()",
                                       "controller": ("eval.adaptive.NormalisedController" if args.norm != "none"
                                                      else "eval.adaptive.ProbeController"),
