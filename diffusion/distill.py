@@ -118,6 +118,26 @@ def _label(teacher, windows: torch.Tensor, kmask: torch.Tensor, cfg: DistillConf
     return torch.cat(out) if out else torch.empty(0, *windows.shape[1:])
 
 
+def _with_requests(windows: torch.Tensor, teacher, share: float, seed: int) -> torch.Tensor:
+    """``windows`` (raw units) with the ``s_next`` channel of a seeded ``share`` of them replaced by per-cell
+    requests ``s + U(-1, 1) * step_p95`` (``DistillConfig.requests``)."""
+    if share <= 0 or len(windows) == 0:
+        return windows
+    ch = list(teacher.channels)
+    if "s_next" not in ch or "s" not in ch:
+        raise InputError(f"requests needs a teacher with channels s and s_next, got {','.join(ch)}")
+    lim = teacher.config.get("step_p95")
+    if not lim:
+        raise InputError("requests needs the teacher's step_p95 (run.json), which this teacher lacks")
+    rng = np.random.default_rng([seed, 0xD3])
+    pick = rng.random(len(windows)) < share
+    out = windows.clone()
+    i, j = ch.index("s_next"), ch.index("s")
+    u = torch.from_numpy(rng.uniform(-1.0, 1.0, (int(pick.sum()),) + tuple(windows.shape[2:]))).to(windows.dtype)
+    out[torch.from_numpy(pick), i] = windows[torch.from_numpy(pick), j] + float(lim) * u
+    return out
+
+
 def _pool_windows(data, cfg: DistillConfig) -> tuple[torch.Tensor, torch.Tensor]:
     n = min(cfg.pool, len(data.train))
     perm = np.random.default_rng([cfg.seed, 0xD1]).permutation(len(data.train))
@@ -145,6 +165,8 @@ def _targets(out: Path, teacher, data, kmask, cfg: DistillConfig, resume: bool) 
         return load_file(path), 0.0
     t0 = time.perf_counter()
     train_w, val_w = _pool_windows(data, cfg)
+    train_w = _with_requests(train_w, teacher, cfg.requests, cfg.seed)
+    val_w = _with_requests(val_w, teacher, cfg.requests, cfg.seed + 1)
     gen = torch.Generator(teacher.device).manual_seed(rank_seed(cfg.seed, 0xD2))
     tensors = {
         "train_windows": train_w.contiguous(),

@@ -15,7 +15,7 @@ from .distill_config import DistillConfig, resume_distill_config
 
 __all__ = ["add_parser"]
 
-_FIELDS = ("model", "data", "steps", "teacher_sampler", "teacher_steps", "teacher_samples", "pool", "val_windows",
+_FIELDS = ("model", "data", "steps", "teacher_sampler", "teacher_steps", "teacher_samples", "pool", "val_windows", "requests",
            "batch_size", "lr", "ema_decay", "init", "checkpoint_every", "val_every", "log_every", "val_fraction",
            "seed", "device")
 
@@ -35,6 +35,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--teacher-samples", type=int, help="k: median of k teacher samples (default 5)")
     p.add_argument("--pool", type=int, help="training windows the teacher labels (default 4096)")
     p.add_argument("--val-windows", type=int, help="validation windows the teacher labels (default 256)")
+    p.add_argument("--requests", type=float,
+                   help="share of labelled windows whose s_next is a per-cell request s + U(-1, 1) step_p95 "
+                        "(default 0: the data's own next states)")
     p.add_argument("--batch-size", type=int, help="windows per step (default 64)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
     p.add_argument("--ema-decay", type=float, help="EMA maximum decay (default 0.999)")

@@ -43,6 +43,12 @@ class DistillConfig:
     """Training windows the teacher labels (evenly spaced over a seeded permutation of the training runs' windows)."""
     val_windows: int = 256
     """Validation windows the teacher labels (evenly spaced over the held-out runs)."""
+    requests: float = 0.0
+    """Share of the pool (and of the validation windows) whose known ``s_next`` is replaced by a request
+    ``s_t + U(-1, 1) * step_p95``, drawn independently per cell: the range of next states a controller with the
+    reference governor asks for. Training runs' next states are smooth in space and small steps; per-cell and
+    fast setpoints ask for others, where a student labelled only on training windows has never seen the teacher.
+    0: the training windows as they are."""
     batch_size: int = 64
     lr: float = 1e-4
     weight_decay: float = 1e-2
@@ -74,6 +80,8 @@ def check_distill_config(cfg: DistillConfig) -> None:
     for name in ("val_every", "grad_clip", "weight_decay", "val_windows"):
         if getattr(cfg, name) < 0:
             raise InputError(f"{name.replace('_', '-')} must be >= 0, got {getattr(cfg, name)}")
+    if not 0 <= cfg.requests <= 1:
+        raise InputError(f"requests must be in [0, 1], got {cfg.requests}")
     if not cfg.lr > 0:
         raise InputError(f"lr must be > 0, got {cfg.lr}")
     if not 0 <= cfg.ema_decay <= 1:

@@ -39,6 +39,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.results_large:render_fastdiag"),
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
+    "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),

@@ -12,6 +12,8 @@ windows, 1000 steps at lr 1e-3; beside them the regression baseline of issue 12 
 MLP of ``a`` from the other channels, same file, 1000 steps at lr 1e-3, ``--target s_next``). Prints the student's
 run folder; the teacher is under ``models/``, the regression baseline under ``regression/seed<S>``.
 
+``--requests R`` labels a share R of the pool at per-cell requests in the governor's range
+(``DistillConfig.requests``); its students go to ``students_req<R>/``.
 ``--prediction v_prediction --train-steps 600`` makes the teacher the v-prediction recipe of issue 12 (the README's
 headline, chosen on the validation split); the student is distilled from it in the same way. The reference
 governor is a control-time option (``governor=True``), so the same student runs with and without it.
@@ -34,6 +36,8 @@ def main(argv=None) -> int:
     p.add_argument("--prediction", default="epsilon", choices=("epsilon", "sample", "v_prediction"),
                    help="what the teacher's UNet predicts")
     p.add_argument("--train-steps", type=int, default=1000, help="teacher training steps")
+    p.add_argument("--requests", type=float, default=0.0,
+                   help="distill --requests: share of labelled windows at governor-range per-cell requests")
     args = p.parse_args(argv)
     import torch
 
@@ -45,11 +49,12 @@ def main(argv=None) -> int:
                       out=str(args.work / "unused.json"), data_scenario=args.data_scenario, prediction=args.prediction)
     teacher = _make_model(cfg, args.seed, print)
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
-    student = args.work / "students" / f"seed{args.seed}"
+    student = args.work / ("students" if not args.requests else f"students_req{args.requests:g}") / f"seed{args.seed}"
     if not (student / "run.json").exists():
         student.parent.mkdir(parents=True, exist_ok=True)
         distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
                               teacher_steps=10, teacher_samples=5, seed=args.seed, checkpoint_every=500,
+                              requests=args.requests,
                               val_every=250, progress=False, device="cpu"))
     reg = args.work / "regression" / f"seed{args.seed}"
     if not (reg / "regression.json").exists():

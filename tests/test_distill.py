@@ -97,6 +97,29 @@ def test_resume_equals_an_uninterrupted_distillation(tmp_path, teacher):
     assert steps == [1, 2, 3, 4, 5]
 
 
+def test_requests_relabel_a_share_of_the_pool_at_governor_range_next_states(tmp_path, teacher):
+    model, data = teacher
+    base = dict(model=str(model), data=str(data), steps=1, checkpoint_every=1, **FAST)
+    distill(DistillConfig(out=str(tmp_path / "plain"), **base))
+    distill(DistillConfig(out=str(tmp_path / "req"), requests=0.5, **base))
+    plain = load_file(tmp_path / "plain" / "distill_targets.safetensors")["train_windows"]
+    req = load_file(tmp_path / "req" / "distill_targets.safetensors")["train_windows"]
+    run = load_run(model)
+    i, j = run.channels.index("s_next"), run.channels.index("s")
+    lim = run.config["step_p95"]
+    changed = (req[:, i] != plain[:, i]).flatten(1).any(1)
+    assert 0.3 < changed.float().mean() < 0.7  # about the share asked for
+    others = [c for c in range(len(run.channels)) if c != i]
+    torch.testing.assert_close(req[:, others], plain[:, others], rtol=0, atol=0)  # only s_next moves
+    step = (req[changed, i] - req[changed, j]).abs()
+    assert step.max() <= lim * (1 + 1e-5) and step.mean() > 0.3 * lim  # spread over the governor's range
+    assert json.loads((tmp_path / "req" / "run.json").read_text())["config"]["requests"] == 0.5
+    from datagen.errors import InputError
+
+    with pytest.raises(InputError, match="requests must be in"):
+        distill(DistillConfig(out=str(tmp_path / "bad"), requests=1.5, **base))
+
+
 def _cli(capsys, *argv):
     code = main(list(argv))
     return code, capsys.readouterr().err.strip().splitlines()
