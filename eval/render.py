@@ -40,6 +40,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
+    "results-v-student-N32": (("data/results/study_gain32_v_student.json",),
+                              "eval.results_large:render_results_large"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
@@ -56,10 +58,12 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_noisy_target_validation": (("data/results/issue12_noisy_target_validation.json",), "eval.render_issue12:render_issue12"),
     "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
     "recipe_validation_gain": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
-        "epsilon", "x0", "v", "x0-1500", "x0-k5", "v-datafast", "v-datapercell", "v-mix", "v-gov", "v-gov-h2")),
+        "epsilon", "x0", "v", "x0-1500", "x0-k5", "v-datafast", "v-datapercell", "v-mix", "v-gov", "v-gov-h2",
+        "v-gov-ddim1", "v-gov-ddim2", "v-gov-ddim5")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_first_order": (tuple(f"data/results/recipe_validation/first-order8_{v}_validation.json" for v in (
-        "epsilon-h2", "v-h0", "v-h2", "v-h2-gov", "v-h2-gov-2000", "v-h4-gov")),
+        "epsilon-h2", "v-h0", "v-h2", "v-h2-gov", "v-h2-gov-2000", "v-h4-gov",
+        "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch_results:render_plant_switch"),
     "plant_switch_validation": (("data/results/plant_switch_validation.json",),
