@@ -46,6 +46,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "reference-N8": (("data/eval_reference_N8.json",), "eval.tables:render_reference"),
     "performance": (("data/bench/bench_full.json",), "eval.bench:render_performance"),
     "datagen_scale": (("data/bench/datagen_scale.json",), "datagen.bench_render:render_datagen_scale"),
+    "datagen_ceiling": (("data/bench/datagen_ceiling.json",), "datagen.bench_render:render_datagen_ceiling"),
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
     "random_family_validation": (("data/results/random_family_validation.json",),
                                  "eval.random_family:render_random_family_validation"),
