@@ -8,8 +8,10 @@
 | `tiny` | (32, 64) | 1 | none | 2 | 0.65 M |
 | `small` | (32, 64, 128) | 2 | lowest level | 4 | 3.9 M |
 | `paper` | (32, 32, 64, 64, 128, 128) | 2 | second-lowest level | 32 | 7.1 M |
+| `cell` | (128,): a per-cell MLP, 3 hidden layers of 128 | - | none | 1 | 0.10 M |
 
-``paper`` is the draft's network (the block layout of diffusers' unconditional-training example at a
+``cell`` is not a UNet: ``diffusion.cellnet.CellMLPDenoiser``, 1 x 1 convolutions only, so each cell sees
+only its own channels (for ``independent`` grids; it cannot see a coupling). ``paper`` is the draft's network (the block layout of diffusers' unconditional-training example at a
 quarter of its width). Each down block but the last halves the grid, so N must divide by
 ``2 ** (len(block_out_channels) - 1)``; ``check_grid`` says which preset fits otherwise.
 """
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
-__all__ = ["PRESETS", "downsampling", "check_grid", "make_unet"]
+__all__ = ["PRESETS", "downsampling", "check_grid", "make_unet", "unet_class"]
 
 PRESETS: dict[str, dict] = {
     "tiny": dict(
@@ -39,6 +41,7 @@ PRESETS: dict[str, dict] = {
         down_block_types=("DownBlock2D",) * 4 + ("AttnDownBlock2D", "DownBlock2D"),
         up_block_types=("UpBlock2D", "AttnUpBlock2D") + ("UpBlock2D",) * 4,
     ),
+    "cell": dict(block_out_channels=(128,), hidden=128, layers=3),
 }
 """``UNet2DModel`` keyword arguments of each preset (besides sample_size, in_channels, out_channels)."""
 
@@ -60,8 +63,25 @@ def check_grid(preset: str, grid: int) -> None:
 
 
 def make_unet(preset: str, channels: int, grid: int):
-    """A freshly initialised ``diffusers.UNet2DModel`` (uses torch's global RNG: seed it first)."""
+    """A freshly initialised ``diffusers.UNet2DModel`` (``cell``: ``CellMLPDenoiser``; uses torch's global RNG:
+    seed it first)."""
+    check_grid(preset, grid)
+    if preset == "cell":
+        from .cellnet import CellMLPDenoiser
+
+        return CellMLPDenoiser(sample_size=grid, in_channels=channels, out_channels=channels, **PRESETS[preset])
     from diffusers import UNet2DModel  # imported here: the CLI answers --help and bad input without it
 
-    check_grid(preset, grid)
     return UNet2DModel(sample_size=grid, in_channels=channels, out_channels=channels, **PRESETS[preset])
+
+
+def unet_class(config: dict):
+    """The model class of a saved ``unet/config.json`` (its ``_class_name``): ``UNet2DModel`` or
+    ``CellMLPDenoiser``."""
+    if config.get("_class_name") == "CellMLPDenoiser":
+        from .cellnet import CellMLPDenoiser
+
+        return CellMLPDenoiser
+    from diffusers import UNet2DModel
+
+    return UNet2DModel

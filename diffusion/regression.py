@@ -119,6 +119,8 @@ def train_regression(cfg: RegressionConfig) -> Path:
 
     if cfg.network not in NETWORKS:
         raise InputError(f"unknown network {cfg.network!r}; choose {' or '.join(NETWORKS)}")
+    if cfg.network == "unet" and cfg.preset == "cell":
+        raise InputError("preset cell is not a UNet; for a per-cell regression use --network mlp")
     out = Path(cfg.out)
     if out.exists():
         raise InputError(f"{out} already exists; pick another --out")

@@ -252,10 +252,13 @@ def load_run(run_dir: str | os.PathLike, device: str | torch.device = "cpu") -> 
             raise InputError(f"{run_dir / name}: missing; the run is incomplete")
         if not isinstance(hashes, dict) or hashes.get(name) != _sha256(run_dir / name):
             raise InputError(f"{run_dir / name}: does not match its sha256 in run.json (edited after training)")
-    from diffusers import DDPMScheduler, UNet2DModel
+    from diffusers import DDPMScheduler
+
+    from .presets import unet_class
 
     try:
-        unet = UNet2DModel.from_pretrained(run_dir / "unet", use_safetensors=True)
+        cls = unet_class(json.loads((run_dir / "unet" / "config.json").read_text()))
+        unet = cls.from_pretrained(run_dir / "unet", use_safetensors=True)
         scheduler = DDPMScheduler.from_pretrained(run_dir / "scheduler")
     except (OSError, ValueError, RuntimeError) as exc:
         raise InputError(f"{run_dir}: cannot load the model ({' '.join(str(exc).split())[:200]})") from None

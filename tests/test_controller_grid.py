@@ -71,3 +71,45 @@ def test_tiling_equals_the_model_on_each_tile(run):
     assert not np.allclose(conv.act(*x), big.act(*x))
     with pytest.raises(InputError, match="multiple of 8"):
         big.act(*_inputs(1, 12))
+
+
+def test_cell_preset_acts_cell_by_cell_on_any_grid(tmp_path):
+    """``--preset cell`` (a per-cell MLP denoiser): saved and loaded like a UNet run; each cell's action depends on
+    its own channels only, so the model trained on 8x8 acts on any N and a cell's action does not change when
+    another cell's inputs do."""
+    channels = channel_names(0)
+    torch.manual_seed(0)
+    net = make_unet("cell", len(channels), 8)
+    meta = {"mode": "fixed-target", "channels": list(channels), "known": [c for c in channels if c != "a"],
+            "grid": 8, "preset": "cell", "norm": {"mean": [0.0] * 5, "std": [0.3] * 5}, "target": "s_next",
+            "step_p95": 0.05, "history": 0, "seed": 0, "step": 0, "config": {}, "versions": {}}
+    rd = save_run(tmp_path / "cell", net, DDPMScheduler(num_train_timesteps=100), meta)
+    assert type(load_run(rd).unet).__name__ == "CellMLPDenoiser"
+    ctrl = DiffusionController.from_pretrained(rd, steps=1, grid=None, seed=0)  # DDIM-1: no noise draw after x_T
+    x = _inputs(2, 12)  # N = 12: not a multiple of any UNet preset's down-sampling but 2 and 4
+    a = ctrl.act(*x)
+    assert a.shape == (2, 12, 12) and np.isfinite(a).all() and a.std() > 0
+    y = [v.copy() for v in x]
+    y[2][:, 5, 7] += 0.5  # another state in one cell
+    b = DiffusionController.from_pretrained(rd, steps=1, grid=None, seed=0).act(*y)  # same seed: same noise
+    changed = np.argwhere(np.abs(b - a).max(axis=0) > 0)
+    assert changed.tolist() == [[5, 7]]
+    with pytest.raises(InputError, match="--network mlp"):
+        from diffusion.regression import RegressionConfig, train_regression
+
+        train_regression(RegressionConfig(data=str(tmp_path / "none.h5"), out=str(tmp_path / "r"), preset="cell"))
+
+
+def test_cell_preset_trains_and_resumes_like_a_unet(tmp_path):
+    from _tiny_data import write_tiny_dataset
+    from diffusion.train import TrainConfig, train
+
+    data = write_tiny_dataset(tmp_path / "d.h5", runs=8, steps=12, grid=8, setpoints=True)
+    base = dict(data=str(data), preset="cell", batch_size=16, lr=1e-3, val_every=0, progress=False,
+                checkpoint_every=2, prediction="v_prediction")
+    whole = train(TrainConfig(out=str(tmp_path / "whole"), steps=4, **base))
+    train(TrainConfig(out=str(tmp_path / "part"), steps=2, **base))
+    resumed = train(TrainConfig(out=str(tmp_path / "part"), steps=4, resume=True, **base))
+    assert resumed.step == 4 and resumed.train_loss == pytest.approx(whole.train_loss, rel=1e-5)
+    run = load_run(tmp_path / "part")
+    assert type(run.unet).__name__ == "CellMLPDenoiser" and run.config["preset"] == "cell"

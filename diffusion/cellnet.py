@@ -1,0 +1,57 @@
+"""A per-cell denoiser: the preset ``cell`` (``--preset cell``), for grids whose cells do not see each other.
+
+    from diffusion.presets import make_unet
+    net = make_unet("cell", channels=5, grid=8)      # same call, input and output as a UNet2DModel preset
+    net(x_t, t).sample                                # (B, C, N, N): each cell's prediction from its own channels
+
+Every layer is a 1 x 1 convolution, so cell (i, j)'s output depends only on cell (i, j)'s C channels and the
+timestep: an MLP applied to every cell at once (hidden width ``hidden``, ``layers`` hidden layers, SiLU), with the
+sinusoidal timestep embedding of diffusers' UNets (``Timesteps`` + ``TimestepEmbedding``) added to every hidden
+layer. On an ``independent`` grid this is the right inductive bias: a cell's next state depends on its own
+action only, and a UNet's 3 x 3 kernels learn, from training setpoints that are smooth in space, a dependence
+on the neighbours that does not hold for per-cell or fast setpoints (README, issue 12). It cannot see a
+``diffusion`` grid's coupling; use a UNet preset there.
+
+It is a diffusers ``ModelMixin``/``ConfigMixin``, so ``save_pretrained``/``from_pretrained``, the EMA, the
+samplers and ``DiffusionController`` treat it as they treat ``UNet2DModel``; ``diffusion.run.load_run`` picks the
+class from ``unet/config.json``'s ``_class_name``. ``block_out_channels = (hidden,)`` records that it does not
+down-sample, so it takes any N (``from_pretrained(..., grid=None)``) and its output at N = 32 is exactly its
+output on each 8 x 8 tile.
+"""
+
+from __future__ import annotations
+
+import torch
+from diffusers.configuration_utils import ConfigMixin, register_to_config
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+from diffusers.models.modeling_utils import ModelMixin
+from diffusers.models.unets.unet_2d import UNet2DOutput
+from torch import nn
+
+__all__ = ["CellMLPDenoiser"]
+
+
+class CellMLPDenoiser(ModelMixin, ConfigMixin):
+    """The same MLP on every cell, conditioned on the diffusion timestep (module docstring)."""
+
+    @register_to_config
+    def __init__(self, sample_size: int = 8, in_channels: int = 5, out_channels: int = 5, hidden: int = 128,
+                 layers: int = 3, time_channels: int = 32, block_out_channels: tuple[int, ...] | None = None):
+        super().__init__()
+        self.time_proj = Timesteps(time_channels, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.time_embedding = TimestepEmbedding(time_channels, hidden)
+        self.inp = nn.Conv2d(in_channels, hidden, 1)
+        self.blocks = nn.ModuleList(nn.Conv2d(hidden, hidden, 1) for _ in range(layers - 1))
+        self.temb = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers))
+        self.out = nn.Conv2d(hidden, out_channels, 1)
+        self.act = nn.SiLU()
+
+    def forward(self, sample: torch.Tensor, timestep, return_dict: bool = True):
+        t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep], device=sample.device)
+        t = t.reshape(-1).to(sample.device).expand(sample.shape[0])
+        emb = self.time_embedding(self.time_proj(t).to(sample.dtype))
+        h = self.act(self.inp(sample) + self.temb[0](emb)[:, :, None, None])
+        for conv, proj in zip(self.blocks, self.temb[1:]):
+            h = self.act(conv(h) + proj(emb)[:, :, None, None])
+        out = self.out(h)
+        return UNet2DOutput(sample=out) if return_dict else (out,)
