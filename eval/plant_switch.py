@@ -302,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the DDPM rows' reference governor (DiffusionController governor=True; DESIGN §8)")
     p.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=None,
                    help="what the DDPMs' UNet predicts (train --prediction; default epsilon)")
+    p.add_argument("--preset", default=None, help="network preset of the DDPMs (train --preset; default tiny)")
     p.add_argument("--sign-samples", type=int, default=None, help="samples of the sign-aware DDPM rows")
     p.add_argument("--sign-history", type=int, nargs="+", default=None,
                    help="history variants with a sign-aware row (default: all of --history)")
@@ -352,6 +353,8 @@ def config_from_args(args) -> PlantSwitchConfig:
         kw["train"] = dict(kw.get("train", _TRAIN), steps=args.train_steps)
     if args.prediction not in (None, "epsilon"):  # only then in the recipe: epsilon models keep their cache keys
         kw["train"] = dict(kw.get("train", _TRAIN), prediction=args.prediction)
+    if args.preset is not None:
+        kw["train"] = dict(kw.get("train", _TRAIN), preset=args.preset)
     return PlantSwitchConfig(**kw)
 
 

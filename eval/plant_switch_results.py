@@ -72,7 +72,7 @@ def _assemble(cfg, proto, models, tunings, cells, t_start, cpu_start, commit, co
                      f"rows, sign estimator forgetting {cfg.sign_lam}, flip test "
                      f"{cfg.sign_flip_test or 'off'}"
                      + (", reference governor" if cfg.ctl.get("governor") else "")
-                     + f"; tiny preset trained {cfg.train['steps']} steps"
+                     + f"; {cfg.train.get('preset', 'tiny')} preset trained {cfg.train['steps']} steps"
                      + (f", predicting {cfg.train['prediction']}" if cfg.train.get("prediction", "epsilon") != "epsilon"
                         else "")
                      + f", on {cfg.train_topology} {cfg.N}x{cfg.N} data"),
@@ -258,6 +258,7 @@ def validation_summary(parts: list[dict]) -> dict:
         c = p["config"]
         runs.append({
             "recipe": {"train_steps": c["train"]["steps"], "prediction": c["train"].get("prediction", "epsilon"),
+                       "preset": c["train"].get("preset", "tiny"),
                        "governor": bool(c["ctl"].get("governor", False)),
                        "plain_samples": c["ctl"].get("samples", 1),
                        "sign_samples": c.get("sign_samples") or c["ctl"].get("samples", 1),
@@ -294,6 +295,7 @@ def render_plant_switch_validation(data: dict) -> str:
         rc = r["recipe"]
         ddpm = {"epsilon": "ε", "v_prediction": "v", "sample": "x0"}[rc.get("prediction", "epsilon")]
         ddpm += ", governor" if rc.get("governor") else ""
+        ddpm += f", {rc['preset']}" if rc.get("preset", "tiny") != "tiny" else ""
         for c in r["cells"]:
             vals = ["" if (v := c["rows"].get(n)) is None
                     else f"{_rec(v['median_recovery'])} / {v['band_after_ratio_to_oracle']:.2f}" for n in cols]

@@ -60,11 +60,12 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "issue12_full_mode": (("data/results/issue12_full_mode.json",), "eval.render_issue12:render_issue12_full_mode"),
     "recipe_validation_gain": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "epsilon", "x0", "v", "x0-1500", "x0-k5", "v-datafast", "v-datapercell", "v-mix", "v-gov", "v-gov-h2",
-        "v-gov-ddim1", "v-gov-ddim2", "v-gov-ddim5")),
+        "v-gov-ddim1", "v-gov-ddim2", "v-gov-ddim5", "v-gov-cell", "v-cell", "v-gov-cell-2000", "v-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_first_order": (tuple(f"data/results/recipe_validation/first-order8_{v}_validation.json" for v in (
         "epsilon-h2", "v-h0", "v-h2", "v-h2-gov", "v-h2-gov-2000", "v-h4-gov",
-        "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5")),
+        "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5", "v-h2-gov-2000-cell",
+        "v-h2-2000-cell")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch_results:render_plant_switch"),
     "plant_switch_validation": (("data/results/plant_switch_validation.json",),

@@ -138,6 +138,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=600, help="training steps per model")
     p.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default="epsilon",
                    help="what the UNet predicts (train --prediction)")
+    p.add_argument("--preset", default="tiny", help="network preset (train --preset; cell: the per-cell denoiser)")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
@@ -160,7 +161,8 @@ def main(argv=None) -> int:
     t_start, c_start = time.perf_counter(), time.process_time()
     settings = {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds, "norm": args.norm,
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
-                "split": args.split, "distill": args.distill, "prediction": args.prediction}
+                "split": args.split, "distill": args.distill, "prediction": args.prediction,
+                "preset": args.preset}
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -180,11 +182,12 @@ def main(argv=None) -> int:
     runs = []
     for s in args.seeds:
         pred = "" if args.prediction == "epsilon" else f"_{args.prediction}"  # epsilon runs keep their names
+        pred += "" if args.preset == "tiny" else f"_{args.preset}"
         out = work / f"ddpm_{args.norm}_steps{args.steps}{pred}_seed{s}"
         if not (out / "run.json").exists():
             train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**6,
                               checkpoint_every=10**9, progress=False, device="cpu", prediction=args.prediction,
-                              **TRAIN))
+                              **dict(TRAIN, preset=args.preset)))
         if args.distill:
             from diffusion.distill import DistillConfig, distill
 
@@ -233,7 +236,7 @@ def main(argv=None) -> int:
     result = {
         "section": "random_family",
         "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()},
-                    "train": dict(TRAIN, steps=args.steps, prediction=args.prediction), "seeds": args.seeds,
+                    "train": dict(TRAIN, steps=args.steps, prediction=args.prediction, preset=args.preset), "seeds": args.seeds,
                     "normalisation": {"norm": args.norm, "estimator": "eval.adaptive.GainEstimator()",
                                       "controller": ("eval.adaptive.NormalisedController" if args.norm != "none"
                                                      else "eval.adaptive.ProbeController"),
@@ -255,7 +258,7 @@ def main(argv=None) -> int:
                    + ([f"{args.plants} held-out plants x {args.episodes} episodes, T = 50"] if not short else [])
                    + ([f"{len(args.seeds)} training seeds of the DDPM (baselines are deterministic: one run)"]
                       if len(args.seeds) >= 3 else []),
-            "not_met": short + ["tiny preset, short training: an affordable setting, not a tuned one"],
+            "not_met": short + [f"{args.preset} preset, short training: an affordable setting, not a tuned one"],
         },
         "scenarios": scen,
         "seconds": time.perf_counter() - t_start,

@@ -3,8 +3,8 @@
 # each changing one or two recipe fields from the base (the README's earlier recipe: tiny fixed-target, hindsight
 # s_next, 600 steps at lr 1e-3, DDIM-10, one sample), then README block `recipe_validation_<family>`.
 #
-#   bash scripts/recipe_sweep.sh gain          # independent gain, N = 8: 13 variants (about 30 CPU-minutes)
-#   bash scripts/recipe_sweep.sh first-order   # independent first-order, N = 8: 9 variants (about 25 CPU-minutes)
+#   bash scripts/recipe_sweep.sh gain          # independent gain, N = 8: 17 variants (about 35 CPU-minutes)
+#   bash scripts/recipe_sweep.sh first-order   # independent first-order, N = 8: 11 variants (about 30 CPU-minutes)
 #   WORK=runs/pred_work bash scripts/recipe_sweep.sh gain    # the cache of data and models (default runs/recipe_sweep)
 #
 # Writes data/results/recipe_validation/<family>8_<variant>_validation.json; models are cached by recipe in $WORK,
@@ -35,6 +35,10 @@ if [[ "$FAMILY" == gain ]]; then
   run v-gov --prediction v_prediction --governor
   run v-gov-h2 --prediction v_prediction --governor --history 2
   for k in 1 2 5; do run v-gov-ddim$k --prediction v_prediction --governor --sampler-steps $k; done
+  run v-gov-cell --prediction v_prediction --governor --preset cell
+  run v-cell --prediction v_prediction --preset cell
+  run v-gov-cell-2000 --prediction v_prediction --governor --preset cell --train-steps 2000
+  run v-cell-2000 --prediction v_prediction --preset cell --train-steps 2000
 elif [[ "$FAMILY" == first-order ]]; then
   run epsilon-h2 --history 2
   run v-h0 --prediction v_prediction
@@ -43,6 +47,8 @@ elif [[ "$FAMILY" == first-order ]]; then
   run v-h2-gov-2000 --prediction v_prediction --history 2 --governor --train-steps 2000
   run v-h4-gov --prediction v_prediction --history 4 --governor
   for k in 1 2 5; do run v-h2-gov-2000-ddim$k --prediction v_prediction --history 2 --governor --train-steps 2000 --sampler-steps $k; done
+  run v-h2-gov-2000-cell --prediction v_prediction --history 2 --governor --train-steps 2000 --preset cell
+  run v-h2-2000-cell --prediction v_prediction --history 2 --train-steps 2000 --preset cell
 else
   echo "unknown family $FAMILY (gain or first-order)" >&2; exit 2
 fi
