@@ -33,11 +33,15 @@ def _field(cfg: dict, key: str):
 
 
 def _diff(base: dict, cfg: dict) -> str:
+    """The recipe fields in which ``cfg`` differs from ``base``; for studies of given models (``--model``), whose
+    recipe is in the models, not the config, the column name."""
     out = []
     for k in RECIPE_FIELDS:
         v = _field(cfg, k)
         if v != _field(base, k):
             out.append(k if v is True else f"no {k}" if v is False else f"{k} {v}")
+    if not out and cfg.get("models") and cfg.get("models") != base.get("models"):
+        return f"`{cfg['name']}`"
     return ", ".join(out) if out else "base"
 
 
@@ -93,10 +97,12 @@ def render_recipe_sweep(docs: dict) -> str:
         what = f"**{what} (chosen)**" if i == best else what
         lines.append(f"| {what} | " + " | ".join(row) + f" | {mean} | {cpu} |")
     baselines = [b for b in cells_names(base) if b != _ddpm_column(base)]
-    lines.append("")
-    lines.append("Baselines on the same episodes (ratio to the oracle): " + "; ".join(
-        f"{b} " + ", ".join(f"{s} {base['cells'][s][b]['ratio_to_oracle']:.2f}" for s in scenarios)
-        for b in baselines if b != "oracle") + ".")
+    shown = [b for b in baselines if b != "oracle"]
+    if shown:
+        lines.append("")
+        lines.append("Baselines on the same episodes (ratio to the oracle): " + "; ".join(
+            f"{b} " + ", ".join(f"{s} {base['cells'][s][b]['ratio_to_oracle']:.2f}" for s in scenarios)
+            for b in shown) + ".")
     return "\n".join(lines) + "\n"
 
 

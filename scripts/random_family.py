@@ -138,6 +138,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=600, help="training steps per model")
     p.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default="epsilon",
                    help="what the UNet predicts (train --prediction)")
+    p.add_argument("--history", type=int, default=2, help="history steps of the model (train --history)")
     p.add_argument("--preset", default="tiny", help="network preset (train --preset; cell: the per-cell denoiser)")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
@@ -146,6 +147,7 @@ def main(argv=None) -> int:
 
     import torch
 
+    TRAIN["history"] = args.history  # noqa: F841 (module-level recipe of this run)
     from datagen.generate import GenerateConfig, generate
     from datagen.outputs import atomic_path
     from datagen.provenance import provenance
@@ -183,6 +185,7 @@ def main(argv=None) -> int:
     for s in args.seeds:
         pred = "" if args.prediction == "epsilon" else f"_{args.prediction}"  # epsilon runs keep their names
         pred += "" if args.preset == "tiny" else f"_{args.preset}"
+        pred += "" if args.history == 2 else f"_h{args.history}"
         out = work / f"ddpm_{args.norm}_steps{args.steps}{pred}_seed{s}"
         if not (out / "run.json").exists():
             train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**6,
