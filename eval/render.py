@@ -74,6 +74,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
         "v-h2-2000-cell")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "plant_switch": (("data/results/plant_switch.json",), "eval.plant_switch_results:render_plant_switch"),
+    "plant_switch_cell": (("data/results/plant_switch_cell.json",), "eval.plant_switch_results:render_plant_switch"),
     "plant_switch_validation": (("data/results/plant_switch_validation.json",),
                                 "eval.plant_switch_results:render_plant_switch_validation"),
     "distill_closedloop": (("data/results/distill_closedloop.json",), "diffusion.distill_report:render_distill_closedloop"),
