@@ -47,7 +47,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--data", help="dataset file (HDF5 schema 1 or 2)")
     p.add_argument("--out", required=True, help="run directory to write (e.g. runs/x)")
     p.add_argument("--mode", choices=MODES, help="training mode (default fixed-target)")
-    p.add_argument("--preset", choices=tuple(PRESETS), help="UNet preset (default tiny)")
+    p.add_argument("--preset", choices=tuple(PRESETS),
+                   help="network preset (default tiny; cell: a per-cell MLP denoiser, not a UNet)")
     p.add_argument("--steps", type=int, help="optimiser steps in total (default 1000)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--overwrite", action="store_true",

@@ -8,9 +8,9 @@ Every layer is a 1 x 1 convolution, so cell (i, j)'s output depends only on cell
 timestep: an MLP applied to every cell at once (hidden width ``hidden``, ``layers`` hidden layers, SiLU), with the
 sinusoidal timestep embedding of diffusers' UNets (``Timesteps`` + ``TimestepEmbedding``) added to every hidden
 layer. On an ``independent`` grid this is the right inductive bias: a cell's next state depends on its own
-action only, and a UNet's 3 x 3 kernels learn, from training setpoints that are smooth in space, a dependence
-on the neighbours that does not hold for per-cell or fast setpoints (README, issue 12). It cannot see a
-``diffusion`` grid's coupling; use a UNet preset there.
+action only. On held-out plants it closes the gap between the UNet DDPM and a per-cell regression MLP, most of
+all for per-cell and fast setpoints (README, issue 12). It cannot see a ``diffusion`` grid's coupling; use a
+UNet preset there.
 
 It is a diffusers ``ModelMixin``/``ConfigMixin``, so ``save_pretrained``/``from_pretrained``, the EMA, the
 samplers and ``DiffusionController`` treat it as they treat ``UNet2DModel``; ``diffusion.run.load_run`` picks the

@@ -8,7 +8,7 @@
 | `tiny` | (32, 64) | 1 | none | 2 | 0.65 M |
 | `small` | (32, 64, 128) | 2 | lowest level | 4 | 3.9 M |
 | `paper` | (32, 32, 64, 64, 128, 128) | 2 | second-lowest level | 32 | 7.1 M |
-| `cell` | (128,): a per-cell MLP, 3 hidden layers of 128 | - | none | 1 | 0.10 M |
+| `cell` | (128,): per-cell MLP | 3 hidden | none | 1 | 0.10 M |
 
 ``cell`` is not a UNet: ``diffusion.cellnet.CellMLPDenoiser``, 1 x 1 convolutions only, so each cell sees
 only its own channels (for ``independent`` grids; it cannot see a coupling). ``paper`` is the draft's network (the block layout of diffusers' unconditional-training example at a
