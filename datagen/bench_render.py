@@ -96,17 +96,28 @@ def render_datagen_ceiling(data: dict) -> str:
              f"`{(data.get('git_commit') or 'unknown')[:10]}`, load average {data['load_average']:.1f} on "
              f"{data['cores']} cores. Windows/s of each stage alone and its ratio to python-control:", "",
              "| topology | python-control | writer only | ratio | memory copy only | ratio | simulator only | ratio "
-             "| 100× needs | GB/s needed | writer GB/s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| 100× needs | GB/s needed | writer GB/s | 2-core bound |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def bound(r):  # two cores busy all the time, each window's simulation and writing done once, nothing else
+        return data["cores"] / (1 / r["sim_wps"] + 1 / r["write_wps"]) / r["ref_wps"]
+
     for r in data["rows"]:
         lines.append(f"| {r['topology']} | {r['ref_wps']:,.0f} | {r['write_wps']:,.0f} | {r['write_ratio']:.0f}× | "
                      f"{r['copy_wps']:,.0f} | {r['copy_ratio']:.0f}× | {r['sim_wps']:,.0f} | {r['sim_ratio']:.0f}× | "
-                     f"{r['needed_wps']:,.0f} | {r['needed_gb_per_s']:.2f} | {r['write_gb_per_s']:.2f} |")
+                     f"{r['needed_wps']:,.0f} | {r['needed_gb_per_s']:.2f} | {r['write_gb_per_s']:.2f} | "
+                     f"{bound(r):.0f}× |")
     lines.append("")
-    below = [r["topology"] for r in data["rows"] if 2 * r["write_ratio"] < 100]
-    lines.append(f"- The writer alone, with no simulation, and counting two writers as twice one: below 100× "
-                 f"python-control in {len(below)} of {len(data['rows'])} topologies"
+    below = [r["topology"] for r in data["rows"] if data["cores"] * r["write_ratio"] < 100]
+    lines.append(f"- The writer alone, with no simulation, and counting {data['cores']} writers as {data['cores']} "
+                 f"times one: below 100× python-control in {len(below)} of {len(data['rows'])} topologies"
                  + (f" ({', '.join(below)})" if below else "") + ".")
+    capped = [r["topology"] for r in data["rows"] if bound(r) < 100]
+    lines.append(f"- 2-core bound: {data['cores']} cores doing nothing but each window's simulation and writing "
+                 f"(their CPU costs measured alone, added): {data['cores']} / (1/simulator + 1/writer), as a ratio "
+                 f"to python-control. Below 100× in {len(capped)} of {len(data['rows'])} topologies"
+                 + (f" ({', '.join(capped)})" if capped else "") + ": with this simulator and writer the target "
+                 "cannot be reached on this machine, however the work is split.")
     mimo = next((r for r in data["rows"] if "flop_per_window" in r), None)
     if mimo:
         lines.append(f"- `mimo`: {mimo['flop_per_window'] / 1e6:.2f} MFLOP per window (dense `A x + B u`, `C x`); "
