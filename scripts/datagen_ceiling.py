@@ -35,25 +35,17 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _median(fn, repeats: int) -> float:
-    fn()  # warm-up
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
-
-
 def _sgemm_gflops(repeats: int) -> float:
     import numpy as np
 
+    from datagen.bench import _median_time
     from datagen.threads import one_blas_thread
 
     rng = np.random.default_rng(0)
     a, b = (rng.standard_normal((1024, 1024)).astype(np.float32) for _ in range(2))
     with one_blas_thread():
-        s = _median(lambda: a @ b, repeats)
+        a @ b  # warm-up
+        s = _median_time(lambda: a @ b, repeats + 1)
     return 2 * 1024 ** 3 / s / 1e9
 
 
@@ -63,6 +55,7 @@ def measure(repeats: int = 5, runs: int = 600, N: int = 32, T: int = 100) -> dic
     import control
     import numpy as np
 
+    from datagen.bench import _median_time
     from datagen.generate import GenerateConfig, shard_size
     from datagen.layout import shard_target, write_shard
     from datagen.plant import make_plant
@@ -99,13 +92,22 @@ def measure(repeats: int = 5, runs: int = 600, N: int = 32, T: int = 100) -> dic
                              np.zeros((N * N, N * N)), plant.dt)
             timepts = np.arange(T + 1) * plant.dt
             u = np.concatenate([acts[0].reshape(T, -1), np.zeros((1, N * N))]).T.astype(float)
-            write_s, copy_s, ref_s, sim_s = [], [], [], []
-            for _ in range(repeats):  # interleaved
-                write_s.append(_median(lambda: write_shard(target, 0, shard, cfgd), 1))
-                copy_s.append(_median(copy, 1))
-                ref_s.append(_median(lambda: control.forced_response(ref, timepts, u, x0[0]), 1))
-                with one_blas_thread():
-                    sim_s.append(_median(lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32), 1))
+            stages = {"write": lambda: write_shard(target, 0, shard, cfgd), "copy": copy,
+                      "ref": lambda: control.forced_response(ref, timepts, u, x0[0]),
+                      "sim": lambda: rollout(plant, x0, T, actions=acts, dtype=np.float32)}
+            times = {k: [] for k in stages}
+            with one_blas_thread():  # the toolkit's own stages run so; python-control keeps the user's default
+                for fn in (stages["write"], stages["copy"], stages["sim"]):
+                    fn()  # warm-up, once per stage
+            stages["ref"]()
+            for _ in range(repeats):  # interleaved, one timing of each stage per repeat
+                for k, fn in stages.items():
+                    if k == "ref":
+                        times[k].append(_median_time(fn, 1))
+                    else:
+                        with one_blas_thread():
+                            times[k].append(_median_time(fn, 1))
+            write_s, copy_s, ref_s, sim_s = times["write"], times["copy"], times["ref"], times["sim"]
             row = {"topology": topology, "n_x": int(plant.n_x), "bytes_per_window": nbytes / windows,
                    "write_wps": windows / statistics.median(write_s),
                    "write_gb_per_s": nbytes / statistics.median(write_s) / 1e9,
