@@ -4,7 +4,8 @@
     python -m eval bench --only student --out data/bench/bench_student.json   # the README table
     python -m eval bench --only control          # the control stage's ``student_rows``
 
-Per grid N (8, 32, 64), batch B (1, 64) and inference variant (fp32; bf16 autocast; channels-last fp32), a
+Per student preset (the tiny UNet and the per-cell denoiser, ``PRESETS``), grid N (8, 32, 64), batch B (1, 64)
+and inference variant (fp32; bf16 autocast; channels-last fp32), a
 student run with random weights (latency does not depend on training) is loaded with
 ``DiffusionController.from_pretrained`` and its own defaults (DDIM, 1 step, k = 1), and the median wall time
 of ``act`` over repeats after one warm-up call is measured beside, in the same process and on the same batch,
@@ -127,16 +128,22 @@ def run_student_bench(quick: bool = False, *, preset: str = "tiny", grids: tuple
     for r in rows:
         if r["N"] == 32 and r["B"] == 1:
             ok = r["ratio_to_bare"] <= TARGETS["ratio_to_bare_max"] and r["act_ms"] <= TARGETS["ms_b1_n32_max"]
-            notes.append(f"student {r['variant']}, N=32, B=1: {r['act_ms']:.1f} ms per act = {r['ratio_to_bare']:.2f} "
+            notes.append(f"student {r['preset']} {r['variant']}, N=32, B=1: {r['act_ms']:.1f} ms per act = {r['ratio_to_bare']:.2f} "
                          f"bare forwards (targets <= 2.5 and <= 20 ms: {'met' if ok else 'missed'})")
         if r["N"] == 32 and r["B"] == 64:
             ok = r["cell_actions_per_ms"] >= TARGETS["cell_actions_per_ms_b64_min"]
-            notes.append(f"student {r['variant']}, N=32, B=64: {r['cell_actions_per_ms']:.0f} cell-actions per ms "
+            notes.append(f"student {r['preset']} {r['variant']}, N=32, B=64: {r['cell_actions_per_ms']:.0f} cell-actions per ms "
                          f"(target >= 500: {'met' if ok else 'missed'})")
     return {"rows": rows, "notes": notes, "threads": torch.get_num_threads(), "device": str(device)}
 
 
+PRESETS = ("tiny", "cell")
+"""Student presets the ``student`` stage measures: the tiny UNet and the per-cell denoiser (``--preset cell``)."""
+
+
 def run_bench(quick: bool = False) -> dict:
-    """Stage ``student`` of ``python -m eval bench`` (its one command line): :func:`run_student_bench` and the
-    targets it is judged against."""
-    return dict(run_student_bench(quick), quick=quick, targets=TARGETS)
+    """Stage ``student`` of ``python -m eval bench`` (its one command line): :func:`run_student_bench` per preset
+    in :data:`PRESETS` and the targets it is judged against."""
+    parts = [run_student_bench(quick, preset=p) for p in PRESETS]
+    out = dict(parts[0], rows=[r for p in parts for r in p["rows"]], notes=[n for p in parts for n in p["notes"]])
+    return dict(out, presets=list(PRESETS), quick=quick, targets=TARGETS)

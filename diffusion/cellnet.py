@@ -50,8 +50,26 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
         t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep], device=sample.device)
         t = t.reshape(-1).to(sample.device).expand(sample.shape[0])
         emb = self.time_embedding(self.time_proj(t).to(sample.dtype))
+        # The 1 x 1 convolutions as one batched GEMM per layer on (B, N*N, C) rows, with the layer's bias and
+        # timestep projection folded into the GEMM's addend: 1.4-3x faster than Conv2d at B = 64, N = 32 on
+        # CPU, the same values to float rounding (tests/test_controller_grid.py).
+        B, C, H, W = sample.shape
+        h = sample.permute(0, 2, 3, 1).reshape(B, H * W, C)
+        inplace = not torch.is_grad_enabled()
+        for conv, proj in zip((self.inp, *self.blocks), self.temb):
+            addend = (proj(emb) + conv.bias)[:, None, :]
+            h = torch.baddbmm(addend, h, conv.weight[:, :, 0, 0].t().expand(B, -1, -1))
+            h = nn.functional.silu(h, inplace=inplace)
+        out = torch.baddbmm(self.out.bias.expand(B, 1, -1), h, self.out.weight[:, :, 0, 0].t().expand(B, -1, -1))
+        out = out.reshape(B, H, W, -1).permute(0, 3, 1, 2)
+        return UNet2DOutput(sample=out) if return_dict else (out,)
+
+    def forward_conv(self, sample: torch.Tensor, timestep) -> torch.Tensor:
+        """The reference path: the same network as 1 x 1 ``Conv2d`` layers (what :meth:`forward` must equal)."""
+        t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep], device=sample.device)
+        t = t.reshape(-1).to(sample.device).expand(sample.shape[0])
+        emb = self.time_embedding(self.time_proj(t).to(sample.dtype))
         h = self.act(self.inp(sample) + self.temb[0](emb)[:, :, None, None])
         for conv, proj in zip(self.blocks, self.temb[1:]):
             h = self.act(conv(h) + proj(emb)[:, :, None, None])
-        out = self.out(h)
-        return UNet2DOutput(sample=out) if return_dict else (out,)
+        return self.out(h)

@@ -23,26 +23,27 @@ def _student_rows(data: dict) -> list[dict]:
 def render_distill_bench(data: dict) -> str:
     """Markdown table: ms per act and per cell beside one bare UNet forward, per N, B and variant."""
     rows = _student_rows(data)
-    lines = ["| N | B | variant | UNet passes | act ms (median) | bare UNet ms | act / bare | µs per cell | cell-actions per ms |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| preset | N | B | variant | network passes | act ms (median) | bare network ms | act / bare | µs per cell | "
+             "cell-actions per ms |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['N']} | {r['B']} | {r['variant']} | {r['unet_passes']} | {r['act_ms']:.2f} | "
+        lines.append(f"| {r.get('preset', 'tiny')} | {r['N']} | {r['B']} | {r['variant']} | {r['unet_passes']} | {r['act_ms']:.2f} | "
                      f"{r['bare_unet_ms']:.2f} | {r['ratio_to_bare']:.2f} | {r['us_per_cell']:.3f} | "
                      f"{r['cell_actions_per_ms']:.0f} |")
-    b1 = [r for r in rows if r["N"] == 32 and r["B"] == 1]
-    b64 = [r for r in rows if r["N"] == 32 and r["B"] == 64]
     read = []
-    if b1:
-        best = min(b1, key=lambda r: r["act_ms"])
-        read.append(f"N = 32, B = 1: best {best['variant']} {best['act_ms']:.1f} ms per act = "
-                    f"{best['ratio_to_bare']:.2f} bare forwards (targets <= 20 ms: "
-                    f"{'met' if best['act_ms'] <= 20 else 'missed'}; <= 2.5 forwards: "
-                    f"{'met' if max(r['ratio_to_bare'] for r in b1) <= 2.5 else 'missed'} in "
-                    f"{sum(r['ratio_to_bare'] <= 2.5 for r in b1)} of {len(b1)} variants)")
-    if b64:
-        best = max(b64, key=lambda r: r["cell_actions_per_ms"])
-        read.append(f"N = 32, B = 64: best {best['variant']} {best['cell_actions_per_ms']:.0f} cell-actions per ms "
-                    f"(target >= 500: {'met' if best['cell_actions_per_ms'] >= 500 else 'missed'})")
+    for preset in dict.fromkeys(r.get("preset", "tiny") for r in rows):
+        b1 = [r for r in rows if r["N"] == 32 and r["B"] == 1 and r.get("preset", "tiny") == preset]
+        b64 = [r for r in rows if r["N"] == 32 and r["B"] == 64 and r.get("preset", "tiny") == preset]
+        if b1:
+            best = min(b1, key=lambda r: r["act_ms"])
+            read.append(f"{preset}, N = 32, B = 1: best {best['variant']} {best['act_ms']:.1f} ms per act = "
+                        f"{best['ratio_to_bare']:.2f} bare forwards (targets <= 20 ms: "
+                        f"{'met' if best['act_ms'] <= 20 else 'missed'}; <= 2.5 forwards: "
+                        f"{'met' if max(r['ratio_to_bare'] for r in b1) <= 2.5 else 'missed'} in "
+                        f"{sum(r['ratio_to_bare'] <= 2.5 for r in b1)} of {len(b1)} variants)")
+        if b64:
+            best = max(b64, key=lambda r: r["cell_actions_per_ms"])
+            read.append(f"{preset}, N = 32, B = 64: best {best['variant']} {best['cell_actions_per_ms']:.0f} "
+                        f"cell-actions per ms (target >= 500: {'met' if best['cell_actions_per_ms'] >= 500 else 'missed'})")
     stage = data.get("stages", {}).get("student")
     if stage is not None:  # a ``python -m eval bench --only student`` JSON
         cores = data.get("machine", {}).get("threads", {}).get("available_cores", "?")

@@ -17,6 +17,8 @@ run folder; the teacher is under ``models/``, the regression baseline under ``re
 ``--prediction v_prediction --train-steps 600`` makes the teacher the v-prediction recipe of issue 12 (the README's
 headline, chosen on the validation split); the student is distilled from it in the same way. The reference
 governor is a control-time option (``governor=True``), so the same student runs with and without it.
+``--preset cell --prediction v_prediction --train-steps 2000 --work runs/cell_work`` distils the per-cell denoiser
+teacher of the README's cell tables (its student is a per-cell denoiser too).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ def main(argv=None) -> int:
     p.add_argument("--prediction", default="epsilon", choices=("epsilon", "sample", "v_prediction"),
                    help="what the teacher's UNet predicts")
     p.add_argument("--train-steps", type=int, default=1000, help="teacher training steps")
+    p.add_argument("--preset", default="tiny", help="the teacher's network preset (the student keeps it): tiny, small, cell")
     p.add_argument("--requests", type=float, default=0.0,
                    help="distill --requests: share of labelled windows at governor-range per-cell requests")
     args = p.parse_args(argv)
@@ -46,7 +49,8 @@ def main(argv=None) -> int:
     from eval.study import StudyConfig, _data_recipe, _hash, _make_model
 
     cfg = StudyConfig(work=str(args.work), train_steps=args.train_steps,
-                      out=str(args.work / "unused.json"), data_scenario=args.data_scenario, prediction=args.prediction)
+                      out=str(args.work / "unused.json"), data_scenario=args.data_scenario, prediction=args.prediction,
+                      preset=args.preset)
     teacher = _make_model(cfg, args.seed, print)
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
     student = args.work / ("students" if not args.requests else f"students_req{args.requests:g}") / f"seed{args.seed}"

@@ -113,3 +113,25 @@ def test_cell_preset_trains_and_resumes_like_a_unet(tmp_path):
     assert resumed.step == 4 and resumed.train_loss == pytest.approx(whole.train_loss, rel=1e-5)
     run = load_run(tmp_path / "part")
     assert type(run.unet).__name__ == "CellMLPDenoiser" and run.config["preset"] == "cell"
+
+
+def test_cell_preset_gemm_forward_equals_its_conv_reference():
+    """The cell denoiser's batched-GEMM forward (the fast path) gives the 1 x 1-convolution network's values and
+    gradients, in training and inference mode and for a channels-last input."""
+    import torch
+
+    from diffusion.presets import make_unet
+
+    torch.manual_seed(0)
+    net = make_unet("cell", 5, 8)
+    x = torch.randn(3, 5, 12, 12)
+    t = torch.tensor([5, 400, 999])
+    ref = net.forward_conv(x, t)
+    fast = net(x, t).sample
+    assert fast.shape == ref.shape and torch.allclose(fast, ref, atol=1e-5)
+    g_ref = torch.autograd.grad(ref.square().sum(), net.inp.weight)[0]
+    g_fast = torch.autograd.grad(net(x, t).sample.square().sum(), net.inp.weight)[0]
+    assert torch.allclose(g_fast, g_ref, rtol=1e-4, atol=1e-5)
+    with torch.inference_mode():
+        cl = net(x.contiguous(memory_format=torch.channels_last), torch.tensor(999)).sample
+        assert torch.allclose(cl, net.forward_conv(x, torch.tensor(999)), atol=1e-5)
