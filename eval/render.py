@@ -45,6 +45,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
     "student_requests_validation": (tuple(f"data/results/student_validation/gain8_{v}_validation.json"
                                           for v in ("student", "student-req0.5")), "eval.recipe_sweep:render_recipe_sweep"),
+    "student_cell_validation": (tuple(f"data/results/student_validation/gain8_cell_{v}_validation.json"
+                                      for v in ("students", "students_req0.5")), "eval.recipe_sweep:render_recipe_sweep"),
     "results-v-student-N32": (("data/results/study_gain32_v_student.json",),
                               "eval.results_large:render_results_large"),
     "reference-N16": (("data/eval_reference_N16.json",), "eval.tables:render_reference"),

@@ -3,7 +3,8 @@
 ``render_results_large(doc)`` is ``eval.study.render_results`` (tables and readings) plus the lines a user of the
 headline needs at another size: the grid the models were trained on and how they control this one (whole grid or
 tiled), and issue 12's targets read from the data (>= 0.95x the oracle and NRMSE within 1.1x in every scenario;
-not below PID beyond the interval; above the regression baseline).
+not below PID beyond the interval; above the regression baseline); and, for a distilled student column
+``<teacher>-student...`` beside its teacher's, issue 13's "within 2% of the teacher in every scenario".
 """
 
 from __future__ import annotations
@@ -60,7 +61,39 @@ def render_results_large(doc: dict) -> str:
                  + (f"; not below PID beyond the interval: {say('pid')}" if "pid" in miss else "")
                  + "".join(f"; above `{r}`: {say(r)}, {n - len(miss[r])} of {n}" for r in miss if r.startswith("regression"))
                  + ".")
+    for student, teacher, r, within in student_gaps(doc):
+        lines.append(f"Issue 13 target for `{student}` (one network pass per action) against its teacher `{teacher}`: "
+                     f"band reward ratio {min(r):.3f}–{max(r):.3f}, within {STUDENT_GAP:.0%} in {len(within)} of {n} "
+                     f"scenarios ({'met' if len(within) == n else 'not met'}).")
     return text + "\n".join(lines) + "\n"
+
+
+STUDENT_GAP = 0.02
+"""Issue 13: the student's closed-loop band reward within 2% of its teacher's in every scenario."""
+
+
+def students(doc: dict) -> list[tuple[str, str]]:
+    """``(student, teacher)`` column pairs: a column ``<teacher>-student...`` beside its teacher's, the column
+    ``<teacher>-k5`` (the teacher as distillation labels: median of 5 samples) when there is one, else ``<teacher>``."""
+    cols = list(doc["cells"][next(iter(doc["cells"]))])
+    out = []
+    for c in cols:
+        base = c.split("-student")[0] if "-student" in c else None
+        teacher = next((t for t in (f"{base}-k5", base) if base and t in cols), None)
+        if teacher:
+            out.append((c, teacher))
+    return out
+
+
+def student_gaps(doc: dict) -> list[tuple[str, str, list[float], list[str]]]:
+    """Per :func:`students` pair: ``(student, teacher, ratio per scenario, scenarios within STUDENT_GAP)``, the
+    ratio being the student's band reward ratio to the oracle over the teacher's."""
+    cells = doc["cells"]
+    out = []
+    for student, teacher in students(doc):
+        r = [cells[sc][student]["ratio_to_oracle"] / cells[sc][teacher]["ratio_to_oracle"] for sc in cells]
+        out.append((student, teacher, r, [sc for sc, v in zip(cells, r) if v >= 1 - STUDENT_GAP]))
+    return out
 
 
 def render_fastdiag(data: dict) -> str:

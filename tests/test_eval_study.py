@@ -151,3 +151,39 @@ def test_study_evaluates_regression_baselines_as_models(toy, tmp_path):
     r = load_study(out)
     assert list(r["cells"]["constant"]) == ["oracle", "regression-mlp"]
     assert all(m["training_plants_recorded"] for m in r["models"])
+
+
+def test_cell_recipe_controls_a_held_out_plant_near_the_oracle(tmp_path):
+    """Issue 12's toy check of the README's chosen recipe (cell denoiser, v-prediction, fixed-target): trained
+    briefly on eight `gain` plants, its closed-loop band reward on a held-out plant is >= 0.9x the one-step
+    oracle's and above the zero action's, at zero and constant setpoints (measured 1.00x both; zero action 0.65x, 0.26x)."""
+    out = tmp_path / "cell_validation.json"
+    res = _study("--split", "validation", "--seeds", "0", "--plants", "1", "--episodes", "4", "--T", "30",
+                 "--scenarios", "zero,constant", "--data-runs", "128", "--data-plants", "8", "--train-steps", "600",
+                 "--preset", "cell", "--prediction", "v_prediction", "--baselines", "zero", "--n-boot", "100",
+                 "--work", str(tmp_path / "work"), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    cells = json.loads(out.read_text())["cells"]
+    for sc in ("zero", "constant"):
+        ddpm, zero = cells[sc]["ddpm"]["ratio_to_oracle"], cells[sc]["zero"]["ratio_to_oracle"]
+        print(f"{sc}: ddpm {ddpm:.3f}, zero {zero:.3f} of the oracle")
+        assert ddpm >= 0.9 and ddpm > zero, (sc, ddpm, zero)
+
+
+def test_student_columns_are_judged_against_their_teacher():
+    """Issue 13's line in a results block: a ``<teacher>-student`` column is compared with ``<teacher>-k5``
+    (the teacher as distillation labels it) when present, else with ``<teacher>``; within 2% per scenario."""
+    from eval.results_large import student_gaps, students
+
+    def cell(r):
+        return {"ratio_to_oracle": r}
+
+    doc = {"cells": {sc: {"ddpm": cell(1.0), "ddpm-k5": cell(t5), "ddpm-student": cell(s), "pid": cell(1.0)}
+                     for sc, t5, s in (("zero", 1.0, 0.99), ("fast", 0.9, 0.87))}}
+    assert students(doc) == [("ddpm-student", "ddpm-k5")]
+    (_, _, r, within), = student_gaps(doc)
+    assert r == pytest.approx([0.99, 0.87 / 0.9]) and within == ["zero"]
+    del doc["cells"]["zero"]["ddpm-k5"], doc["cells"]["fast"]["ddpm-k5"]
+    assert students(doc) == [("ddpm-student", "ddpm")]
+    (_, _, r, within), = student_gaps(doc)
+    assert r == pytest.approx([0.99, 0.87]) and within == ["zero"]
