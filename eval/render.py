@@ -41,6 +41,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-cell-gain8": (("data/results/study_gain8_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-fo8": (("data/results/study_fo8_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-N32": (("data/results/study_gain32_cell.json",), "eval.results_large:render_results_large"),
+    "results-cell-fo32": (("data/results/study_fo32_cell.json",), "eval.results_large:render_results_large"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
     "student_requests_validation": (tuple(f"data/results/student_validation/gain8_{v}_validation.json"

@@ -187,3 +187,24 @@ def test_student_columns_are_judged_against_their_teacher():
     assert students(doc) == [("ddpm-student", "ddpm")]
     (_, _, r, within), = student_gaps(doc)
     assert r == pytest.approx([0.99, 0.87]) and within == ["zero"]
+
+
+def test_results_grid_reads_each_studys_targets():
+    """The README's issue-12 grid: one row per test study, ratio target 0.9 for second-order and 0.95 otherwise,
+    read from the data; a validation study is refused."""
+    from datagen.errors import InputError
+    from eval.results_grid import render_results_grid
+
+    def doc(family, ratio, split="test"):
+        c = lambda r, b: {"ratio_to_oracle": r, "median_band_reward": b, "nrmse_ratio": 1.0, "ci": [b, b]}  # noqa: E731
+        cells = {sc: {"ddpm": c(ratio, 0.9 * ratio), "pid": c(1.0, 0.9), "oracle": c(1.0, 0.9)}
+                 for sc in ("zero", "fast")}
+        return {"config": {"name": "ddpm", "family": family, "topology": "independent", "N": 8},
+                "protocol": {"split": split, "episodes": 16}, "cells": cells, "models": [{"grid": 8}]}
+
+    text = render_results_grid({"a.json": doc("gain", 0.93), "b.json": doc("second-order", 0.93)})
+    rows = [r for r in text.splitlines() if r.startswith("| independent")]
+    assert "0 of 2 (not zero, fast)" in rows[0] and "| 2 of 2 | 2 of 2 |" in rows[1]
+    assert "both met in 1 of 2 rows" in text
+    with pytest.raises(InputError, match="test split"):
+        render_results_grid({"v.json": doc("gain", 1.0, split="validation")})

@@ -1,0 +1,64 @@
+"""README block: issue 12's target grid in one table, one row per committed test-split study (``issue12_grid``).
+
+    from eval.results_grid import render_results_grid
+    print(render_results_grid({"data/results/study_gain8_cell.json": doc, ...}))
+
+Each row reads one ``eval study`` JSON of the test split: topology, cell family, grid N, the grid its models were
+trained on, episodes per plant, its DDPM column's ratio to the oracle per scenario, and issue 12's targets read
+from the data (``eval.results_large.targets``): ratio >= 0.95 (0.9 for ``second-order``) in every scenario,
+NRMSE within 1.1x the oracle's, not below PID beyond the interval, above the regression MLP where the study has
+one. Nothing here is typed: every number comes from the files named in the table.
+"""
+
+from __future__ import annotations
+
+from .results_large import NRMSE_TARGET, targets
+from .study_report import require_test
+
+__all__ = ["render_results_grid", "ratio_target"]
+
+SCENARIOS = ("zero", "constant", "varying", "per-cell", "fast")
+
+
+def ratio_target(family: str) -> float:
+    """Issue 12: >= 0.95x the oracle for ``gain`` and ``first-order``, >= 0.9x for ``second-order``."""
+    return 0.9 if family == "second-order" else 0.95
+
+
+def _row(path: str, doc: dict) -> tuple[str, int]:
+    require_test(doc, path)
+    cfg, cells, proto = doc["config"], doc["cells"], doc["protocol"]
+    name = cfg["name"]
+    target = ratio_target(cfg["family"])
+    ratios = {sc: cells[sc][name]["ratio_to_oracle"] for sc in cells}
+    low = [sc for sc, r in ratios.items() if r < target]
+    miss = targets(doc)
+    grids = sorted({m.get("grid") for m in doc.get("models", []) if m.get("grid") is not None})
+    regs = [k for k in miss if k.startswith("regression")]
+    cpu = [m["train_cpu_seconds"] for m in doc.get("models", []) if isinstance(m.get("train_cpu_seconds"), (int, float))]
+    cols = [cfg["topology"], f"`{cfg['family']}`", str(cfg["N"]), ", ".join(map(str, grids)) or "?",
+            f"{proto['episodes']}", f"`{name}`"]
+    cols += [f"{ratios[sc]:.2f}" if sc in ratios else "–" for sc in SCENARIOS]
+    cols += [f"{len(ratios) - len(low)} of {len(ratios)}" + (f" (not {', '.join(low)})" if low else ""),
+             f"{len(ratios) - len(miss['nrmse'])} of {len(ratios)}",
+             ("met" if not miss["pid"] else f"not met ({', '.join(miss['pid'])})") if "pid" in miss else "–",
+             "; ".join(f"{len(ratios) - len(miss[r])} of {len(ratios)}" for r in regs) or "–",
+             f"{max(cpu) / 60:.1f}" if cpu else "–",
+             f"`{path.rsplit('/', 1)[-1]}`"]
+    return "| " + " | ".join(cols) + " |", int(not low and not miss["nrmse"])
+
+
+def render_results_grid(docs: dict) -> str:
+    """Markdown: one row per study of ``docs`` (path -> study JSON), in the given order, and a count."""
+    head = ("| topology | family | N | trained at N | episodes per plant | DDPM | " + " | ".join(SCENARIOS)
+            + " | ratio target met | NRMSE within 1.1× | not below PID | above regression MLP | train CPU-min | file |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    met = 0
+    for path, doc in docs.items():
+        row, ok = _row(path, doc)
+        lines.append(row)
+        met += ok
+    return ("\n".join(lines) + f"\n\nRatio to the one-step oracle's median band reward (test split, mean over training "
+            f"seeds). Targets: ≥ 0.95× (`second-order`: ≥ 0.9×) in every scenario and NRMSE within {NRMSE_TARGET}× "
+            f"the oracle's: both met in {met} of {len(docs)} rows. Episodes per plant below 16 are below the "
+            f"protocol (each N = 32 episode has 1024 cells).")
