@@ -76,6 +76,10 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
         "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5", "v-h2-gov-2000-cell",
         "v-h2-2000-cell")),
         "eval.recipe_sweep:render_recipe_sweep"),
+    "recipe_validation_second_order": (tuple(f"data/results/recipe_validation/second-order8_{v}_validation.json"
+                                             for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
+                                                       "v-h4-6000-cell")),
+                                       "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
