@@ -186,6 +186,8 @@ def test_student_bench_rows_are_one_pass():
                             skip_slow=False)
     assert [(r["B"], r["variant"]) for r in res["rows"]] == [(1, "fp32"), (1, "channels-last"), (4, "fp32"), (4, "channels-last")]
     assert all(r["unet_passes"] == 1 and r["act_ms"] > 0 and r["ratio_to_bare"] > 0 for r in res["rows"])
+    cell = run_student_bench(quick=True, preset="cell", grids=(8,), batches=(2,), variants=("fp32",), repeats=1)
+    assert [(r["preset"], r["unet_passes"]) for r in cell["rows"]] == [("cell", 1)]
 
 
 def test_renderers_read_their_numbers_from_the_data():
