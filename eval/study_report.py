@@ -107,10 +107,13 @@ def render_results(doc: dict) -> str:
         lines.append(f"- above {b} in {len(above)} of {len(scen)} scenarios"
                      + (f" ({', '.join(above)})" if above and len(above) < len(scen) else "")
                      + f"; with the lower end of its interval above {b}'s value in {len(clear)}.")
-    beyond = [sc for sc in scen for c in order if c != "oracle" and cells[sc][c]["ratio_to_oracle"] > 1.005]
+    beyond = [(sc, c) for sc in scen for c in order if c != "oracle" and cells[sc][c]["ratio_to_oracle"] > 1.005]
     if beyond:
-        lines.append(f"- ratios above 1 ({', '.join(sorted(set(beyond)))}): the one-step oracle is greedy, not "
-                     f"optimal, when the setpoint moves every step.")
+        why = ("when the setpoint moves every step" if {sc for sc, _ in beyond} <= {"fast"} else
+               "when the setpoint moves every step or a cell has more than one state")
+        lines.append(f"- ratios above 1 ({', '.join(sorted({sc for sc, _ in beyond}))}; "
+                     f"{', '.join(dict.fromkeys(c for _, c in beyond))}): the one-step oracle is greedy, not "
+                     f"optimal, {why}.")
     lines.append("")
     if cfg.get("models"):  # trained elsewhere: the data and training fields of the config were not used
         lines.append(f"Models: {len(cfg['models'])} run folders given to the study (`--model`, one per training "
