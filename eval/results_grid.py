@@ -54,11 +54,26 @@ def render_results_grid(docs: dict) -> str:
             + " | ratio target met | NRMSE within 1.1× | not below PID | above regression MLP | train CPU-min | file |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     met = 0
+    low, gap = None, None  # (ratio, where) of the lowest DDPM ratio; (|DDPM - regression|, where) of the largest gap
     for path, doc in docs.items():
         row, ok = _row(path, doc)
         lines.append(row)
         met += ok
-    return ("\n".join(lines) + f"\n\nRatio to the one-step oracle's median band reward (test split, mean over training "
-            f"seeds). Targets: ≥ 0.95× (`second-order`: ≥ 0.9×) in every scenario and NRMSE within {NRMSE_TARGET}× "
-            f"the oracle's: both met in {met} of {len(docs)} rows. Episodes per plant below 16 are below the "
-            f"protocol (each N = 32 episode has 1024 cells).")
+        cfg, cells = doc["config"], doc["cells"]
+        where = lambda sc: f"{cfg['topology']} `{cfg['family']}` N = {cfg['N']}, {sc}"  # noqa: E731
+        for sc, c in cells.items():
+            r = c[cfg["name"]]["ratio_to_oracle"]
+            if low is None or r < low[0]:
+                low = (r, where(sc))
+            for reg in (k for k in c if k.startswith("regression")):
+                d = abs(r - c[reg]["ratio_to_oracle"])
+                if gap is None or d > gap[0]:
+                    gap = (d, where(sc))
+    read = (f"Ratio to the one-step oracle's median band reward (test split, mean over training seeds). Targets: ≥ 0.95× "
+            f"(`second-order`: ≥ 0.9×) in every scenario and NRMSE within {NRMSE_TARGET}× the oracle's: both met in "
+            f"{met} of {len(docs)} rows. Lowest DDPM ratio: {low[0]:.2f} ({low[1]}).")
+    if gap is not None:
+        read += (f" Largest gap between the DDPM and the regression MLP on the same files, either way: {gap[0]:.3f} "
+                 f"of the oracle ({gap[1]}).")
+    return "\n".join(lines) + "\n\n" + read + (" Episodes per plant below 16 are below the protocol (each N = 32 "
+                                               "episode has 1024 cells).")
