@@ -43,7 +43,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-cell-N32": (("data/results/study_gain32_cell.json",), "eval.results_large:render_results_large"),
     "issue12_grid": (tuple(f"data/results/study_{s}_cell.json" for s in (
         "gain8", "fo8", "gain32", "fo32", "so8", "so32", "diffusion_gain8", "diffusion_gain32", "diffusion_first-order8",
-        "diffusion_first-order32", "random_gain8", "random_gain32", "random_first-order8")), "eval.results_grid:render_results_grid"),
+        "diffusion_first-order32", "random_gain8", "random_gain32", "random_first-order8", "random_first-order32")), "eval.results_grid:render_results_grid"),
     "results-cell-so8": (("data/results/study_so8_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-diffusion-gain8": (("data/results/study_diffusion_gain8_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-diffusion-gain32": (("data/results/study_diffusion_gain32_cell.json",), "eval.results_large:render_results_large"),
@@ -53,6 +53,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-cell-so32": (("data/results/study_so32_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-random-fo8": (("data/results/study_random_first-order8_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-diffusion-fo32": (("data/results/study_diffusion_first-order32_cell.json",), "eval.results_large:render_results_large"),
+    "results-cell-random-fo32": (("data/results/study_random_first-order32_cell.json",), "eval.results_large:render_results_large"),
     "results-cell-fo32": (("data/results/study_fo32_cell.json",), "eval.results_large:render_results_large"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
