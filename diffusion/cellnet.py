@@ -46,10 +46,14 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
         self.out = nn.Conv2d(hidden, out_channels, 1)
         self.act = nn.SiLU()
 
-    def forward(self, sample: torch.Tensor, timestep, return_dict: bool = True):
+    def _embedding(self, sample: torch.Tensor, timestep) -> torch.Tensor:
+        """(B, hidden): the timestep embedding of every sample of the batch."""
         t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep], device=sample.device)
         t = t.reshape(-1).to(sample.device).expand(sample.shape[0])
-        emb = self.time_embedding(self.time_proj(t).to(sample.dtype))
+        return self.time_embedding(self.time_proj(t).to(sample.dtype))
+
+    def forward(self, sample: torch.Tensor, timestep, return_dict: bool = True):
+        emb = self._embedding(sample, timestep)
         # The 1 x 1 convolutions as one batched GEMM per layer on (B, N*N, C) rows, with the layer's bias and
         # timestep projection folded into the GEMM's addend: 1.4-3x faster than Conv2d at B = 64, N = 32 on
         # CPU, the same values to float rounding (tests/test_controller_grid.py).
@@ -66,9 +70,7 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
 
     def forward_conv(self, sample: torch.Tensor, timestep) -> torch.Tensor:
         """The reference path: the same network as 1 x 1 ``Conv2d`` layers (what :meth:`forward` must equal)."""
-        t = timestep if torch.is_tensor(timestep) else torch.tensor([timestep], device=sample.device)
-        t = t.reshape(-1).to(sample.device).expand(sample.shape[0])
-        emb = self.time_embedding(self.time_proj(t).to(sample.dtype))
+        emb = self._embedding(sample, timestep)
         h = self.act(self.inp(sample) + self.temb[0](emb)[:, :, None, None])
         for conv, proj in zip(self.blocks, self.temb[1:]):
             h = self.act(conv(h) + proj(emb)[:, :, None, None])

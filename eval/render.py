@@ -33,28 +33,22 @@ __all__ = ["REGISTRY", "ROOT", "render_section", "render_text", "render_file"]
 ROOT = Path(__file__).resolve().parent.parent
 """Repository root: README.md and the JSON paths of ``REGISTRY`` are relative to it."""
 
+CELL_RESULTS = {"gain8": "gain8", "fo8": "fo8", "N32": "gain32", "fo32": "fo32", "so8": "so8", "so32": "so32",
+                "diffusion-gain8": "diffusion_gain8", "diffusion-gain32": "diffusion_gain32",
+                "diffusion-fo8": "diffusion_first-order8", "diffusion-fo32": "diffusion_first-order32",
+                "random-gain8": "random_gain8", "random-gain32": "random_gain32",
+                "random-fo8": "random_first-order8", "random-fo32": "random_first-order32"}
+"""README section ``results-cell-<key>`` -> the test study ``data/results/study_<value>_cell.json`` it renders."""
+
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
     "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.results_large:render_fastdiag"),
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
-    "results-cell-gain8": (("data/results/study_gain8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-fo8": (("data/results/study_fo8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-N32": (("data/results/study_gain32_cell.json",), "eval.results_large:render_results_large"),
-    "issue12_grid": (tuple(f"data/results/study_{s}_cell.json" for s in (
-        "gain8", "fo8", "gain32", "fo32", "so8", "so32", "diffusion_gain8", "diffusion_gain32", "diffusion_first-order8",
-        "diffusion_first-order32", "random_gain8", "random_gain32", "random_first-order8", "random_first-order32")), "eval.results_grid:render_results_grid"),
-    "results-cell-so8": (("data/results/study_so8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-diffusion-gain8": (("data/results/study_diffusion_gain8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-diffusion-gain32": (("data/results/study_diffusion_gain32_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-random-gain8": (("data/results/study_random_gain8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-diffusion-fo8": (("data/results/study_diffusion_first-order8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-random-gain32": (("data/results/study_random_gain32_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-so32": (("data/results/study_so32_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-random-fo8": (("data/results/study_random_first-order8_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-diffusion-fo32": (("data/results/study_diffusion_first-order32_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-random-fo32": (("data/results/study_random_first-order32_cell.json",), "eval.results_large:render_results_large"),
-    "results-cell-fo32": (("data/results/study_fo32_cell.json",), "eval.results_large:render_results_large"),
+    **{f"results-cell-{k}": ((f"data/results/study_{v}_cell.json",), "eval.results_large:render_results_large")
+       for k, v in CELL_RESULTS.items()},
+    "issue12_grid": (tuple(f"data/results/study_{v}_cell.json" for v in CELL_RESULTS.values()),
+                     "eval.results_grid:render_results_grid"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
     "student_requests_validation": (tuple(f"data/results/student_validation/gain8_{v}_validation.json"

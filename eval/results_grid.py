@@ -12,7 +12,7 @@ one. Nothing here is typed: every number comes from the files named in the table
 
 from __future__ import annotations
 
-from .results_large import NRMSE_TARGET, targets
+from .results_large import NRMSE_TARGET, ratio_target, targets
 from .study_report import require_test
 
 __all__ = ["render_results_grid", "ratio_target"]
@@ -20,19 +20,14 @@ __all__ = ["render_results_grid", "ratio_target"]
 SCENARIOS = ("zero", "constant", "varying", "per-cell", "fast")
 
 
-def ratio_target(family: str) -> float:
-    """Issue 12: >= 0.95x the oracle for ``gain`` and ``first-order``, >= 0.9x for ``second-order``."""
-    return 0.9 if family == "second-order" else 0.95
-
-
-def _row(path: str, doc: dict) -> tuple[str, int]:
+def _row(path: str, doc: dict) -> tuple[str, bool, dict]:
+    """The table row of one study, whether it meets both targets, and its DDPM ratio per scenario."""
     require_test(doc, path)
     cfg, cells, proto = doc["config"], doc["cells"], doc["protocol"]
     name = cfg["name"]
-    target = ratio_target(cfg["family"])
     ratios = {sc: cells[sc][name]["ratio_to_oracle"] for sc in cells}
-    low = [sc for sc, r in ratios.items() if r < target]
     miss = targets(doc)
+    low = miss["ratio"]
     grids = sorted({m.get("grid") for m in doc.get("models", []) if m.get("grid") is not None})
     regs = [k for k in miss if k.startswith("regression")]
     cpu = [m["train_cpu_seconds"] for m in doc.get("models", []) if isinstance(m.get("train_cpu_seconds"), (int, float))]
@@ -45,7 +40,7 @@ def _row(path: str, doc: dict) -> tuple[str, int]:
              "; ".join(f"{len(ratios) - len(miss[r])} of {len(ratios)}" for r in regs) or "–",
              f"{max(cpu) / 60:.1f}" if cpu else "–",
              f"`{path.rsplit('/', 1)[-1]}`"]
-    return "| " + " | ".join(cols) + " |", int(not low and not miss["nrmse"])
+    return "| " + " | ".join(cols) + " |", not low and not miss["nrmse"], ratios
 
 
 def render_results_grid(docs: dict) -> str:
@@ -56,13 +51,13 @@ def render_results_grid(docs: dict) -> str:
     met = 0
     low, gap = None, None  # (ratio, where) of the lowest DDPM ratio; (|DDPM - regression|, where) of the largest gap
     for path, doc in docs.items():
-        row, ok = _row(path, doc)
+        row, ok, ratios = _row(path, doc)
         lines.append(row)
         met += ok
         cfg, cells = doc["config"], doc["cells"]
         where = lambda sc: f"{cfg['topology']} `{cfg['family']}` N = {cfg['N']}, {sc}"  # noqa: E731
-        for sc, c in cells.items():
-            r = c[cfg["name"]]["ratio_to_oracle"]
+        for sc, r in ratios.items():
+            c = cells[sc]
             if low is None or r < low[0]:
                 low = (r, where(sc))
             for reg in (k for k in c if k.startswith("regression")):

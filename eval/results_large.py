@@ -14,9 +14,14 @@ from .study_report import render_results
 __all__ = ["render_results_large", "targets"]
 
 RATIO_TARGET = 0.95
-"""Issue 12: band reward >= 0.95x the oracle's (``gain``, ``first-order``)."""
+"""Issue 12: band reward >= 0.95x the oracle's (``gain``, ``first-order``; ``second-order``: see ``ratio_target``)."""
 NRMSE_TARGET = 1.1
 """Issue 12: NRMSE within 1.1x the oracle's."""
+
+
+def ratio_target(family: str) -> float:
+    """Issue 12: >= 0.95x the oracle for ``gain`` and ``first-order``, >= 0.9x for ``second-order``."""
+    return 0.9 if family == "second-order" else RATIO_TARGET
 
 
 def targets(doc: dict, name: str | None = None) -> dict:
@@ -26,7 +31,7 @@ def targets(doc: dict, name: str | None = None) -> dict:
     scen = list(cells)
     d = {sc: cells[sc][name] for sc in scen}
     out = {
-        "ratio": [sc for sc in scen if d[sc]["ratio_to_oracle"] < RATIO_TARGET],
+        "ratio": [sc for sc in scen if d[sc]["ratio_to_oracle"] < ratio_target(doc["config"].get("family", ""))],
         "nrmse": [sc for sc in scen if d[sc]["nrmse_ratio"] > NRMSE_TARGET],
     }
     if all("pid" in cells[sc] for sc in scen):  # below PID beyond the interval: PID above the upper end
@@ -55,7 +60,7 @@ def render_results_large(doc: dict) -> str:
     miss = targets(doc)
     n = len(cells)
     say = lambda k: "met" if not miss[k] else f"not met ({', '.join(miss[k])})"  # noqa: E731
-    lines.append(f"Issue 12 targets for `{cfg['name']}`: ≥ {RATIO_TARGET}× the oracle in every scenario: "
+    lines.append(f"Issue 12 targets for `{cfg['name']}`: ≥ {ratio_target(cfg.get('family', ''))}× the oracle in every scenario: "
                  f"{say('ratio')}, {n - len(miss['ratio'])} of {n}; NRMSE within {NRMSE_TARGET}× the oracle's: "
                  f"{say('nrmse')}, {n - len(miss['nrmse'])} of {n}"
                  + (f"; not below PID beyond the interval: {say('pid')}" if "pid" in miss else "")
