@@ -76,7 +76,7 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--scenarios", default=",".join(ALL_SCENARIOS), help="comma-separated setpoint scenarios")
     s.add_argument("--n-boot", type=int, default=2000, help="bootstrap replicates")
     s.add_argument("--model", default=None, help="trained run folders, comma-separated, one per seed (no training)")
-    s.add_argument("--baselines", default=",".join(d("baselines")), help="comma-separated: zero,random,bang-bang,pid,lqr")
+    s.add_argument("--baselines", default=",".join(d("baselines")), help="comma-separated: zero,random,bang-bang,pid,lqr,five-channel-limit (the last: mimo grids of gain cells, eval.info_limit)")
     s.add_argument("--name", default=d("name"), help="name of the DDPM column")
     s.add_argument("--topology", default=d("topology"))
     s.add_argument("--N", type=int, default=d("N"), help="grid side")

@@ -9,9 +9,11 @@ not below PID beyond the interval; above the regression baseline); and, for a di
 
 from __future__ import annotations
 
+from datagen.errors import InputError
+
 from .study_report import render_results
 
-__all__ = ["render_results_large", "targets"]
+__all__ = ["render_results_large", "render_results_mimo", "targets", "mimo_targets"]
 
 RATIO_TARGET = 0.95
 """Issue 12: band reward >= 0.95x the oracle's (``gain``, ``first-order``; ``second-order``: see ``ratio_target``)."""
@@ -127,3 +129,46 @@ def render_fastdiag(data: dict) -> str:
         lines.append(f"- the regression MLP on the headline data beats both teachers in {len(beats)} of {len(scen)} "
                      f"scenarios{': ' + ', '.join(beats) if beats else ''}.")
     return "\n".join(lines)
+
+
+LIMIT = "five-channel-limit"
+"""Column of ``eval.info_limit.FiveChannelLimit``: the plant-blind, memoryless five-channel limit of ``mimo`` grids."""
+
+
+def mimo_targets(doc: dict, name: str | None = None) -> dict:
+    """Issue 12's ``mimo`` target for the ``name`` column: per reading, the scenarios missing it.
+
+    ``zero``: the DDPM's median band reward below the zero action's (point estimates); ``zero_beyond``: the zero
+    action above the upper end of the DDPM's interval (below it beyond the interval).
+    """
+    cells = doc["cells"]
+    name = name or doc["config"]["name"]
+    d = {sc: cells[sc][name] for sc in cells}
+    z = {sc: cells[sc]["zero"]["median_band_reward"] for sc in cells}
+    return {"zero": [sc for sc in cells if d[sc]["median_band_reward"] < z[sc]],
+            "zero_beyond": [sc for sc in cells if z[sc] > d[sc]["ci"][1]]}
+
+
+def render_results_mimo(doc: dict) -> str:
+    """``render_results`` of a ``mimo`` study with the information limit beside the oracle and issue 12's mimo target
+    (a DDPM at least as good as the zero action), read from the data."""
+    cells, cfg = doc["cells"], doc["config"]
+    first = next(iter(cells.values()))
+    if cfg.get("topology") != "mimo" or LIMIT not in first or "zero" not in first:
+        raise InputError("a mimo results block needs a mimo study with the zero and five-channel-limit columns")
+    text = render_results(doc)
+    name, n = cfg["name"], len(cells)
+    lim = [cells[sc][LIMIT]["ratio_to_oracle"] for sc in cells]
+    of_lim = [cells[sc][name]["median_band_reward"] / cells[sc][LIMIT]["median_band_reward"] for sc in cells]
+    gap = max(cells, key=lambda sc: cells[sc]["oracle"]["median_band_reward"] - cells[sc][LIMIT]["median_band_reward"])
+    miss = mimo_targets(doc)
+    say = lambda k: "met" if not miss[k] else f"not met ({', '.join(miss[k])})"  # noqa: E731
+    lines = ["",
+             f"Information limit (`{LIMIT}`, `eval.info_limit`: the best plant-blind one-step action a controller can "
+             f"take from the five channels alone, a multiple of the last action): {min(lim):.2f}–{max(lim):.2f} of the "
+             f"oracle, the widest gap in `{gap}`. The oracle knows the plant; no five-channel controller that did not "
+             f"see it can reach the oracle there. `{name}` reaches {min(of_lim):.2f}–{max(of_lim):.2f} of the limit.",
+             f"Issue 12 mimo target for `{name}`: at least the zero action: {say('zero')}, {n - len(miss['zero'])} of "
+             f"{n} scenarios; not below it beyond the interval: {say('zero_beyond')}, "
+             f"{n - len(miss['zero_beyond'])} of {n}."]
+    return text + "\n".join(lines) + "\n"

@@ -38,7 +38,8 @@ from .study_report import study_markdown
 
 __all__ = ["StudyConfig", "BASELINES", "run_study", "check_heldout"]
 
-BASELINES: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr")
+BASELINES: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr", "five-channel-limit")
+"""Baselines a study can run. ``five-channel-limit`` (``eval.info_limit``) is for ``mimo`` grids of ``gain`` cells."""
 """Baselines a study can include (``eval.tables.baseline_controllers``); the oracle is always run."""
 
 
@@ -115,6 +116,9 @@ class StudyConfig:
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")
+        if "five-channel-limit" in self.baselines and (self.topology, self.family) != ("mimo", "gain"):
+            raise InputError(f"the five-channel-limit baseline is derived for mimo grids of gain cells, not "
+                             f"{self.topology} grids of {self.family} cells")
         if self.models and len(self.models) != len(self.protocol.training_seeds):
             raise InputError(f"{len(self.models)} models for {len(self.protocol.training_seeds)} training seeds; "
                              f"give one model per seed")
@@ -280,6 +284,10 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
         else:
             every = {"zero": ZeroController(), "random": RandomController(cfg.tune_seed),
                      "bang-bang": BangBangController(), "oracle": OracleController()}
+        if "five-channel-limit" in cfg.baselines:
+            from .info_limit import FiveChannelLimit
+
+            every["five-channel-limit"] = FiveChannelLimit.for_family(cfg.family, plants[0].dt)
         for b in cfg.baselines:
             ctls[b] = every[b]
         ctls["oracle"] = every["oracle"]
