@@ -9,14 +9,19 @@ timestep: an MLP applied to every cell at once (hidden width ``hidden``, ``layer
 sinusoidal timestep embedding of diffusers' UNets (``Timesteps`` + ``TimestepEmbedding``) added to every hidden
 layer. On an ``independent`` grid this is the right inductive bias: a cell's next state depends on its own
 action only. On held-out plants it closes the gap between the UNet DDPM and a per-cell regression MLP, most of
-all for per-cell and fast setpoints (README, issue 12). It cannot see a ``diffusion`` grid's coupling; use a
-UNet preset there.
+all for per-cell and fast setpoints (README, issue 12).
+
+The preset ``cell-nbr`` (``neighbours=True``) also feeds each cell the mean of its 4 neighbours' channels (a fixed
+stencil, ``neighbour_padding`` ``circular`` for periodic grids, ``replicate`` for zero-flux ones). On a
+``diffusion`` grid that is what the coupling is made of: the coupling input of cell k is the Laplacian row
+``c (sum_j y_j - 4 y_k) = 4 c (mean_j y_j - y_k)``, so the cell sees it (``neighbour_mean``; tested against the
+plant's W). It is still fully convolutional and takes any N, but a cell's output now depends on its neighbours.
 
 It is a diffusers ``ModelMixin``/``ConfigMixin``, so ``save_pretrained``/``from_pretrained``, the EMA, the
 samplers and ``DiffusionController`` treat it as they treat ``UNet2DModel``; ``diffusion.run.load_run`` picks the
 class from ``unet/config.json``'s ``_class_name``. ``block_out_channels = (hidden,)`` records that it does not
 down-sample, so it takes any N (``from_pretrained(..., grid=None)``) and its output at N = 32 is exactly its
-output on each 8 x 8 tile.
+output on each 8 x 8 tile (``cell``; ``cell-nbr`` only away from the tile edges).
 """
 
 from __future__ import annotations
@@ -28,7 +33,22 @@ from diffusers.models.modeling_utils import ModelMixin
 from diffusers.models.unets.unet_2d import UNet2DOutput
 from torch import nn
 
-__all__ = ["CellMLPDenoiser"]
+__all__ = ["CellMLPDenoiser", "neighbour_mean", "PADDINGS"]
+
+PADDINGS = ("circular", "replicate")
+"""Grid boundaries of the neighbour stencil: periodic (``circular``) or zero-flux (``replicate``)."""
+
+
+def neighbour_mean(x: torch.Tensor, padding: str = "circular") -> torch.Tensor:
+    """(B, C, H, W) -> the mean of each cell's 4 neighbours, per channel (``padding``: see ``PADDINGS``).
+
+    With ``replicate`` a missing neighbour counts as the cell itself, so ``4 (mean - x)`` is the zero-flux
+    Laplacian; with ``circular`` it is the periodic one.
+    """
+    if padding not in PADDINGS:
+        raise ValueError(f"unknown neighbour padding {padding!r}; choose one of {', '.join(PADDINGS)}")
+    p = nn.functional.pad(x, (1, 1, 1, 1), mode=padding)
+    return 0.25 * (p[:, :, :-2, 1:-1] + p[:, :, 2:, 1:-1] + p[:, :, 1:-1, :-2] + p[:, :, 1:-1, 2:])
 
 
 class CellMLPDenoiser(ModelMixin, ConfigMixin):
@@ -36,11 +56,14 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
 
     @register_to_config
     def __init__(self, sample_size: int = 8, in_channels: int = 5, out_channels: int = 5, hidden: int = 128,
-                 layers: int = 3, time_channels: int = 32, block_out_channels: tuple[int, ...] | None = None):
+                 layers: int = 3, time_channels: int = 32, block_out_channels: tuple[int, ...] | None = None,
+                 neighbours: bool = False, neighbour_padding: str = "circular"):
         super().__init__()
+        if neighbour_padding not in PADDINGS:
+            raise ValueError(f"unknown neighbour padding {neighbour_padding!r}; choose one of {', '.join(PADDINGS)}")
         self.time_proj = Timesteps(time_channels, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.time_embedding = TimestepEmbedding(time_channels, hidden)
-        self.inp = nn.Conv2d(in_channels, hidden, 1)
+        self.inp = nn.Conv2d(in_channels * (2 if neighbours else 1), hidden, 1)
         self.blocks = nn.ModuleList(nn.Conv2d(hidden, hidden, 1) for _ in range(layers - 1))
         self.temb = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers))
         self.out = nn.Conv2d(hidden, out_channels, 1)
@@ -52,8 +75,16 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
         t = t.reshape(-1).to(sample.device).expand(sample.shape[0])
         return self.time_embedding(self.time_proj(t).to(sample.dtype))
 
+    def _features(self, sample: torch.Tensor) -> torch.Tensor:
+        """The network's per-cell input: the channels, and with ``neighbours`` their 4-neighbour means after them."""
+        if not self.config.neighbours:
+            return sample
+        return torch.cat([sample, neighbour_mean(sample, self.config.neighbour_padding)], dim=1)
+
     def forward(self, sample: torch.Tensor, timestep, return_dict: bool = True):
         emb = self._embedding(sample, timestep)
+        C_out = sample.shape[1]
+        sample = self._features(sample)
         # The 1 x 1 convolutions as one batched GEMM per layer on (B, N*N, C) rows, with the layer's bias and
         # timestep projection folded into the GEMM's addend: 1.4-3x faster than Conv2d at B = 64, N = 32 on
         # CPU, the same values to float rounding (tests/test_controller_grid.py).
@@ -65,13 +96,13 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
             h = torch.baddbmm(addend, h, conv.weight[:, :, 0, 0].t().expand(B, -1, -1))
             h = nn.functional.silu(h, inplace=inplace)
         out = torch.baddbmm(self.out.bias.expand(B, 1, -1), h, self.out.weight[:, :, 0, 0].t().expand(B, -1, -1))
-        out = out.reshape(B, H, W, -1).permute(0, 3, 1, 2)
+        out = out.reshape(B, H, W, C_out).permute(0, 3, 1, 2)
         return UNet2DOutput(sample=out) if return_dict else (out,)
 
     def forward_conv(self, sample: torch.Tensor, timestep) -> torch.Tensor:
         """The reference path: the same network as 1 x 1 ``Conv2d`` layers (what :meth:`forward` must equal)."""
         emb = self._embedding(sample, timestep)
-        h = self.act(self.inp(sample) + self.temb[0](emb)[:, :, None, None])
+        h = self.act(self.inp(self._features(sample)) + self.temb[0](emb)[:, :, None, None])
         for conv, proj in zip(self.blocks, self.temb[1:]):
             h = self.act(conv(h) + proj(emb)[:, :, None, None])
         return self.out(h)

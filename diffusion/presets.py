@@ -42,8 +42,12 @@ PRESETS: dict[str, dict] = {
         up_block_types=("UpBlock2D", "AttnUpBlock2D") + ("UpBlock2D",) * 4,
     ),
     "cell": dict(block_out_channels=(128,), hidden=128, layers=3),
+    "cell-nbr": dict(block_out_channels=(128,), hidden=128, layers=3, neighbours=True),
 }
 """``UNet2DModel`` keyword arguments of each preset (besides sample_size, in_channels, out_channels)."""
+
+CELL_PRESETS = ("cell", "cell-nbr")
+"""Presets built as ``diffusion.cellnet.CellMLPDenoiser`` (``cell-nbr``: with the 4-neighbour means)."""
 
 
 def downsampling(preset: str) -> int:
@@ -66,7 +70,7 @@ def make_unet(preset: str, channels: int, grid: int):
     """A freshly initialised ``diffusers.UNet2DModel`` (``cell``: ``CellMLPDenoiser``; uses torch's global RNG:
     seed it first)."""
     check_grid(preset, grid)
-    if preset == "cell":
+    if preset in CELL_PRESETS:
         from .cellnet import CellMLPDenoiser
 
         return CellMLPDenoiser(sample_size=grid, in_channels=channels, out_channels=channels, **PRESETS[preset])

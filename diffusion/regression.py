@@ -115,12 +115,12 @@ def train_regression(cfg: RegressionConfig) -> Path:
 
     from .data import StepBatchSampler, load_data
     from .run import training_plants
-    from .presets import PRESETS, check_grid
+    from .presets import CELL_PRESETS, PRESETS, check_grid
 
     if cfg.network not in NETWORKS:
         raise InputError(f"unknown network {cfg.network!r}; choose {' or '.join(NETWORKS)}")
-    if cfg.network == "unet" and cfg.preset == "cell":
-        raise InputError("preset cell is not a UNet; for a per-cell regression use --network mlp")
+    if cfg.network == "unet" and cfg.preset in CELL_PRESETS:
+        raise InputError(f"preset {cfg.preset} is not a UNet; for a per-cell regression use --network mlp")
     out = Path(cfg.out)
     if out.exists():
         raise InputError(f"{out} already exists; pick another --out")

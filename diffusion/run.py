@@ -55,6 +55,7 @@ __all__ = [
     "trim_metrics",
     "clear_run",
     "training_plants",
+    "cached_run_options",
 ]
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2", "sigmoid")
@@ -67,6 +68,27 @@ CONFIG_FILES = ("unet/config.json", "scheduler/scheduler_config.json")
 
 RUN_SCHEMA = 1
 WEIGHTS = "diffusion_pytorch_model.safetensors"
+
+
+def cached_run_options(out: str | os.PathLike) -> dict | None:
+    """How a study's cache should (re)train the run folder ``out``: ``None`` when it holds a complete run.
+
+    A killed training leaves ``run.json`` with ``"complete": false`` (and its checkpoint), so a folder with a
+    run.json is not yet a trained model. Returns ``{}`` for a missing or empty folder, ``{"resume": True}`` for
+    an interrupted run with a checkpoint, and ``{"overwrite": True}`` for one without (it restarts).
+    """
+    out = Path(out)
+    rj = out / "run.json"
+    if rj.exists():
+        try:
+            if json.loads(rj.read_text()).get("complete", True):
+                return None
+        except (OSError, ValueError):
+            pass
+        return {"resume": True} if (out / "checkpoint").exists() else {"overwrite": True}
+    if (out / "checkpoint").exists():
+        return {"resume": True}
+    return {"overwrite": True} if out.exists() and any(out.iterdir()) else {}
 
 
 def replace_dir(tmp: Path, final: Path) -> None:

@@ -131,6 +131,7 @@ def _hash(d: dict) -> str:
 def _model(cfg: PlantSwitchConfig, family: str, history: int, seed: int, log) -> tuple[Path, dict]:
     """Generate the training data and train one DDPM (cached under ``cfg.work`` by recipe)."""
     from datagen.generate import GenerateConfig, generate
+    from diffusion.run import cached_run_options
     from diffusion.train import TrainConfig, train
 
     work = Path(cfg.work)
@@ -143,14 +144,13 @@ def _model(cfg: PlantSwitchConfig, family: str, history: int, seed: int, log) ->
     tkey = dict(train_kw, data=data.name)
     out = work / "models" / _hash(tkey)
     info = {"family": family, "history": history, "seed": seed, "data": dkey, "train": tkey, "run": str(out)}
-    run_json = out / "run.json"
-    if not run_json.exists() or not json.loads(run_json.read_text()).get("complete", True):
+    todo = cached_run_options(out)
+    if todo is not None:
         # missing, or left by an interrupted training (run.json "complete": false): train, resuming its checkpoint
         out.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         res = train(TrainConfig(data=str(data), out=str(out), val_every=max(1, cfg.train["steps"] // 3),
-                                checkpoint_every=10**9, progress=False, device="cpu",
-                                resume=(out / "checkpoint").exists(), **train_kw))
+                                checkpoint_every=10**9, progress=False, device="cpu", **todo, **train_kw))
         log(f"trained {family} h{history} seed {seed}: {res.step} steps, {time.perf_counter() - t0:.0f} s, "
             f"loss {res.train_loss:.4f}")
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]

@@ -154,6 +154,7 @@ def _train_recipe(cfg: StudyConfig, seed: int) -> dict:
 def _make_model(cfg: StudyConfig, seed: int, log: Callable[[str], None]) -> Path:
     """Generate the training file and train the model of ``seed`` (cached under ``work``)."""
     from datagen.generate import GenerateConfig, generate
+    from diffusion.run import cached_run_options
     from diffusion.train import TrainConfig, train
 
     work = Path(cfg.work)
@@ -166,12 +167,13 @@ def _make_model(cfg: StudyConfig, seed: int, log: Callable[[str], None]) -> Path
         log(f"seed {seed}: generated {path} in {time.perf_counter() - t0:.0f} s")
     tr = _train_recipe(cfg, seed)
     out = work / "models" / _hash(dict(tr, data=path.name))
-    if not (out / "run.json").exists():
+    todo = cached_run_options(out)  # None: trained; a killed training (run.json "complete": false) resumes
+    if todo is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         res = train(TrainConfig(data=str(path), out=str(out), checkpoint_every=10**9,
                                 val_every=max(1, tr["steps"] // 5),
-                                progress=False, device="cpu", **tr))
+                                progress=False, device="cpu", **todo, **tr))
         log(f"seed {seed}: trained {out} ({res.step} steps) in {time.perf_counter() - t0:.0f} s, "
             f"train loss {res.train_loss:.4g}")
     return out

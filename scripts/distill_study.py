@@ -50,6 +50,7 @@ def main(argv=None) -> int:
     from datagen.provenance import git_commit, package_versions
     from diffusion import DiffusionController
     from diffusion.distill import DistillConfig, distill
+    from diffusion.run import cached_run_options, clear_run
     from diffusion.train import TrainConfig, train
     from eval.closedloop import ClosedLoopConfig, heldout_plants
     from eval.compare import compare
@@ -62,15 +63,19 @@ def main(argv=None) -> int:
         t0 = time.process_time()
         generate(GenerateConfig(out=str(data), overwrite=True, **DATA))
         timings["datagen_cpu_s"] = time.process_time() - t0
-    if not (teacher / "run.json").exists():
+    todo = cached_run_options(teacher)  # None: trained; a killed training (run.json "complete": false) resumes
+    if todo is not None:
         t0 = time.process_time()
         train(TrainConfig(data=str(data), out=str(teacher), val_every=200, checkpoint_every=10**9, progress=False,
-                          device="cpu", **TRAIN))
+                          device="cpu", **todo, **TRAIN))
         timings["teacher_train_cpu_s"] = time.process_time() - t0
         log(f"teacher trained ({timings['teacher_train_cpu_s']:.0f} CPU s)")
-    if not (student / "run.json").exists():
+    todo = cached_run_options(student)
+    if todo is not None:
+        if todo.pop("overwrite", False):
+            clear_run(student)
         t0 = time.process_time()
-        r = distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), checkpoint_every=500,
+        r = distill(DistillConfig(**todo, model=str(teacher), data=str(data), out=str(student), checkpoint_every=500,
                                   val_every=250, progress=False, device="cpu", **DISTILL))
         timings["distill_cpu_s"] = time.process_time() - t0
         timings["label_s"] = r.label_seconds

@@ -152,6 +152,7 @@ def main(argv=None) -> int:
     from datagen.outputs import atomic_path
     from datagen.provenance import provenance
     from diffusion import DiffusionController
+    from diffusion.run import cached_run_options, clear_run
     from diffusion.train import TrainConfig, train
     from eval.adaptive import GainEstimator, NormalisedController, ProbeController, RLSController
     from eval.baselines import BangBangController, OracleController, ZeroController
@@ -187,16 +188,20 @@ def main(argv=None) -> int:
         pred += "" if args.preset == "tiny" else f"_{args.preset}"
         pred += "" if args.history == 2 else f"_h{args.history}"
         out = work / f"ddpm_{args.norm}_steps{args.steps}{pred}_seed{s}"
-        if not (out / "run.json").exists():
+        todo = cached_run_options(out)  # None: trained; a killed training (run.json "complete": false) resumes
+        if todo is not None:
             train(TrainConfig(data=str(train_data), out=str(out), seed=s, steps=args.steps, val_every=10**6,
                               checkpoint_every=10**9, progress=False, device="cpu", prediction=args.prediction,
-                              **dict(TRAIN, preset=args.preset)))
+                              **todo, **dict(TRAIN, preset=args.preset)))
         if args.distill:
             from diffusion.distill import DistillConfig, distill
 
             student = out.parent / f"{out.name}_student{args.distill}"
-            if not (student / "run.json").exists():
-                distill(DistillConfig(model=str(out), data=str(train_data), out=str(student), steps=args.distill,
+            todo = cached_run_options(student)
+            if todo is not None:
+                if todo.pop("overwrite", False):
+                    clear_run(student)
+                distill(DistillConfig(**todo, model=str(out), data=str(train_data), out=str(student), steps=args.distill,
                                       lr=1e-3, pool=DISTILL["pool"], teacher_steps=DISTILL["teacher_steps"],
                                       teacher_samples=DISTILL["teacher_samples"], seed=s,
                                       checkpoint_every=10**9, val_every=10**9, progress=False, device="cpu"))

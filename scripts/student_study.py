@@ -46,6 +46,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     from diffusion.distill import DistillConfig, distill
+    from diffusion.run import cached_run_options, clear_run
     from eval.study import StudyConfig, _data_recipe, _hash, _make_model
 
     cfg = StudyConfig(work=str(args.work), train_steps=args.train_steps,
@@ -54,9 +55,12 @@ def main(argv=None) -> int:
     teacher = _make_model(cfg, args.seed, print)
     data = args.work / "data" / f"{_hash(_data_recipe(cfg, args.seed))}.h5"
     student = args.work / ("students" if not args.requests else f"students_req{args.requests:g}") / f"seed{args.seed}"
-    if not (student / "run.json").exists():
+    todo = cached_run_options(student)  # None: distilled; a killed distillation resumes from its checkpoint
+    if todo is not None:
+        if todo.pop("overwrite", False):
+            clear_run(student)
         student.parent.mkdir(parents=True, exist_ok=True)
-        distill(DistillConfig(model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
+        distill(DistillConfig(**todo, model=str(teacher), data=str(data), out=str(student), steps=1000, lr=1e-3, pool=2048,
                               teacher_steps=10, teacher_samples=5, seed=args.seed, checkpoint_every=500,
                               requests=args.requests,
                               val_every=250, progress=False, device="cpu"))

@@ -115,7 +115,8 @@ def test_cell_preset_trains_and_resumes_like_a_unet(tmp_path):
     assert type(run.unet).__name__ == "CellMLPDenoiser" and run.config["preset"] == "cell"
 
 
-def test_cell_preset_gemm_forward_equals_its_conv_reference():
+@pytest.mark.parametrize("preset", ["cell", "cell-nbr"])
+def test_cell_preset_gemm_forward_equals_its_conv_reference(preset):
     """The cell denoiser's batched-GEMM forward (the fast path) gives the 1 x 1-convolution network's values and
     gradients, in training and inference mode and for a channels-last input."""
     import torch
@@ -123,7 +124,7 @@ def test_cell_preset_gemm_forward_equals_its_conv_reference():
     from diffusion.presets import make_unet
 
     torch.manual_seed(0)
-    net = make_unet("cell", 5, 8)
+    net = make_unet(preset, 5, 8)
     x = torch.randn(3, 5, 12, 12)
     t = torch.tensor([5, 400, 999])
     ref = net.forward_conv(x, t)
@@ -135,3 +136,25 @@ def test_cell_preset_gemm_forward_equals_its_conv_reference():
     with torch.inference_mode():
         cl = net(x.contiguous(memory_format=torch.channels_last), torch.tensor(999)).sample
         assert torch.allclose(cl, net.forward_conv(x, torch.tensor(999)), atol=1e-5)
+
+
+@pytest.mark.parametrize("boundary,padding", [("periodic", "circular"), ("zero-flux", "replicate")])
+def test_neighbour_means_carry_a_diffusion_grids_coupling(boundary, padding):
+    """``cell-nbr``'s extra channels hold what the coupling is made of: on a diffusion plant, ``W y`` equals
+    ``4 c (neighbour_mean(y) - y)`` to 1e-9, for both boundaries; and a cell's output depends on its neighbours."""
+    from datagen import make_plant
+    from diffusion.cellnet import neighbour_mean
+
+    plant = make_plant("diffusion", 6, "first-order", rng=0, boundary=boundary)
+    y = np.random.default_rng(1).standard_normal((2, 6, 6))
+    Wy = np.stack([np.asarray(plant.W @ v.ravel()).reshape(6, 6) for v in y])
+    nb = neighbour_mean(torch.from_numpy(y)[:, None], padding)[:, 0].numpy()
+    np.testing.assert_allclose(Wy, 4 * plant.coupling * (nb - y), atol=1e-9)
+    torch.manual_seed(0)
+    net = make_unet("cell-nbr", 5, 6)
+    x = torch.zeros(1, 5, 6, 6)
+    x2 = x.clone()
+    x2[0, 2, 0, 1] = 1.0  # the right-hand neighbour of cell (0, 0)
+    with torch.no_grad():
+        d = (net(x2, torch.tensor(10)).sample - net(x, torch.tensor(10)).sample).abs()[0].sum(0)
+    assert d[0, 0] > 0 and d[3, 3] == 0

@@ -208,3 +208,42 @@ def test_results_grid_reads_each_studys_targets():
     assert "both met in 1 of 2 rows" in text
     with pytest.raises(InputError, match="test split"):
         render_results_grid({"v.json": doc("gain", 1.0, split="validation")})
+
+
+def test_study_cache_resumes_a_killed_training_instead_of_using_it(tmp_path, monkeypatch):
+    """A cached model folder whose run.json says ``complete: false`` (its training was killed) is trained again,
+    resuming its checkpoint, or from scratch when it has none; a complete one is used as it is."""
+    import json
+
+    import diffusion.train as dtrain
+    from diffusion.run import cached_run_options
+    from eval.study import StudyConfig, _data_recipe, _hash, _make_model, _train_recipe
+
+    cfg = StudyConfig(work=str(tmp_path), out=str(tmp_path / "s.json"))
+    data = tmp_path / "data" / f"{_hash(_data_recipe(cfg, 0))}.h5"
+    data.parent.mkdir(parents=True)
+    data.write_bytes(b"")  # exists: not generated again
+    out = tmp_path / "models" / _hash(dict(_train_recipe(cfg, 0), data=data.name))
+    assert cached_run_options(out) == {}
+    (out / "checkpoint").mkdir(parents=True)
+    (out / "run.json").write_text(json.dumps({"complete": False}))
+    calls = []
+
+    class _Res:
+        step, train_loss = cfg.train_steps, 0.5
+
+    def fake_train(c):
+        calls.append(c)
+        (out / "run.json").write_text(json.dumps({"complete": True}))
+        return _Res()
+
+    monkeypatch.setattr(dtrain, "train", fake_train)
+    _make_model(cfg, 0, log=lambda s: None)
+    assert len(calls) == 1 and calls[0].resume is True and calls[0].steps == cfg.train_steps
+    _make_model(cfg, 0, log=lambda s: None)
+    assert len(calls) == 1  # complete now: used as it is
+    (out / "run.json").write_text(json.dumps({"complete": False}))
+    import shutil
+
+    shutil.rmtree(out / "checkpoint")
+    assert cached_run_options(out) == {"overwrite": True}  # killed before its first checkpoint: start again
