@@ -63,7 +63,8 @@ class DiffusionController:
         Reference governor (DESIGN §8): request ``s + clip(setpoint - s, -step_p95, step_p95)``, a step
         toward the setpoint no larger than the training data's 95th-percentile one-step change.
     device : str
-    eta, jump_length, resample, unet_dtype : see ``SamplerConfig`` (``unet_dtype="bfloat16"`` for speed).
+    eta, jump_length, resample, unet_dtype, init_noise : see ``SamplerConfig`` (``unet_dtype="bfloat16"`` for
+        speed; ``init_noise=0``: deterministic DDIM from the prior's mean, a point estimate of a).
     grid : int, None or "trained"
         Grid sizes ``act`` accepts. ``"trained"`` (default): only run.json's grid. ``None``: any N the UNet's
         down-sampling allows (a multiple of ``2 ** (levels - 1)``): train small, control large (issue 12).
@@ -98,6 +99,7 @@ class DiffusionController:
         jump_length: int = 1,
         resample: int = 1,
         unet_dtype: str = "float32",
+        init_noise: float = 1.0,
         grid: int | None | str = "trained",
         tiling: bool = False,
         channels_last: bool = False,
@@ -134,7 +136,8 @@ class DiffusionController:
         if self.governor and not self.step_p95:
             raise InputError("governor=True needs run.json's step_p95, which this model lacks")
         self.sampler_config = SamplerConfig(
-            sampler=sampler, steps=steps, eta=eta, jump_length=jump_length, resample=resample, unet_dtype=unet_dtype
+            sampler=sampler, steps=steps, eta=eta, jump_length=jump_length, resample=resample, unet_dtype=unet_dtype,
+            init_noise=init_noise,
         )
         self._sampling_scheduler = make_scheduler(dict(run.scheduler.config), self.sampler_config)
         self.device = torch.device(device)

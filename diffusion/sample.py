@@ -63,6 +63,10 @@ class SamplerConfig:
     """RePaint resample count r: passes over each jump (1 = no resampling)."""
     clip_sample: float | None = None
     """Clamp the predicted x0 to [-c, c] in normalised units at each step; None: no clamping."""
+    init_noise: float = 1.0
+    """Scale of the starting noise x_T. 1 samples the model's distribution. 0 starts deterministic DDIM (eta 0)
+    at the prior's mean, which the probability-flow ODE carries to the conditional mean where the model's
+    distribution of a is Gaussian: one deterministic point estimate instead of a median of k samples."""
     unet_dtype: str = "float32"
     """``float32``, or ``bfloat16``: the UNet runs under ``torch.autocast`` (about 1.5x faster on CPUs with
     AMX/AVX-512 bf16; noise prediction relative error ~1%); the sampler arithmetic stays float32."""
@@ -76,6 +80,8 @@ class SamplerConfig:
             raise InputError("jump_length and resample must be >= 1")
         if self.eta < 0:
             raise InputError(f"eta must be >= 0, got {self.eta}")
+        if not 0.0 <= self.init_noise <= 1.0:
+            raise InputError(f"init_noise must be in [0, 1], got {self.init_noise}")
         if self.unet_dtype not in ("float32", "bfloat16"):
             raise InputError(f"unet_dtype must be float32 or bfloat16, got {self.unet_dtype!r}")
 
@@ -172,7 +178,7 @@ def sample(
     def randn():
         return torch.randn(x0.shape, generator=generator, device=device, dtype=torch.float32)
 
-    x = randn() * sched.init_noise_sigma
+    x = randn() * (sched.init_noise_sigma * config.init_noise)
     path = cond.levels(len(timesteps))
     for prev, lvl in zip(path[:-1], path[1:]):
         if lvl == prev + 1:  # one reverse step from the level of timesteps[prev]

@@ -49,7 +49,7 @@ def _study(args) -> int:
                       data_steps=args.data_steps, policy=args.policy, data_scenario=args.data_scenario,
                       noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
                       batch_size=args.batch_size, target=args.target, history=args.history, prediction=args.prediction,
-                      sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples,
+                      sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
                       governor=args.governor, tiling=args.tiling,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
                       allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice,
@@ -99,6 +99,8 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--sampler", default=d("sampler"))
     s.add_argument("--sampler-steps", type=int, default=d("sampler_steps"))
     s.add_argument("--samples", type=int, default=d("samples"))
+    s.add_argument("--init-noise", type=float, default=d("init_noise"),
+                   help="scale of the sampler's starting noise (0: deterministic DDIM from the prior's mean)")
     s.add_argument("--governor", action="store_true")
     s.add_argument("--tiling", action="store_true",
                    help="a --model trained on a smaller grid controls --N tiled with its trained size (else whole grid)")

@@ -18,7 +18,7 @@ __all__ = ["render_recipe_sweep", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "data_scenario", "noise", "data_runs", "mode", "preset", "train_steps",
                  "lr", "batch_size", "target", "history", "prediction", "sampler", "sampler_steps", "samples",
-                 "governor")
+                 "init_noise", "governor")
 """Study config fields that make a recipe (the others name files or sizes)."""
 
 _SAME = ("split", "n_plants", "episodes", "T", "plant_seed", "episode_seed")
@@ -29,7 +29,7 @@ def _ddpm_column(doc: dict) -> str:
 
 
 def _field(cfg: dict, key: str):
-    return cfg.get(key, "epsilon" if key == "prediction" else None)
+    return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0}.get(key))
 
 
 def _diff(base: dict, cfg: dict) -> str:

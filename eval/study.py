@@ -93,6 +93,8 @@ class StudyConfig:
     """Controller denoising steps."""
     samples: int = 1
     """Controller samples per action (per-cell median)."""
+    init_noise: float = 1.0
+    """Scale of the sampler's starting noise (``SamplerConfig.init_noise``; 0: deterministic DDIM from the mean)."""
     governor: bool = False
     """Reference governor (DESIGN §8)."""
     tiling: bool = False
@@ -389,7 +391,8 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     # a model trained on another grid controls this one fully convolutionally (whole grid) or tiled
     other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
-                          governor=cfg.governor, **({"grid": None, "tiling": cfg.tiling} if other else {}))
+                          governor=cfg.governor, **({"init_noise": cfg.init_noise} if cfg.init_noise != 1.0 else {}),
+                          **({"grid": None, "tiling": cfg.tiling} if other else {}))
     ccfg = proto.closed_loop_config()
     r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
     return r, time.process_time() - cpu0

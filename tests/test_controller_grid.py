@@ -158,3 +158,16 @@ def test_neighbour_means_carry_a_diffusion_grids_coupling(boundary, padding):
     with torch.no_grad():
         d = (net(x2, torch.tensor(10)).sample - net(x, torch.tensor(10)).sample).abs()[0].sum(0)
     assert d[0, 0] > 0 and d[3, 3] == 0
+
+
+def test_init_noise_zero_is_one_deterministic_point_estimate(run_dir):
+    """``init_noise=0``: DDIM starts at the prior's mean, so the action no longer depends on the seed, and k samples
+    agree (to the rounding of a larger batch); ``init_noise`` outside [0, 1] is refused."""
+    x = np.random.default_rng(0).standard_normal((2, 8, 8)).astype(np.float32) * 0.3
+    acts = [DiffusionController.from_pretrained(run_dir, init_noise=0.0, seed=s, samples=k).act(x, 0 * x, x, x)
+            for s, k in ((0, 1), (7, 1), (3, 5))]
+    assert np.array_equal(acts[0], acts[1]) and np.allclose(acts[0], acts[2], atol=1e-5)  # k x B: another GEMM shape
+    noisy = [DiffusionController.from_pretrained(run_dir, seed=s).act(x, 0 * x, x, x) for s in (0, 7)]
+    assert not np.array_equal(noisy[0], noisy[1])
+    with pytest.raises(InputError, match="init_noise"):
+        DiffusionController.from_pretrained(run_dir, init_noise=1.5)
