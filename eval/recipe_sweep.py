@@ -16,10 +16,13 @@ from datagen.errors import InputError
 
 __all__ = ["render_recipe_sweep", "RECIPE_FIELDS"]
 
-RECIPE_FIELDS = ("family", "topology", "N", "data_scenario", "noise", "data_runs", "mode", "preset", "train_steps",
+RECIPE_FIELDS = ("family", "topology", "N", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "batch_size", "target", "history", "prediction", "sampler", "sampler_steps", "samples",
                  "init_noise", "governor")
 """Study config fields that make a recipe (the others name files or sizes)."""
+
+SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "init_noise", "governor")
+"""The recipe fields of the controller; a study of given models (``--model``) has only these of its own."""
 
 _SAME = ("split", "n_plants", "episodes", "T", "plant_seed", "episode_seed")
 
@@ -32,16 +35,28 @@ def _field(cfg: dict, key: str):
     return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0}.get(key))
 
 
-def _diff(base: dict, cfg: dict) -> str:
-    """The recipe fields in which ``cfg`` differs from ``base``; for studies of given models (``--model``), whose
-    recipe is in the models, not the config, the column name."""
+def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:
+    """``(recipe, known)`` of a study's config. A study of given models (``--model``) gets the training fields of
+    the study in the sweep that trained them (``trained``: run folder -> config) and keeps its own sampling
+    fields; ``known`` is False for given models no study of the sweep trained."""
+    if not cfg.get("models"):
+        return cfg, True
+    src = trained.get(str(cfg["models"][0]))
+    if src is None:
+        return cfg, False
+    return dict(src, **{k: cfg[k] for k in SAMPLING_FIELDS if k in cfg}, models=cfg["models"], name=cfg["name"]), True
+
+
+def _diff(base: dict, cfg: dict, known: bool = True) -> str:
+    """The recipe fields in which ``cfg`` differs from ``base``. For given models whose training recipe is not
+    ``known`` (it is in the models, not the config): the column name and the sampling fields only."""
     out = []
-    for k in RECIPE_FIELDS:
+    for k in (RECIPE_FIELDS if known else SAMPLING_FIELDS):
         v = _field(cfg, k)
         if v != _field(base, k):
             out.append(k if v is True else f"no {k}" if v is False else f"{k} {v}")
-    if not out and cfg.get("models") and cfg.get("models") != base.get("models"):
-        return f"`{cfg['name']}`"
+    if not known and cfg.get("models") != base.get("models"):
+        return ", ".join([f"`{cfg['name']}`"] + out)
     return ", ".join(out) if out else "base"
 
 
@@ -68,6 +83,8 @@ def render_recipe_sweep(docs: dict) -> str:
         if bad:
             raise InputError(f"{path}: {bad[0]} {p.get(bad[0])!r} differs from {base_path}'s {proto0.get(bad[0])!r}")
     scenarios = [s for s in proto0["scenarios"] if all(s in d["cells"] for _, d in items)]
+    trained = {str(d["models"][0]["run_dir"]): d["config"] for _, d in items
+               if not d["config"].get("models") and d.get("models") and d["models"][0].get("run_dir")}
     cfg0 = base["config"]
     head = (f"{cfg0['topology']} `{cfg0['family']}`, N = {cfg0['N']}, VALIDATION split (plant seed "
             f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results): ratio of the DDPM's "
@@ -90,7 +107,7 @@ def render_recipe_sweep(docs: dict) -> str:
             row.append(f"{c['ratio_to_oracle']:.2f}" + (f" [{lo:.2f}, {hi:.2f}]" if lo is not None else ""))
         means.append(sum(ratios) / len(ratios) if len(ratios) == len(scenarios) else float("-inf"))
         cpu = _train_cpu_s(doc)
-        rows.append((_diff(cfg0, doc["config"]), row, f"{cpu:.0f}" if cpu is not None else "n/a"))
+        rows.append((_diff(cfg0, *_effective(doc["config"], trained)), row, f"{cpu:.0f}" if cpu is not None else "n/a"))
     best = max(range(len(rows)), key=lambda i: means[i])
     for i, (what, row, cpu) in enumerate(rows):
         mean = f"{means[i]:.3f}" if means[i] != float("-inf") else "n/a"

@@ -88,6 +88,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
                                              for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
                                                        "v-h4-6000-cell")),
                                        "eval.recipe_sweep:render_recipe_sweep"),
+    "mimo_validation": (tuple(f"data/results/recipe_validation/mimo_gain8_{v}_validation.json" for v in (
+        "cell", "cell_k5", "cell_init0", "tiny", "tiny_k5", "cell_p512", "cell_p512_k5")),
+        "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),

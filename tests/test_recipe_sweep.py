@@ -40,3 +40,15 @@ def test_a_test_split_or_other_episodes_are_refused():
     c["protocol"]["episodes"] = 16
     with pytest.raises(InputError, match="episodes 16 differs"):
         render_recipe_sweep({"a": a, "c": c})
+
+
+def test_a_study_of_a_model_another_row_trained_is_named_by_its_whole_recipe():
+    """A ``--model`` study of the model a row of the sweep trained reads its training fields from that row (not
+    the study defaults in its own config); one of a model from elsewhere is named by its column and sampling."""
+    a = _study("cell", (0.9, 0.5), preset="cell", train_steps=2000, prediction="v_prediction")
+    a["models"][0]["run_dir"] = "runs/m"
+    b = _study("cell-init0", (0.95, 0.6), models=["runs/m"], init_noise=0.0)  # config: tiny/600/epsilon defaults
+    c = _study("other-k5", (0.8, 0.4), models=["runs/elsewhere"], samples=5)
+    rows = [ln for ln in render_recipe_sweep({"a": a, "b": b, "c": c}).splitlines() if ln.startswith("| ")]
+    assert rows[2].startswith("| **init_noise 0.0 (chosen)** |")
+    assert rows[3].startswith("| `other-k5`, samples 5 |")
