@@ -88,6 +88,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
                                              for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
                                                        "v-h4-6000-cell")),
                                        "eval.recipe_sweep:render_recipe_sweep"),
+    "results-mimo": (("data/results/study_mimo_gain8.json",), "eval.results_large:render_results_mimo"),
     "mimo_validation": (tuple(f"data/results/recipe_validation/mimo_gain8_{v}_validation.json" for v in (
         "cell", "cell_k5", "cell_init0", "tiny", "tiny_k5", "cell_p512", "cell_p512_k5")),
         "eval.recipe_sweep:render_recipe_sweep"),

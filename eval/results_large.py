@@ -166,8 +166,9 @@ def render_results_mimo(doc: dict) -> str:
     lines = ["",
              f"Information limit (`{LIMIT}`, `eval.info_limit`: the best plant-blind one-step action a controller can "
              f"take from the five channels alone, a multiple of the last action): {min(lim):.2f}–{max(lim):.2f} of the "
-             f"oracle, the widest gap in `{gap}`. The oracle knows the plant; no five-channel controller that did not "
-             f"see it can reach the oracle there. `{name}` reaches {min(of_lim):.2f}–{max(of_lim):.2f} of the limit.",
+             f"oracle, the widest gap in `{gap}`. The oracle and LQR know the plant; a memoryless controller that did not "
+             f"see it cannot close that gap from the five channels (the derivation is in `eval.info_limit`). "
+             f"`{name}` reaches {min(of_lim):.2f}–{max(of_lim):.2f} of the limit.",
              f"Issue 12 mimo target for `{name}`: at least the zero action: {say('zero')}, {n - len(miss['zero'])} of "
              f"{n} scenarios; not below it beyond the interval: {say('zero_beyond')}, "
              f"{n - len(miss['zero_beyond'])} of {n}."]
