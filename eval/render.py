@@ -92,6 +92,11 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "mimo_validation": (tuple(f"data/results/recipe_validation/mimo_gain8_{v}_validation.json" for v in (
         "cell", "cell_k5", "cell_init0", "tiny", "tiny_k5", "cell_p512", "cell_p512_k5")),
         "eval.recipe_sweep:render_recipe_sweep"),
+    "recipe_validation_diffusion_fo": (tuple(f"data/results/recipe_validation/first-order8_diffusion-v-h2-{v}_validation.json"
+                                             for v in ("2000-cell", "2000-cell-k5", "2000-cell-init0", "2000-cell-datafast",
+                                                       "6000-cell", "2000-cell-nbr", "2000-cell-nbr-datafast",
+                                                       "6000-cell-nbr")),
+                                       "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
