@@ -16,7 +16,7 @@ from datagen.errors import InputError
 
 __all__ = ["render_recipe_sweep", "RECIPE_FIELDS"]
 
-RECIPE_FIELDS = ("family", "topology", "N", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
+RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "batch_size", "target", "history", "prediction", "sampler", "sampler_steps", "samples",
                  "init_noise", "governor")
 """Study config fields that make a recipe (the others name files or sizes)."""
