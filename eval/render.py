@@ -40,14 +40,30 @@ CELL_RESULTS = {"gain8": "gain8", "fo8": "fo8", "N32": "gain32", "fo32": "fo32",
                 "random-fo8": "random_first-order8", "random-fo32": "random_first-order32"}
 """README section ``results-cell-<key>`` -> the test study ``data/results/study_<value>_cell.json`` it renders."""
 
+LATER_RESULTS = {"diffusion-fo8-nbr": "study_diffusion_first-order8_cellnbr",
+                 "diffusion-fo32-nbr": "study_diffusion_first-order32_cellnbr",
+                 "random-fo8-6000": "study_random_first-order8_cell6000",
+                 "random-fo32-6000": "study_random_first-order32_cell6000"}
+"""README section ``results-cell-<key>`` -> ``data/results/<value>.json``: test studies of recipes chosen on
+validation after the cell recipe, which replace that recipe's rows in the grid (``GRID_ROWS``)."""
+
+GRID_ROWS = {"diffusion-fo8": "diffusion-fo8-nbr", "diffusion-fo32": "diffusion-fo32-nbr",
+             "random-fo8": "random-fo8-6000", "random-fo32": "random-fo32-6000"}
+"""Rows of the README's issue-12 grid taken from a ``LATER_RESULTS`` study instead of the cell recipe's."""
+
+
+def _results_file(key: str) -> str:
+    return f"data/results/{LATER_RESULTS[key]}.json" if key in LATER_RESULTS else f"data/results/study_{CELL_RESULTS[key]}_cell.json"
+
+
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
     "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.results_large:render_fastdiag"),
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
-    **{f"results-cell-{k}": ((f"data/results/study_{v}_cell.json",), "eval.results_large:render_results_large")
-       for k, v in CELL_RESULTS.items()},
-    "issue12_grid": (tuple(f"data/results/study_{v}_cell.json" for v in CELL_RESULTS.values()),
+    **{f"results-cell-{k}": ((_results_file(k),), "eval.results_large:render_results_large")
+       for k in (*CELL_RESULTS, *LATER_RESULTS)},
+    "issue12_grid": (tuple(_results_file(GRID_ROWS.get(k, k)) for k in CELL_RESULTS),
                      "eval.results_grid:render_results_grid"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),
@@ -65,6 +81,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "random_family": (("data/results/random_family.json",), "eval.random_family:render_random_family"),
     "random_family_cell": (("data/results/random_family_cell.json",), "eval.random_family:render_random_family"),
     "random_family_cell_h4": (("data/results/random_family_cell_h4.json",), "eval.random_family:render_random_family"),
+    "random_family_cell_h4_18000": (("data/results/random_family_cell_h4_18000.json",),
+                                    "eval.random_family:render_random_family"),
     "random_family_validation": (("data/results/random_family_validation.json",),
                                  "eval.random_family:render_random_family_validation"),
     "issue12_large_test": (("data/results/issue12_large_test.json",), "eval.render_issue12:render_issue12"),
@@ -89,6 +107,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
                                                        "v-h4-6000-cell")),
                                        "eval.recipe_sweep:render_recipe_sweep"),
     "results-mimo": (("data/results/study_mimo_gain8.json",), "eval.results_large:render_results_mimo"),
+    "results-mimo-random": (("data/results/study_mimo_gain8_random.json",), "eval.results_large:render_results_mimo"),
     "mimo_validation": (tuple(f"data/results/recipe_validation/mimo_gain8_{v}_validation.json" for v in (
         "cell", "cell_k5", "cell_init0", "tiny", "tiny_k5", "cell_p512", "cell_p512_k5", "cell_random",
         "cell_random_init0")),
@@ -98,6 +117,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
                                                        "6000-cell", "2000-cell-nbr", "2000-cell-nbr-datafast",
                                                        "6000-cell-nbr")),
                                        "eval.recipe_sweep:render_recipe_sweep"),
+    "recipe_validation_random_fo": (tuple(f"data/results/recipe_validation/first-order8_random-v-h2-{v}-cell_validation.json"
+                                          for v in (2000, 6000)), "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
