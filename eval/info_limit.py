@@ -28,7 +28,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["FiveChannelLimit"]
+__all__ = ["FiveChannelLimit", "BASELINE"]
+
+BASELINE = "five-channel-limit"
+"""Its name as an ``eval study`` baseline and a results column."""
 
 
 class FiveChannelLimit:
@@ -42,7 +45,7 @@ class FiveChannelLimit:
         Probe action of the first call after ``reset`` (0: no probe).
     """
 
-    name = "five-channel limit"
+    name = BASELINE
 
     def __init__(self, rho: float, amplitude: float = 0.5):
         if not 0.0 <= rho < 1.0:

@@ -33,27 +33,22 @@ __all__ = ["REGISTRY", "ROOT", "render_section", "render_text", "render_file"]
 ROOT = Path(__file__).resolve().parent.parent
 """Repository root: README.md and the JSON paths of ``REGISTRY`` are relative to it."""
 
-CELL_RESULTS = {"gain8": "gain8", "fo8": "fo8", "N32": "gain32", "fo32": "fo32", "so8": "so8", "so32": "so32",
-                "diffusion-gain8": "diffusion_gain8", "diffusion-gain32": "diffusion_gain32",
-                "diffusion-fo8": "diffusion_first-order8", "diffusion-fo32": "diffusion_first-order32",
-                "random-gain8": "random_gain8", "random-gain32": "random_gain32",
-                "random-fo8": "random_first-order8", "random-fo32": "random_first-order32"}
-"""README section ``results-cell-<key>`` -> the test study ``data/results/study_<value>_cell.json`` it renders."""
+CELL_RESULTS = {
+    **{k: f"study_{v}_cell" for k, v in {
+        "gain8": "gain8", "fo8": "fo8", "N32": "gain32", "fo32": "fo32", "so8": "so8", "so32": "so32",
+        "diffusion-gain8": "diffusion_gain8", "diffusion-gain32": "diffusion_gain32",
+        "diffusion-fo8": "diffusion_first-order8", "diffusion-fo32": "diffusion_first-order32",
+        "random-gain8": "random_gain8", "random-gain32": "random_gain32",
+        "random-fo8": "random_first-order8", "random-fo32": "random_first-order32"}.items()},
+    # recipes chosen on validation after the cell recipe (coupled first-order grids)
+    "diffusion-fo8-nbr": "study_diffusion_first-order8_cellnbr", "diffusion-fo32-nbr": "study_diffusion_first-order32_cellnbr",
+    "random-fo8-6000": "study_random_first-order8_cell6000", "random-fo32-6000": "study_random_first-order32_cell6000",
+}
+"""README section ``results-cell-<key>`` -> the test study ``data/results/<value>.json`` it renders."""
 
-LATER_RESULTS = {"diffusion-fo8-nbr": "study_diffusion_first-order8_cellnbr",
-                 "diffusion-fo32-nbr": "study_diffusion_first-order32_cellnbr",
-                 "random-fo8-6000": "study_random_first-order8_cell6000",
-                 "random-fo32-6000": "study_random_first-order32_cell6000"}
-"""README section ``results-cell-<key>`` -> ``data/results/<value>.json``: test studies of recipes chosen on
-validation after the cell recipe, which replace that recipe's rows in the grid (``GRID_ROWS``)."""
-
-GRID_ROWS = {"diffusion-fo8": "diffusion-fo8-nbr", "diffusion-fo32": "diffusion-fo32-nbr",
-             "random-fo8": "random-fo8-6000", "random-fo32": "random-fo32-6000"}
-"""Rows of the README's issue-12 grid taken from a ``LATER_RESULTS`` study instead of the cell recipe's."""
-
-
-def _results_file(key: str) -> str:
-    return f"data/results/{LATER_RESULTS[key]}.json" if key in LATER_RESULTS else f"data/results/study_{CELL_RESULTS[key]}_cell.json"
+GRID_ROWS = ("gain8", "fo8", "N32", "fo32", "so8", "so32", "diffusion-gain8", "diffusion-gain32", "diffusion-fo8-nbr",
+             "diffusion-fo32-nbr", "random-gain8", "random-gain32", "random-fo8-6000", "random-fo32-6000")
+"""The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
 
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
@@ -61,9 +56,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
     "issue12_fastdiag_validation": (("data/results/issue12_fastdiag_validation.json",), "eval.results_large:render_fastdiag"),
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
-    **{f"results-cell-{k}": ((_results_file(k),), "eval.results_large:render_results_large")
-       for k in (*CELL_RESULTS, *LATER_RESULTS)},
-    "issue12_grid": (tuple(_results_file(GRID_ROWS.get(k, k)) for k in CELL_RESULTS),
+    **{f"results-cell-{k}": ((f"data/results/{v}.json",), "eval.results_large:render_results_large")
+       for k, v in CELL_RESULTS.items()},
+    "issue12_grid": (tuple(f"data/results/{CELL_RESULTS[k]}.json" for k in GRID_ROWS),
                      "eval.results_grid:render_results_grid"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
     "results-v-fo8": (("data/results/study_fo8_v.json",), "eval.results_large:render_results_large"),

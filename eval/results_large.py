@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
+from .info_limit import BASELINE
 from .study_report import render_results
 
 __all__ = ["render_results_large", "render_results_mimo", "targets", "mimo_targets"]
@@ -131,7 +132,7 @@ def render_fastdiag(data: dict) -> str:
     return "\n".join(lines)
 
 
-LIMIT = "five-channel-limit"
+LIMIT = BASELINE
 """Column of ``eval.info_limit.FiveChannelLimit``: the plant-blind, memoryless five-channel limit of ``mimo`` grids."""
 
 

@@ -33,14 +33,16 @@ import numpy as np
 from datagen.errors import InputError
 from datagen.provenance import git_commit, package_versions
 
+from .info_limit import BASELINE as LIMIT
+from .info_limit import FiveChannelLimit
 from .protocol import Protocol, stack_results, summarise_cell
 from .study_report import study_markdown
 
 __all__ = ["StudyConfig", "BASELINES", "run_study", "check_heldout"]
 
-BASELINES: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr", "five-channel-limit")
-"""Baselines a study can run. ``five-channel-limit`` (``eval.info_limit``) is for ``mimo`` grids of ``gain`` cells."""
-"""Baselines a study can include (``eval.tables.baseline_controllers``); the oracle is always run."""
+BASELINES: tuple[str, ...] = ("zero", "random", "bang-bang", "pid", "lqr", LIMIT)
+"""Baselines a study can include (``eval.tables.baseline_controllers``; ``LIMIT``, ``eval.info_limit``, for ``mimo``
+grids of ``gain`` cells only); the oracle is always run."""
 
 
 @dataclass(frozen=True)
@@ -118,8 +120,8 @@ class StudyConfig:
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")
-        if "five-channel-limit" in self.baselines and (self.topology, self.family) != ("mimo", "gain"):
-            raise InputError(f"the five-channel-limit baseline is derived for mimo grids of gain cells, not "
+        if LIMIT in self.baselines and (self.topology, self.family) != ("mimo", "gain"):
+            raise InputError(f"the {LIMIT} baseline is derived for mimo grids of gain cells, not "
                              f"{self.topology} grids of {self.family} cells")
         if self.models and len(self.models) != len(self.protocol.training_seeds):
             raise InputError(f"{len(self.models)} models for {len(self.protocol.training_seeds)} training seeds; "
@@ -288,10 +290,8 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
         else:
             every = {"zero": ZeroController(), "random": RandomController(cfg.tune_seed),
                      "bang-bang": BangBangController(), "oracle": OracleController()}
-        if "five-channel-limit" in cfg.baselines:
-            from .info_limit import FiveChannelLimit
-
-            every["five-channel-limit"] = FiveChannelLimit.for_family(cfg.family, plants[0].dt)
+        if LIMIT in cfg.baselines:
+            every[LIMIT] = FiveChannelLimit.for_family(cfg.family, plants[0].dt)
         for b in cfg.baselines:
             ctls[b] = every[b]
         ctls["oracle"] = every["oracle"]
@@ -391,8 +391,7 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     # a model trained on another grid controls this one fully convolutionally (whole grid) or tiled
     other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
-                          governor=cfg.governor, **({"init_noise": cfg.init_noise} if cfg.init_noise != 1.0 else {}),
-                          **({"grid": None, "tiling": cfg.tiling} if other else {}))
+                          governor=cfg.governor, init_noise=cfg.init_noise, **({"grid": None, "tiling": cfg.tiling} if other else {}))
     ccfg = proto.closed_loop_config()
     r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
     return r, time.process_time() - cpu0
