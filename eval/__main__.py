@@ -50,7 +50,7 @@ def _study(args) -> int:
                       noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
                       batch_size=args.batch_size, target=args.target, history=args.history, prediction=args.prediction,
                       sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
-                      governor=args.governor, tiling=args.tiling,
+                      governor=args.governor, setpoint_lead=args.setpoint_lead, tiling=args.tiling,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
                       allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice,
                       workers=args.workers)
@@ -102,6 +102,8 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--init-noise", type=float, default=d("init_noise"),
                    help="scale of the sampler's starting noise (0: deterministic DDIM from the prior's mean)")
     s.add_argument("--governor", action="store_true")
+    s.add_argument("--setpoint-lead", type=float, default=d("setpoint_lead"),
+                   help="ask the learned controller for sp + lead (sp - previous sp), lead in [0, 2] (default 0: none)")
     s.add_argument("--tiling", action="store_true",
                    help="a --model trained on a smaller grid controls --N tiled with its trained size (else whole grid)")
     s.add_argument("--workers", type=int, default=1, help="worker processes (train per seed, then one job per seed and scenario)")

@@ -19,12 +19,18 @@ before each ``act``.
 - ``LQRController``: LQR tracking (python-control ``dlqr``) with steady-state feed-forward of the setpoint;
   per cell when the grid is uncoupled, on the whole grid otherwise up to 600 states, per cell with the coupling
   cancelled as a measured disturbance above that (``eval.lqr_large``).
+
+``SetpointLead(controller, lead)`` wraps any of them (or a learned controller): it asks the inner controller for
+``sp_{t+1} + lead (sp_{t+1} - sp_t)``, a first-order extrapolation of the setpoint from the two it has seen. It
+needs no plant knowledge.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+
+from datagen.errors import InputError
 
 __all__ = [
     "ZeroController",
@@ -33,6 +39,7 @@ __all__ = [
     "PIDController",
     "OracleController",
     "LQRController",
+    "SetpointLead",
     "BASELINES",
 ]
 
@@ -340,6 +347,56 @@ class LQRController:
         x_cell = self._x.reshape(B, K_cells, d["n"])
         u_cell = d["Kr"] * r_cell - np.einsum("kn,bkn->bk", d["Kx"], x_cell)
         return _out(u_cell[:, d["pix_cell"]], shape)
+
+
+class SetpointLead:
+    """Setpoint extrapolation around any controller: the inner one is asked for ``sp_{t+1} + lead (sp_{t+1} - sp_t)``.
+
+    The one-step oracle puts s_{t+1} on sp_{t+1} when it can; with bounded actions and a setpoint that moves
+    every step (``fast``) it saturates and falls behind, and a target a little ahead of the setpoint's motion
+    keeps it closer to the band on the next steps. A constant setpoint is passed through unchanged; the first
+    step of an episode (no earlier setpoint seen) is too. Plant-blind: it uses only the setpoints the
+    controller was given. ``for_plant``, ``needs_state``, ``observe`` and ``plant_changed`` are the inner
+    controller's.
+
+    Parameters
+    ----------
+    controller
+        Anything with the controller interface.
+    lead : float
+        Extrapolation factor in [0, 2]; 0 is the inner controller itself.
+    """
+
+    def __init__(self, controller, lead: float):
+        if not 0.0 <= float(lead) <= 2.0:
+            raise InputError(f"setpoint lead must be in [0, 2], got {lead}")
+        self.inner = controller
+        self.lead = float(lead)
+        self.name = getattr(controller, "name", type(controller).__name__)
+        self._sp = None
+
+    def __getattr__(self, key):
+        # only reached for attributes this wrapper lacks: the inner controller's needs_state, observe, ...
+        if key.startswith("_") or key == "inner":
+            raise AttributeError(key)
+        if key == "for_plant":
+            bind = getattr(self.inner, "for_plant")
+            return lambda plant: SetpointLead(bind(plant), self.lead)
+        return getattr(self.inner, key)
+
+    def reset(self, batch: int) -> None:
+        self._sp = None
+        if callable(getattr(self.inner, "reset", None)):
+            self.inner.reset(batch)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        sp = np.asarray(setpoint, dtype=np.float64)
+        if self._sp is None or self._sp.shape != sp.shape or self.lead == 0.0:
+            target = sp
+        else:
+            target = sp + self.lead * (sp - self._sp)
+        self._sp = sp
+        return self.inner.act(s_prev, a_prev, s, target.astype(np.asarray(setpoint).dtype, copy=False))
 
 
 BASELINES = {

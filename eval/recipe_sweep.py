@@ -14,14 +14,14 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
-__all__ = ["render_recipe_sweep", "RECIPE_FIELDS"]
+__all__ = ["render_recipe_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "batch_size", "target", "history", "prediction", "sampler", "sampler_steps", "samples",
-                 "init_noise", "governor")
+                 "init_noise", "governor", "setpoint_lead")
 """Study config fields that make a recipe (the others name files or sizes)."""
 
-SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "init_noise", "governor")
+SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "init_noise", "governor", "setpoint_lead")
 """The recipe fields of the controller; a study of given models (``--model``) has only these of its own."""
 
 _SAME = ("split", "n_plants", "episodes", "T", "plant_seed", "episode_seed")
@@ -32,7 +32,7 @@ def _ddpm_column(doc: dict) -> str:
 
 
 def _field(cfg: dict, key: str):
-    return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0}.get(key))
+    return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0}.get(key))
 
 
 def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:
@@ -127,3 +127,53 @@ def cells_names(doc: dict) -> list[str]:
     """Column names of a study's cells (its first scenario's), in order."""
     first = next(iter(doc["cells"].values()))
     return list(first)
+
+
+def render_lead_validation(docs: dict) -> str:
+    """Markdown: one setpoint lead for a cell family on several topologies, chosen on VALIDATION studies.
+
+    ``docs`` (path -> study JSON) holds one study per (topology, lead) with the same models per topology; rows are
+    the leads, columns per topology the ratio in ``fast`` and the mean ratio over the scenarios. The chosen lead has
+    the highest mean over the topologies' means; the per-topology best is named beside it.
+    """
+    by: dict[str, dict[float, dict]] = {}
+    for path, doc in docs.items():
+        if doc.get("protocol", {}).get("split") != "validation":
+            raise InputError(f"{path}: a lead sweep reads VALIDATION studies only")
+        cfg = doc["config"]
+        by.setdefault(cfg["topology"], {})[float(cfg.get("setpoint_lead", 0.0) or 0.0)] = doc
+    topos = list(by)
+    leads = sorted({lead for t in topos for lead in by[t]})
+    if any(set(by[t]) != set(leads) for t in topos):
+        raise InputError("every topology needs a study for every lead")
+    first = next(iter(docs.values()))
+    proto, fam = first["protocol"], first["config"]["family"]
+    scen = [s for s in proto["scenarios"] if all(s in d["cells"] for d in docs.values())]
+
+    def ratios(doc):
+        name = doc["config"]["name"]
+        return {s: doc["cells"][s][name]["ratio_to_oracle"] for s in scen}
+
+    mean = {t: {lead: sum(ratios(by[t][lead]).values()) / len(scen) for lead in leads} for t in topos}
+    pooled = {lead: sum(mean[t][lead] for t in topos) / len(topos) for lead in leads}
+    best = max(leads, key=lambda lead: pooled[lead])
+    head = (f"`{fam}` cells, N = {first['config']['N']}, VALIDATION split (plant seed {proto['plant_seed']}, episode "
+            f"seed {proto['episode_seed']}; not test results), {proto['n_plants']} plants x {proto['episodes']} episodes, "
+            f"T = {proto['T']}, training seed {', '.join(map(str, proto['training_seeds']))}: the same model per topology "
+            f"with each setpoint lead; ratio to the oracle in `fast` and the mean over {', '.join(scen)}.")
+    cols = [f"{t}: fast | {t}: mean" for t in topos]
+    lines = [head, "", "| setpoint lead | " + " | ".join(cols) + " | mean over topologies |",
+             "|---" * (2 * len(topos) + 2) + "|"]
+    for lead in leads:
+        cells = [f"{ratios(by[t][lead])['fast']:.3f} | {mean[t][lead]:.4f}" if "fast" in scen else f"– | {mean[t][lead]:.4f}"
+                 for t in topos]
+        tag = f"**{lead:g} (chosen)**" if lead == best else f"{lead:g}"
+        lines.append(f"| {tag} | " + " | ".join(cells) + f" | {pooled[lead]:.4f} |")
+    pid = [f"{t} {by[t][leads[0]]['cells']['fast']['pid']['ratio_to_oracle']:.3f}" for t in topos
+           if "fast" in scen and "pid" in by[t][leads[0]]["cells"]["fast"]]
+    own = {t: max(leads, key=lambda lead: mean[t][lead]) for t in topos}
+    lines.append("")
+    lines.append(f"Chosen: lead {best:g}, the highest mean over the topologies ({pooled[best]:.4f}). Chosen per "
+                 f"topology the rule would give " + ", ".join(f"{own[t]:g} ({t})" for t in topos) + "."
+                 + (f" PID in `fast` on the same episodes: {', '.join(pid)}." if pid else ""))
+    return "\n".join(lines) + "\n"

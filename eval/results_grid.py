@@ -20,6 +20,18 @@ __all__ = ["render_results_grid", "ratio_target"]
 SCENARIOS = ("zero", "constant", "varying", "per-cell", "fast")
 
 
+def _lead(cfg: dict) -> float:
+    return float(cfg.get("setpoint_lead", 0.0) or 0.0)
+
+
+def unlike_regressions(doc: dict) -> list[str]:
+    """The regression columns of ``doc`` run with another setpoint lead than its DDPM column (not like for like)."""
+    lead = _lead(doc["config"])
+    parts = doc.get("parts") or {}
+    return [r for r in next(iter(doc["cells"].values())) if r.startswith("regression")
+            and _lead((parts.get(r) or {}).get("config", {})) != lead]
+
+
 def _row(path: str, doc: dict) -> tuple[str, bool, dict]:
     """The table row of one study, whether it meets both targets, and its DDPM ratio per scenario."""
     require_test(doc, path)
@@ -30,6 +42,7 @@ def _row(path: str, doc: dict) -> tuple[str, bool, dict]:
     low = miss["ratio"]
     grids = sorted({m.get("grid") for m in doc.get("models", []) if m.get("grid") is not None})
     regs = [k for k in miss if k.startswith("regression")]
+    unlike = unlike_regressions(doc)
     cpu = [m["train_cpu_seconds"] for m in doc.get("models", []) if isinstance(m.get("train_cpu_seconds"), (int, float))]
     cols = [cfg["topology"], f"`{cfg['family']}`", str(cfg["N"]), ", ".join(map(str, grids)) or "?",
             f"{proto['episodes']}", f"`{name}`"]
@@ -37,7 +50,8 @@ def _row(path: str, doc: dict) -> tuple[str, bool, dict]:
     cols += [f"{len(ratios) - len(low)} of {len(ratios)}" + (f" (not {', '.join(low)})" if low else ""),
              f"{len(ratios) - len(miss['nrmse'])} of {len(ratios)}",
              ("met" if not miss["pid"] else f"not met ({', '.join(miss['pid'])})") if "pid" in miss else "–",
-             "; ".join(f"{len(ratios) - len(miss[r])} of {len(ratios)}" for r in regs) or "–",
+             "; ".join(f"{len(ratios) - len(miss[r])} of {len(ratios)}" + ("†" if r in unlike else "")
+                       for r in regs) or "–",
              f"{max(cpu) / 60:.1f}" if cpu else "–",
              f"`{path.rsplit('/', 1)[-1]}`"]
     return "| " + " | ".join(cols) + " |", not low and not miss["nrmse"], ratios
@@ -48,11 +62,12 @@ def render_results_grid(docs: dict) -> str:
     head = ("| topology | family | N | trained at N | episodes per plant | DDPM | " + " | ".join(SCENARIOS)
             + " | ratio target met | NRMSE within 1.1× | not below PID | above regression MLP | train CPU-min | file |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    met = 0
+    met, unlike = 0, False
     low, gap = None, None  # (ratio, where) of the lowest DDPM ratio; (|DDPM - regression|, where) of the largest gap
     for path, doc in docs.items():
         row, ok, ratios = _row(path, doc)
         lines.append(row)
+        unlike = unlike or bool(unlike_regressions(doc))
         met += ok
         cfg, cells = doc["config"], doc["cells"]
         where = lambda sc: f"{cfg['topology']} `{cfg['family']}` N = {cfg['N']}, {sc}"  # noqa: E731
@@ -70,5 +85,8 @@ def render_results_grid(docs: dict) -> str:
     if gap is not None:
         read += (f" Largest gap between the DDPM and the regression MLP on the same files, either way: {gap[0]:.3f} "
                  f"of the oracle ({gap[1]}).")
+    if unlike:
+        read += (" †: the DDPM column has a setpoint lead (`--setpoint-lead`) that the regression MLP beside it was "
+                 "run without, so that comparison is not like for like.")
     return "\n".join(lines) + "\n\n" + read + (" Episodes per plant below 16 are below the protocol (each N = 32 "
                                                "episode has 1024 cells).")

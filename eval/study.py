@@ -99,6 +99,9 @@ class StudyConfig:
     """Scale of the sampler's starting noise (``SamplerConfig.init_noise``; 0: deterministic DDIM from the mean)."""
     governor: bool = False
     """Reference governor (DESIGN §8)."""
+    setpoint_lead: float = 0.0
+    """Setpoint extrapolation of the learned controller (``eval.baselines.SetpointLead``): it is asked for
+    ``sp_{t+1} + lead (sp_{t+1} - sp_t)``; 0 = none. The baselines and the oracle are never wrapped."""
     tiling: bool = False
     """Controller on a grid larger than its model's: tile the grid with the trained size (else the whole grid)."""
     models: tuple[str, ...] = ()
@@ -117,6 +120,8 @@ class StudyConfig:
     """Where the recipe was chosen (free text stored in the JSON), e.g. the validation study it came from."""
 
     def __post_init__(self):
+        if not 0.0 <= self.setpoint_lead <= 2.0:
+            raise InputError(f"setpoint_lead must be in [0, 2], got {self.setpoint_lead}")
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")
@@ -392,6 +397,10 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
                           governor=cfg.governor, init_noise=cfg.init_noise, **({"grid": None, "tiling": cfg.tiling} if other else {}))
+    if cfg.setpoint_lead:
+        from .baselines import SetpointLead
+
+        ctl = SetpointLead(ctl, cfg.setpoint_lead)
     ccfg = proto.closed_loop_config()
     r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
     return r, time.process_time() - cpu0

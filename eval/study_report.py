@@ -28,6 +28,9 @@ def study_markdown(doc: dict) -> str:
             f"mean over {len(proto['training_seeds'])} training seeds of the median band reward (ratio to the "
             f"oracle) [95% interval of the ratio], {proto['n_plants']} held-out plants x {proto['episodes']} "
             f"episodes, T = {proto['T']}")
+    lead = doc["config"].get("setpoint_lead", 0.0)
+    if lead:
+        head += f"; `{doc['config']['name']}` with setpoint lead {lead:g}"
     lines = [head, "", "| scenario | " + " | ".join(ctls) + " |", "|---" * (len(ctls) + 1) + "|"]
     for sc in scen:
         row = []
@@ -65,10 +68,12 @@ def _cell_text(v: dict) -> str:
 
 
 def _init(cfg: dict) -> str:
-    """The recipe line's words for ``init_noise`` (nothing at the default 1)."""
+    """The recipe line's words for ``init_noise`` and ``setpoint_lead`` (nothing at their defaults)."""
     v = cfg.get("init_noise", 1.0)
-    return "" if v == 1.0 else (" from the prior's mean (init-noise 0: one deterministic pass)" if v == 0
-                                else f", init-noise {v:g}")
+    lead = cfg.get("setpoint_lead", 0.0)
+    return ("" if v == 1.0 else (" from the prior's mean (init-noise 0: one deterministic pass)" if v == 0
+                                 else f", init-noise {v:g}")) + (
+        f", setpoint lead {lead:g} (asked for sp + {lead:g} × the setpoint's last change)" if lead else "")
 
 
 def render_results(doc: dict) -> str:

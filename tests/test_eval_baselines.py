@@ -7,12 +7,14 @@ import pytest
 from numpy.testing import assert_allclose
 
 from datagen import make_plant
+from datagen.errors import InputError
 from eval.baselines import (
     BangBangController,
     LQRController,
     OracleController,
     PIDController,
     RandomController,
+    SetpointLead,
     ZeroController,
 )
 from eval.closedloop import heldout_plants, run_closed_loop
@@ -85,6 +87,44 @@ def test_pid_and_lqr_beat_zero_action(gain_plants, first_order_plants, scenario)
         assert lqr.median_band_reward > zero + 0.4
         # first-order cells: cheap LQR is the one-step deadbeat law, i.e. the oracle
         assert lqr.median_band_reward >= 0.95 * oracle.median_band_reward
+
+
+def test_setpoint_lead_by_hand_and_passes_constant_setpoints_through():
+    """The inner controller is asked for sp + lead (sp - previous sp); the first step of an episode and a
+    constant setpoint pass unchanged; reset forgets; a lead outside [0, 2] is refused."""
+    seen = []
+
+    class Echo:
+        def act(self, s_prev, a_prev, s, setpoint):
+            seen.append(np.array(setpoint, dtype=np.float64))
+            return np.zeros_like(s)
+
+    lead = SetpointLead(Echo(), 0.5)
+    s = _grid(0.0)
+    for v in (0.2, 0.4, 0.4, 0.1):
+        lead.act(s, s, s, _grid(v))
+    assert_allclose([x[0, 0, 0] for x in seen], [0.2, 0.5, 0.4, -0.05], atol=1e-7)
+    lead.reset(1)
+    lead.act(s, s, s, _grid(0.3))
+    assert_allclose(seen[-1], 0.3, atol=1e-7)
+    assert not hasattr(lead, "for_plant") and not getattr(lead, "needs_state", False)
+    with pytest.raises(InputError, match="lead"):
+        SetpointLead(Echo(), 2.5)
+
+
+def test_setpoint_lead_keeps_the_oracle_ahead_of_fast_setpoints(gain_plants):
+    """Around the one-step oracle (bound per plant, told the state through the wrapper), lead 0 is the oracle
+    itself, a constant setpoint changes nothing, and in ``fast`` (setpoints that move every step beyond what one
+    bounded action follows) a lead of 0.5 raises the band reward."""
+    run = lambda c, sc: run_closed_loop(c, gain_plants, sc, episodes=8, T=50, seed=1)  # noqa: E731
+    for sc in ("constant", "fast"):
+        oracle = run(OracleController(), sc)
+        assert np.array_equal(run(SetpointLead(OracleController(), 0.0), sc).band, oracle.band)
+        led = run(SetpointLead(OracleController(), 0.5), sc)
+        if sc == "constant":
+            assert np.array_equal(led.band, oracle.band)
+        else:
+            assert led.median_band_reward > oracle.median_band_reward + 0.02
 
 
 def test_lqr_whole_grid_equals_per_cell_on_uncoupled_grid_and_runs_coupled():

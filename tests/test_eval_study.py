@@ -9,7 +9,7 @@ import pytest
 
 from eval.protocol import Protocol
 from eval.study import StudyConfig, run_study
-from eval.study_report import load_study, require_test
+from eval.study_report import load_study, render_results, require_test
 
 TOY = ["--seeds", "0", "1", "--plants", "2", "--episodes", "3", "--T", "6", "--scenarios", "constant,per-cell",
        "--data-runs", "16", "--data-plants", "2", "--data-steps", "8", "--train-steps", "3", "--batch-size", "8",
@@ -247,3 +247,22 @@ def test_study_cache_resumes_a_killed_training_instead_of_using_it(tmp_path, mon
 
     shutil.rmtree(out / "checkpoint")
     assert cached_run_options(out) == {"overwrite": True}  # killed before its first checkpoint: start again
+
+
+def test_setpoint_lead_wraps_the_learned_controller_only(toy, tmp_path):
+    """``--setpoint-lead``: the DDPM column is asked for sp + lead × the setpoint's last change, so on constant
+    setpoints its scores equal the plain study's; the JSON and the recipe line record it; the baselines are never
+    wrapped; a lead outside [0, 2] is refused with exit 2 and one line."""
+    tmp, _, doc = toy
+    models = ",".join(m["run_dir"] for m in doc["models"])
+    out = tmp_path / "lead.json"
+    res = _study("--split", "test", *TOY, "--model", models, "--setpoint-lead", "0.5", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    led = load_study(out)
+    assert led["config"]["setpoint_lead"] == 0.5 and "setpoint lead 0.5" in led["markdown"]
+    assert "setpoint lead 0.5 (asked for sp + 0.5" in render_results(led)
+    for sc in ("constant", "per-cell"):
+        for name in ("ddpm", "zero", "bang-bang", "oracle"):
+            assert led["cells"][sc][name]["per_seed"] == doc["cells"][sc][name]["per_seed"], (sc, name)
+    bad = _study("--split", "test", *TOY, "--model", models, "--setpoint-lead", "3", "--out", str(tmp_path / "b.json"))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "setpoint_lead" in bad.stderr

@@ -51,3 +51,30 @@ def test_other_episodes_a_duplicate_or_baselines_in_the_part_exit_2(tmp_path):
     fewer["protocol"]["n_plants"] = 4
     r, _ = _run(tmp_path, _study("ddpm", 0.88), fewer)
     assert r.returncode == 2 and "n_plants 4 differs" in r.stderr
+
+
+def test_a_column_of_an_earlier_study_joins_by_file_and_name(tmp_path):
+    """``FILE:COLUMN`` takes one model column (the study's own or one merged into it) with its config and models;
+    a baseline column or a missing one is refused with exit 2; the earlier study's cost is not added again."""
+    old = _study("ddpm", 0.85)
+    old["config"] = {"name": "ddpm", "setpoint_lead": 0.0}
+    old["parts"] = {"regression-mlp": {"config": {"name": "regression-mlp"}, "models": ["r0"], "git_commit": "y" * 40,
+                                       "cpu_seconds": 5.0}}
+    old["cells"]["zero"]["regression-mlp"] = {"median_band_reward": 0.8, "ratio_to_oracle": 0.8 / 0.9}
+    base = _study("ddpm-lead", 0.89)
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    (tmp_path / "base.json").write_text(json.dumps(base))
+    cmd = lambda *parts: subprocess.run(  # noqa: E731
+        [sys.executable, str(ROOT / "scripts" / "merge_studies.py"), str(tmp_path / "base.json"),
+         *(f"{tmp_path / 'old.json'}:{p}" for p in parts), "--out", str(tmp_path / "out.json")],
+        capture_output=True, text=True, cwd=ROOT)
+    r = cmd("ddpm", "regression-mlp")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "out.json").read_text())
+    assert list(doc["cells"]["zero"]) == ["ddpm-lead", "ddpm", "regression-mlp", "pid", "oracle"]
+    assert doc["cells"]["zero"]["ddpm"]["median_band_reward"] == 0.85
+    assert doc["parts"]["ddpm"]["config"]["setpoint_lead"] == 0.0 and doc["parts"]["regression-mlp"]["models"] == ["r0"]
+    assert doc["parts"]["ddpm"]["taken_from"].endswith("old.json") and doc["cpu_seconds"] == 10.0
+    for bad, why in (("pid", "is a baseline"), ("nope", "no controller column 'nope'")):
+        r = cmd(bad)
+        assert r.returncode == 2 and why in r.stderr, r.stderr

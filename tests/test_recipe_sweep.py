@@ -52,3 +52,19 @@ def test_a_study_of_a_model_another_row_trained_is_named_by_its_whole_recipe():
     rows = [ln for ln in render_recipe_sweep({"a": a, "b": b, "c": c}).splitlines() if ln.startswith("| ")]
     assert rows[2].startswith("| **init_noise 0.0 (chosen)** |")
     assert rows[3].startswith("| `other-k5`, samples 5 |")
+
+
+def test_one_setpoint_lead_is_chosen_over_topologies_and_the_per_topology_pick_is_named():
+    from eval.recipe_sweep import render_lead_validation
+
+    fast = {"independent": {0.0: 0.97, 0.5: 1.06, 1.0: 1.09}, "diffusion": {0.0: 0.98, 0.5: 1.01, 1.0: 0.70}}
+    docs = {f"{t}_{lead}_validation.json": _study(f"{t}-{lead}", (1.0, r), topology=t, setpoint_lead=lead)
+            for t, by in fast.items() for lead, r in by.items()}
+    text = render_lead_validation(docs)
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert rows[2] == "| **0.5 (chosen)** | 1.060 | 1.0300 | 1.010 | 1.0050 | 1.0175 |"
+    assert "0.5, the highest mean over the topologies (1.0175)" in text
+    assert "1 (independent), 0.5 (diffusion)" in text and "PID in `fast` on the same episodes: independent 1.000" in text
+    del docs["diffusion_1.0_validation.json"]
+    with pytest.raises(InputError, match="every topology needs a study for every lead"):
+        render_lead_validation(docs)
