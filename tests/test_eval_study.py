@@ -208,6 +208,16 @@ def test_results_grid_reads_each_studys_targets():
     assert "both met in 1 of 2 rows" in text
     with pytest.raises(InputError, match="test split"):
         render_results_grid({"v.json": doc("gain", 1.0, split="validation")})
+    # a DDPM column with a setpoint lead beside a regression column without one: marked, and said why
+    led = doc("gain", 1.0)
+    led["config"]["setpoint_lead"] = 0.5
+    for sc in led["cells"]:
+        led["cells"][sc]["regression-mlp"] = {"ratio_to_oracle": 0.97, "median_band_reward": 0.87}
+    led["parts"] = {"regression-mlp": {"config": {"name": "regression-mlp"}}}
+    text = render_results_grid({"l.json": led})
+    assert "| 2 of 2† |" in text and "not like for like" in text
+    led["parts"]["regression-mlp"]["config"]["setpoint_lead"] = 0.5
+    assert "†" not in render_results_grid({"l.json": led})
 
 
 def test_study_cache_resumes_a_killed_training_instead_of_using_it(tmp_path, monkeypatch):
