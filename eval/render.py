@@ -117,6 +117,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "recipe_validation_lead_gain": (tuple(f"data/results/recipe_validation/gain8_{t}v-cell-2000-lead{v}_validation.json"
                                           for t in ("", "diffusion-", "random-") for v in ("0", "0.25", "0.5", "0.75", "1")),
                                     "eval.recipe_sweep:render_lead_validation"),
+    "recipe_validation_lead_diffusion_fo": (tuple(
+        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr{v}_validation.json"
+        for v in ("", "-lead0.25", "-lead0.5", "-lead0.75")), "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
