@@ -43,11 +43,19 @@ CELL_RESULTS = {
     # recipes chosen on validation after the cell recipe (coupled first-order grids)
     "diffusion-fo8-nbr": "study_diffusion_first-order8_cellnbr", "diffusion-fo32-nbr": "study_diffusion_first-order32_cellnbr",
     "random-fo8-6000": "study_random_first-order8_cell6000", "random-fo32-6000": "study_random_first-order32_cell6000",
+    # the setpoint lead chosen on validation, on the same models as the recipe before it
+    **{f"{k}-lead": f"{v}_lead" for k, v in {
+        "gain8": "study_gain8_cell", "N32": "study_gain32_cell",
+        "diffusion-gain8": "study_diffusion_gain8_cell", "diffusion-gain32": "study_diffusion_gain32_cell",
+        "random-gain8": "study_random_gain8_cell", "random-gain32": "study_random_gain32_cell",
+        "diffusion-fo8-nbr": "study_diffusion_first-order8_cellnbr",
+        "diffusion-fo32-nbr": "study_diffusion_first-order32_cellnbr"}.items()},
 }
 """README section ``results-cell-<key>`` -> the test study ``data/results/<value>.json`` it renders."""
 
-GRID_ROWS = ("gain8", "fo8", "N32", "fo32", "so8", "so32", "diffusion-gain8", "diffusion-gain32", "diffusion-fo8-nbr",
-             "diffusion-fo32-nbr", "random-gain8", "random-gain32", "random-fo8-6000", "random-fo32-6000")
+GRID_ROWS = ("gain8-lead", "fo8", "N32-lead", "fo32", "so8", "so32", "diffusion-gain8-lead", "diffusion-gain32-lead",
+             "diffusion-fo8-nbr-lead", "diffusion-fo32-nbr-lead", "random-gain8-lead", "random-gain32-lead", "random-fo8-6000",
+             "random-fo32-6000")
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
 

@@ -62,7 +62,7 @@ def render_results_grid(docs: dict) -> str:
     head = ("| topology | family | N | trained at N | episodes per plant | DDPM | " + " | ".join(SCENARIOS)
             + " | ratio target met | NRMSE within 1.1× | not below PID | above regression MLP | train CPU-min | file |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    met, unlike = 0, False
+    met, unlike, pid_rows, pid_miss = 0, False, 0, []
     low, gap = None, None  # (ratio, where) of the lowest DDPM ratio; (|DDPM - regression|, where) of the largest gap
     for path, doc in docs.items():
         row, ok, ratios = _row(path, doc)
@@ -71,19 +71,26 @@ def render_results_grid(docs: dict) -> str:
         met += ok
         cfg, cells = doc["config"], doc["cells"]
         where = lambda sc: f"{cfg['topology']} `{cfg['family']}` N = {cfg['N']}, {sc}"  # noqa: E731
+        pid = targets(doc).get("pid")
+        if pid is not None:
+            pid_rows += 1
+            pid_miss += [where(", ".join(pid))] if pid else []
         for sc, r in ratios.items():
             c = cells[sc]
             if low is None or r < low[0]:
                 low = (r, where(sc))
-            for reg in (k for k in c if k.startswith("regression")):
+            for reg in (k for k in c if k.startswith("regression") and k not in unlike_regressions(doc)):
                 d = abs(r - c[reg]["ratio_to_oracle"])
                 if gap is None or d > gap[0]:
                     gap = (d, where(sc))
     read = (f"Ratio to the one-step oracle's median band reward (test split, mean over training seeds). Targets: ≥ 0.95× "
             f"(`second-order`: ≥ 0.9×) in every scenario and NRMSE within {NRMSE_TARGET}× the oracle's: both met in "
             f"{met} of {len(docs)} rows. Lowest DDPM ratio: {low[0]:.2f} ({low[1]}).")
+    if pid_rows:
+        read += (f" Not below PID beyond the interval: met in {pid_rows - len(pid_miss)} of {pid_rows} rows"
+                 + (f" (not: {'; '.join(pid_miss)})." if pid_miss else "."))
     if gap is not None:
-        read += (f" Largest gap between the DDPM and the regression MLP on the same files, either way: {gap[0]:.3f} "
+        read += (f" Largest gap between the DDPM and the regression MLP on the same files and setpoint lead, either way: {gap[0]:.3f} "
                  f"of the oracle ({gap[1]}).")
     if unlike:
         read += (" †: the DDPM column has a setpoint lead (`--setpoint-lead`) that the regression MLP beside it was "

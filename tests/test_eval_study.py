@@ -205,7 +205,7 @@ def test_results_grid_reads_each_studys_targets():
     text = render_results_grid({"a.json": doc("gain", 0.93), "b.json": doc("second-order", 0.93)})
     rows = [r for r in text.splitlines() if r.startswith("| independent")]
     assert "0 of 2 (not zero, fast)" in rows[0] and "| 2 of 2 | 2 of 2 |" in rows[1]
-    assert "both met in 1 of 2 rows" in text
+    assert "both met in 1 of 2 rows" in text and "below PID beyond the interval: met in 0 of 2 rows (not: independent `gain` N = 8, zero, fast;" in text
     with pytest.raises(InputError, match="test split"):
         render_results_grid({"v.json": doc("gain", 1.0, split="validation")})
     # a DDPM column with a setpoint lead beside a regression column without one: marked, and said why
