@@ -349,6 +349,13 @@ class LQRController:
         return _out(u_cell[:, d["pix_cell"]], shape)
 
 
+def check_lead(lead: float) -> float:
+    """``lead`` as a float when it is a setpoint lead ``SetpointLead`` accepts ([0, 2]), else ``InputError``."""
+    if not 0.0 <= float(lead) <= 2.0:
+        raise InputError(f"setpoint_lead must be in [0, 2], got {lead}")
+    return float(lead)
+
+
 class SetpointLead:
     """Setpoint extrapolation around any controller: the inner one is asked for ``sp_{t+1} + lead (sp_{t+1} - sp_t)``.
 
@@ -368,10 +375,8 @@ class SetpointLead:
     """
 
     def __init__(self, controller, lead: float):
-        if not 0.0 <= float(lead) <= 2.0:
-            raise InputError(f"setpoint lead must be in [0, 2], got {lead}")
         self.inner = controller
-        self.lead = float(lead)
+        self.lead = check_lead(lead)
         self.name = getattr(controller, "name", type(controller).__name__)
         self._sp = None
 

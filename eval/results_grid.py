@@ -32,8 +32,9 @@ def unlike_regressions(doc: dict) -> list[str]:
             and _lead((parts.get(r) or {}).get("config", {})) != lead]
 
 
-def _row(path: str, doc: dict) -> tuple[str, bool, dict]:
-    """The table row of one study, whether it meets both targets, and its DDPM ratio per scenario."""
+def _row(path: str, doc: dict) -> tuple[str, bool, dict, dict, list[str]]:
+    """The table row of one study, whether it meets both targets, its DDPM ratio per scenario, its targets
+    (``targets``) and its regression columns that are not like for like (``unlike_regressions``)."""
     require_test(doc, path)
     cfg, cells, proto = doc["config"], doc["cells"], doc["protocol"]
     name = cfg["name"]
@@ -54,7 +55,7 @@ def _row(path: str, doc: dict) -> tuple[str, bool, dict]:
                        for r in regs) or "–",
              f"{max(cpu) / 60:.1f}" if cpu else "–",
              f"`{path.rsplit('/', 1)[-1]}`"]
-    return "| " + " | ".join(cols) + " |", not low and not miss["nrmse"], ratios
+    return "| " + " | ".join(cols) + " |", not low and not miss["nrmse"], ratios, miss, unlike
 
 
 def render_results_grid(docs: dict) -> str:
@@ -65,13 +66,13 @@ def render_results_grid(docs: dict) -> str:
     met, unlike, pid_rows, pid_miss = 0, False, 0, []
     low, gap = None, None  # (ratio, where) of the lowest DDPM ratio; (|DDPM - regression|, where) of the largest gap
     for path, doc in docs.items():
-        row, ok, ratios = _row(path, doc)
+        row, ok, ratios, miss, unlike_here = _row(path, doc)
         lines.append(row)
-        unlike = unlike or bool(unlike_regressions(doc))
+        unlike = unlike or bool(unlike_here)
         met += ok
         cfg, cells = doc["config"], doc["cells"]
         where = lambda sc: f"{cfg['topology']} `{cfg['family']}` N = {cfg['N']}, {sc}"  # noqa: E731
-        pid = targets(doc).get("pid")
+        pid = miss.get("pid")
         if pid is not None:
             pid_rows += 1
             pid_miss += [where(", ".join(pid))] if pid else []
@@ -79,7 +80,7 @@ def render_results_grid(docs: dict) -> str:
             c = cells[sc]
             if low is None or r < low[0]:
                 low = (r, where(sc))
-            for reg in (k for k in c if k.startswith("regression") and k not in unlike_regressions(doc)):
+            for reg in (k for k in c if k.startswith("regression") and k not in unlike_here):
                 d = abs(r - c[reg]["ratio_to_oracle"])
                 if gap is None or d > gap[0]:
                     gap = (d, where(sc))

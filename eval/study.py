@@ -120,8 +120,9 @@ class StudyConfig:
     """Where the recipe was chosen (free text stored in the JSON), e.g. the validation study it came from."""
 
     def __post_init__(self):
-        if not 0.0 <= self.setpoint_lead <= 2.0:
-            raise InputError(f"setpoint_lead must be in [0, 2], got {self.setpoint_lead}")
+        from .baselines import check_lead
+
+        check_lead(self.setpoint_lead)
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")

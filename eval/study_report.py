@@ -67,7 +67,7 @@ def _cell_text(v: dict) -> str:
     return f"{v['median_band_reward']:.3f} ({v['ratio_to_oracle']:.2f}; {lo:.2f}–{hi:.2f})"
 
 
-def _init(cfg: dict) -> str:
+def _sampling_words(cfg: dict) -> str:
     """The recipe line's words for ``init_noise`` and ``setpoint_lead`` (nothing at their defaults)."""
     v = cfg.get("init_noise", 1.0)
     lead = cfg.get("setpoint_lead", 0.0)
@@ -130,7 +130,7 @@ def render_results(doc: dict) -> str:
     if cfg.get("models"):  # trained elsewhere: the data and training fields of the config were not used
         lines.append(f"Models: {len(cfg['models'])} run folders given to the study (`--model`, one per training "
                      f"seed); controller {cfg['sampler'].upper()}-{cfg['sampler_steps']}, {cfg['samples']} "
-                     f"sample(s){_init(cfg)}. How they were made and chosen: {doc.get('recipe_choice') or 'not recorded'}.")
+                     f"sample(s){_sampling_words(cfg)}. How they were made and chosen: {doc.get('recipe_choice') or 'not recorded'}.")
     else:
         how = (f"{cfg['data_scenario']} setpoints, noise {cfg['noise']}, " if cfg["policy"] == "setpoint" else "")
         lines.append(f"Recipe: `{cfg['policy']}` policy data ({how}"
@@ -139,7 +139,7 @@ def render_results(doc: dict) -> str:
                      + (f" predicting {cfg['prediction']}" if cfg.get("prediction", "epsilon") != "epsilon" else "")
                      + f", channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
                      f"steps at lr {cfg['lr']:g}, batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
-                     f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){_init(cfg)}{', governor' if cfg['governor'] else ''}. "
+                     f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){_sampling_words(cfg)}{', governor' if cfg['governor'] else ''}. "
                      f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")
     status = "complete" if doc.get("complete") else "INCOMPLETE (a run was cut short)"
     short = proto.get("shortfalls") or []

@@ -43,7 +43,7 @@ def column(doc: dict, name: str, source: str = "") -> dict:
         raise InputError(f"{source or 'the study'}: column {name!r} is a baseline, not a model column")
     part = {"kind": "study", "complete": doc.get("complete"), "protocol": doc["protocol"],
             "config": src["config"], "models": src["models"], "git_commit": src["git_commit"],
-            "cpu_seconds": src["cpu_seconds"], "seconds": doc.get("seconds", 0) if own else 0.0, "recipe_choice": src.get("recipe_choice"), "taken_from": source,
+            "cpu_seconds": src["cpu_seconds"], "recipe_choice": src.get("recipe_choice"), "taken_from": source,
             "cells": {sc: {name: row[name], "oracle": row["oracle"]} for sc, row in doc["cells"].items()}}
     return part
 
