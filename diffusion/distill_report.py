@@ -2,13 +2,14 @@
 
     render_distill_bench(json.load(open("data/bench/bench_student.json")))          # section distill_bench
     render_distill_closedloop(json.load(open("data/results/distill_closedloop.json")))  # section distill_closedloop
+    render_ceiling(json.load(open("data/bench/bench_ceiling.json")))                 # section bench_ceiling
 
 ``render_distill_bench`` also takes an ``eval bench`` JSON (its ``stages.control.student_rows``).
 """
 
 from __future__ import annotations
 
-__all__ = ["render_distill_bench", "render_distill_closedloop", "render_train_variants"]
+__all__ = ["render_distill_bench", "render_distill_closedloop", "render_train_variants", "render_ceiling"]
 
 
 def _student_rows(data: dict) -> list[dict]:
@@ -118,4 +119,49 @@ def render_train_variants(data: dict) -> str:
         read.append(f"{data.get('threads', '?')} torch thread, {data.get('steps', '?')} steps per loop, load average "
                     f"{data['load_average']:.0f} on {data.get('cpu_count', '?')} CPUs (wall steps/s are load-bound; "
                     f"compare the CPU columns)")
+    return "\n".join(lines) + "\n\n" + "; ".join(read) + "."
+
+
+def render_ceiling(data: dict) -> str:
+    """Markdown of ``diffusion.bench_ceiling`` (a ``python -m eval bench --only ceiling`` JSON or its stage): each
+    workload's counted arithmetic against the best dense kernel of the same process, and what that allows of
+    issue 13's training and cell-actions targets."""
+    from .bench_ceiling import CELL_ACTIONS_TARGET, TRAIN_TARGET
+
+    data = data.get("stages", {}).get("ceiling", data)
+    ceil, thr = data["ceiling"], data["threads"]
+    lines = ["| workload | counted GFLOP | CPU s (median) | achieved GFLOP/s | share of the ceiling | "
+             "bound: ceiling ÷ achieved | cell-actions per ms | GFLOP/s for 500 per ms |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        cells = (f"{r['cell_actions_per_ms']:,.0f} | {r['needed_gflops']:,.0f}" if "needed_gflops" in r else "n/a | n/a")
+        lines.append(f"| {r['workload']} | {r['gflop']:.2f} | {r['cpu_s']:.3f} | {r['achieved_gflops']:.1f} | "
+                     f"{100 * r['share_of_ceiling']:.0f}% | {r['bound']:.2f}× | {cells} |")
+    kern = ", ".join(f"{k} {v:.1f}" for k, v in ceil["kernels_gflops"].items())
+    read = [f"ceiling: the best dense float32 kernel on one thread in the same process, {ceil['best_kernel']} at "
+            f"{ceil['ceiling_gflops']:.1f} GFLOP/s ({kern})"]
+    for r in data["rows"]:
+        if r["unit"] == "steps":
+            verdict = ("out of reach of a faster implementation of the same arithmetic on this machine"
+                       if r["bound"] < TRAIN_TARGET else "not ruled out by this bound")
+            read.append(f"{r['workload']}: {100 * r['share_of_ceiling']:.0f}% of the ceiling, so even at the "
+                        f"ceiling's rate at most {r['bound']:.2f}× faster per CPU-second; training target "
+                        f"{TRAIN_TARGET:g}×: {verdict}")
+        elif "needed_gflops" in r:
+            over = r["needed_over_ceiling_all_cores"]
+            verdict = (f"out of reach of this network on this machine ({over:.1f}× the ceiling on all "
+                       f"{thr['cores']} cores)" if over > 1 else
+                       f"within the ceiling on all {thr['cores']} cores ({over:.2f}× of it)")
+            read.append(f"{r['workload']}: {CELL_ACTIONS_TARGET:g} cell-actions per ms needs "
+                        f"{r['needed_gflops']:,.0f} GFLOP/s of counted arithmetic: {verdict}; measured "
+                        f"{r['cell_actions_per_ms']:,.0f} on one thread")
+    sp = thr["speedups"]
+    wall = thr["speedup_all_cores"]
+    read.append(f"the training step on all {thr['cores']} cores: {wall:.2f}× the wall steps/s of one thread "
+                f"(repeats {min(sp):.2f}–{max(sp):.2f}×; `diffusion train --threads {thr['cores']}`), "
+                f"{'≥' if wall >= TRAIN_TARGET else 'below'} {TRAIN_TARGET:g}× while the cores are free; the "
+                f"automatic choice stays one thread on 2 cores")
+    if data.get("load_average") is not None:
+        read.append(f"load average {data['load_average']:.1f} on {data.get('cpu_count', '?')} CPUs at the end, "
+                    f"commit `{str(data.get('git_commit'))[:10]}`")
     return "\n".join(lines) + "\n\n" + "; ".join(read) + "."

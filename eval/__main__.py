@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks of generation, training, control and closed loop (JSON + table)")
     b.add_argument("--quick", action="store_true", help="small sizes (README: the measured time)")
-    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop (the default), student, train-variants")
+    b.add_argument("--only", default=None, help="comma-separated stages: build,datagen,train,control,closedloop (the default), student, train-variants, ceiling")
     b.add_argument("--out", default=None, help="write the JSON here")
     b.add_argument("--merge", action="store_true",
                    help="keep the other stages of an existing --out JSON (each stage records its own commit)")

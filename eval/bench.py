@@ -34,12 +34,14 @@ STAGES = {
     "closedloop": "eval.bench_closedloop",
     "student": "diffusion.bench_student",
     "train-variants": "diffusion.bench_train_variants",
+    "ceiling": "diffusion.bench_ceiling",
 }
 """Benchmark stage name -> module with ``run_bench(quick: bool) -> dict``."""
 
 DEFAULT_STAGES = ("build", "datagen", "train", "control", "closedloop")
 """What ``eval bench`` runs without ``--only``: ``student`` and ``train-variants`` are the control and train
-stages' ``student_rows`` / ``variant_rows`` on their own (the README's issue-13 tables)."""
+stages' ``student_rows`` / ``variant_rows`` on their own (the README's issue-13 tables); ``ceiling`` is what
+bounds issue 13's speed targets (``diffusion.bench_ceiling``)."""
 
 
 def machine_info() -> dict:

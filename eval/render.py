@@ -138,6 +138,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "distill_closedloop": (("data/results/distill_closedloop.json",), "diffusion.distill_report:render_distill_closedloop"),
     "distill_bench": (("data/bench/bench_student.json",), "diffusion.distill_report:render_distill_bench"),
     "train_variants": (("data/bench/bench_train_variants.json",), "diffusion.distill_report:render_train_variants"),
+    "bench_ceiling": (("data/bench/bench_ceiling.json",), "diffusion.distill_report:render_ceiling"),
     "reliability": (("data/reliability.json",), "eval.reliability:render_reliability"),
     "bench_build": (("data/bench/bench_build.json",), "datagen.bench_build:render_bench_build"),
     "bench_quick": (("data/bench/bench_quick.json",), "eval.bench:render_bench_quick"),

@@ -116,3 +116,48 @@ def test_merge_keeps_other_stages_and_records_each_stages_commit(tmp_path, monke
         bench.run_all(["datagen"], quick=True, out=out, merge=True)
     assert main(["bench", "--only", "build", "--out", str(out)]) == 0  # without --merge: only what was run
     assert set(json.loads(out.read_text())["stages"]) == {"build"}
+
+
+def test_ceiling_counts_a_convolutions_flops_and_renders_its_verdicts():
+    """The ceiling stage's FLOP count of a 3x3 convolution is 2 x multiply-adds, and its README reading says a
+    target is out of reach only when the arithmetic says so (issue 13)."""
+    import torch
+
+    from diffusion.bench_ceiling import counted_flops
+    from diffusion.distill_report import render_ceiling
+
+    conv = torch.nn.Conv2d(8, 16, 3, padding=1, bias=False)
+    x = torch.randn(2, 8, 10, 10)
+    flops, by_op = counted_flops(lambda: conv(x))
+    assert flops == 2 * 2 * 16 * 10 * 10 * 8 * 9
+    assert set(by_op) == {"aten.convolution"}
+
+    def stage(train_bound, needed_over):
+        ceiling = 20.0
+        return {"ceiling": {"kernels_gflops": {"mm 1024^3": 19.0, "conv": ceiling}, "best_kernel": "conv",
+                            "ceiling_gflops": ceiling},
+                "threads": {"cores": 2, "speedups": [1.4, 1.7], "speedup_all_cores": 1.6},
+                "rows": [{"workload": "train tiny N=16 B=64", "unit": "steps", "gflop": 23.5, "cpu_s": 1.6,
+                          "achieved_gflops": ceiling / train_bound, "share_of_ceiling": 1 / train_bound,
+                          "bound": train_bound},
+                         {"workload": "forward tiny N=32 B=64", "unit": "passes", "gflop": 31.4, "cpu_s": 2.2,
+                          "achieved_gflops": 14.0, "share_of_ceiling": 0.7, "bound": 1.43,
+                          "cell_actions_per_ms": 30.0, "needed_gflops": 40.0 * needed_over,
+                          "needed_over_ceiling_all_cores": needed_over}]}
+
+    text = render_ceiling(stage(1.43, 5.8))
+    assert "at most 1.43× faster per CPU-second" in text and "out of reach of a faster implementation" in text
+    assert "out of reach of this network on this machine (5.8× the ceiling on all 2 cores)" in text
+    assert "1.60× the wall steps/s of one thread (repeats 1.40–1.70×" in text
+    text = render_ceiling({"stages": {"ceiling": stage(2.5, 0.8)}})
+    assert "not ruled out by this bound" in text and "within the ceiling on all 2 cores (0.80× of it)" in text
+
+
+@pytest.mark.slow
+def test_bench_ceiling_quick_runs(tmp_path):
+    from eval.bench import run_all
+
+    stage = run_all(["ceiling"], quick=True, out=tmp_path / "c.json")["stages"]["ceiling"]
+    assert [r["unit"] for r in stage["rows"]] == ["steps", "passes", "passes"]
+    for r in stage["rows"]:
+        assert r["gflop"] > 0 and r["bound"] == pytest.approx(stage["ceiling"]["ceiling_gflops"] / r["achieved_gflops"])
