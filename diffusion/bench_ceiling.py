@@ -7,22 +7,23 @@ N = 16 (batch 64) at >= 1.5x the steps/s of the bare diffusers loop, and a one-p
 B = 64 at >= 500 cell-actions per ms. Neither can be met by a faster *implementation* of the step when the step
 already runs near the fastest dense float32 rate this CPU reaches. This stage measures that, in one process:
 
-- **ceiling**: the best of two dense float32 kernels on one torch thread, median of repeats: torch's ``mm``
-  (MKL sgemm, 1024 x 1024 x 1024) and a large 3 x 3 convolution (oneDNN, 64 -> 64 channels, 32 x 32, batch 16).
+- **ceiling**: the best of three dense float32 kernels on one torch thread, each at its fastest repeat: torch's
+  ``mm`` (MKL sgemm, 1024^3 and 2048^3) and a large 3 x 3 convolution (oneDNN, 64 -> 64 channels, 32 x 32, batch 16).
   GFLOP/s = multiply-adds x 2 / seconds. It is the best *measured* kernel, not the chip's nominal peak: a faster
   GEMM (or a convolution that does fewer multiplications, e.g. Winograd) could exist.
 - **workloads**, each counted by ``torch.utils.flop_counter.FlopCounterMode`` (convolutions, their backward,
   matrix products; elementwise work such as GroupNorm and SiLU counts zero, so the count is a lower bound on the
   work and the speed-up bound below an upper bound):
   - ``train tiny N=16 B=64``: one step of ``diffusion.bench_train.bare_loop`` (forward, MSE, backward,
-    clipping, AdamW, EMA), median CPU seconds per step on one thread;
+    clipping, AdamW, EMA), CPU seconds per step on one thread;
   - ``forward tiny N=32 B=64`` and ``forward cell N=32 B=64``: one network pass under ``torch.inference_mode``,
     what a one-pass student's ``act`` costs (``act`` adds about 5%: the student bench).
-- per workload: achieved GFLOP/s (counted FLOPs / CPU seconds), its share of the ceiling, and
-  ``bound = ceiling / achieved``: the most any implementation of the same arithmetic could gain per CPU-second.
-  For the training target, ``bound < 1.5`` means no faster implementation of the same step meets it; for the
-  student target, ``needed_gflops`` = counted FLOPs per cell-action x 500 per ms, against the ceiling times the
-  machine's cores.
+- per workload: achieved GFLOP/s (counted FLOPs / CPU seconds of the fastest repeat, against the ceiling's
+  fastest repeat: the least noisy pair on a shared machine), its share of the ceiling, and
+  ``bound = ceiling / achieved``: what an implementation of the same arithmetic at the ceiling's rate would gain
+  per CPU-second. For the training target, ``share_needed = 1.5 x share``: above 1 no faster implementation of the
+  same step meets it; for the student target, ``needed_gflops`` = counted FLOPs per cell-action x 500 per ms,
+  against the ceiling times the machine's cores.
 - **threads**: the same training step on one thread and on all cores, back to back in each repeat (wall
   steps/s): what a user gains with ``diffusion train --threads <cores>`` when the cores are free. The automatic
   choice stays one thread on 2 cores (``datagen.threads``: on shared cores two threads were 3-70x slower), and a
@@ -46,30 +47,31 @@ CELL_ACTIONS_TARGET = 500.0
 """Issue 13: a student at N = 32, B = 64 at >= 500 cell-actions per ms."""
 
 
-def _median_seconds(fn, reps: int, clock=time.process_time) -> float:
+def _seconds(fn, reps: int, clock=time.process_time) -> list[float]:
     fn()  # warm-up: first calls allocate and pick kernels
     out = []
     for _ in range(reps):
         t0 = clock()
         fn()
         out.append(clock() - t0)
-    return float(statistics.median(out))
+    return out
 
 
 def dense_ceiling(quick: bool = False) -> dict:
-    """GFLOP/s of torch ``mm`` (MKL) and a large 3x3 convolution (oneDNN) on the current thread count."""
-    n = 512 if quick else 1024
-    reps = 3 if quick else 5
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    mm_s = _median_seconds(lambda: a @ b, reps)
+    """Best GFLOP/s (fastest repeat) of torch ``mm`` (MKL) at two sizes and a large 3x3 convolution (oneDNN)
+    on the current thread count."""
+    reps = 3 if quick else 7
+    kernels = {}
+    for n in ((256, 512) if quick else (1024, 2048)):
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        kernels[f"mm {n}^3"] = 2 * n ** 3 / min(_seconds(lambda: a @ b, reps)) / 1e9
     conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False)
     x = torch.randn(8 if quick else 16, 64, 32, 32)
     with torch.inference_mode():
-        conv_s = _median_seconds(lambda: conv(x), reps)
-    conv_flops = 2 * x.shape[0] * 64 * 32 * 32 * 64 * 9
-    kernels = {f"mm {n}^3": 2 * n ** 3 / mm_s / 1e9, "conv3x3 64->64 32x32": conv_flops / conv_s / 1e9}
+        conv_s = min(_seconds(lambda: conv(x), reps))
+    kernels["conv3x3 64->64 32x32"] = 2 * x.shape[0] * 64 * 32 * 32 * 64 * 9 / conv_s / 1e9
     best = max(kernels, key=kernels.get)
-    return {"kernels_gflops": kernels, "best_kernel": best, "ceiling_gflops": kernels[best]}
+    return {"kernels_gflops": kernels, "best_kernel": best, "ceiling_gflops": kernels[best], "statistic": "fastest repeat"}
 
 
 def counted_flops(fn) -> tuple[float, dict]:
@@ -120,23 +122,24 @@ def run_ceiling(quick: bool = False) -> dict:
         cpu = []
         for _ in range(reps):
             cpu.extend(bare_loop("tiny", train_N, data, B, steps)[1][1:])
-        step_cpu = float(np.median(cpu))
         rows.append({"workload": f"train tiny N={train_N} B={B}", "gflop": train_flops / 1e9,
-                     "cpu_s": step_cpu, "per_s": 1 / step_cpu, "unit": "steps"})
+                     "cpu_s": float(np.median(cpu)), "cpu_s_best": float(min(cpu)), "unit": "steps"})
         by_op = {rows[-1]["workload"]: train_ops}
         for preset in ("tiny", "cell"):
             run = _forward(preset, fwd_N, B)
             flops, ops = counted_flops(run)
-            s = _median_seconds(run, 3 if quick else 7)
-            rows.append({"workload": f"forward {preset} N={fwd_N} B={B}", "gflop": flops / 1e9, "cpu_s": s,
-                         "per_s": 1 / s, "unit": "passes",
-                         "cell_actions_per_ms": B * fwd_N * fwd_N / s / 1e3,
+            s = _seconds(run, 3 if quick else 7)
+            rows.append({"workload": f"forward {preset} N={fwd_N} B={B}", "gflop": flops / 1e9,
+                         "cpu_s": float(np.median(s)), "cpu_s_best": float(min(s)), "unit": "passes",
+                         "cell_actions_per_ms": B * fwd_N * fwd_N / float(np.median(s)) / 1e3,
                          "needed_gflops": flops / (B * fwd_N * fwd_N) * CELL_ACTIONS_TARGET * 1e3 / 1e9})
             by_op[rows[-1]["workload"]] = ops
-    for r in rows:
-        r["achieved_gflops"] = r["gflop"] / r["cpu_s"]
+    for r in rows:  # fastest repeat against fastest repeat: the least noisy pair on a shared machine
+        r["achieved_gflops"] = r["gflop"] / r["cpu_s_best"]
         r["share_of_ceiling"] = r["achieved_gflops"] / ceiling["ceiling_gflops"]
         r["bound"] = ceiling["ceiling_gflops"] / r["achieved_gflops"]
+        if r["unit"] == "steps":
+            r["share_needed"] = TRAIN_TARGET * r["share_of_ceiling"]
         if "needed_gflops" in r:
             r["needed_over_ceiling_all_cores"] = r["needed_gflops"] / (ceiling["ceiling_gflops"] * cores)
     wall = {1: [], cores: []}

@@ -130,7 +130,7 @@ def render_ceiling(data: dict) -> str:
 
     data = data.get("stages", {}).get("ceiling", data)
     ceil, thr = data["ceiling"], data["threads"]
-    lines = ["| workload | counted GFLOP | CPU s (median) | achieved GFLOP/s | share of the ceiling | "
+    lines = ["| workload | counted GFLOP | CPU s (median) | achieved GFLOP/s (fastest) | share of the ceiling | "
              "bound: ceiling ÷ achieved | cell-actions per ms | GFLOP/s for 500 per ms |",
              "|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
@@ -138,15 +138,17 @@ def render_ceiling(data: dict) -> str:
         lines.append(f"| {r['workload']} | {r['gflop']:.2f} | {r['cpu_s']:.3f} | {r['achieved_gflops']:.1f} | "
                      f"{100 * r['share_of_ceiling']:.0f}% | {r['bound']:.2f}× | {cells} |")
     kern = ", ".join(f"{k} {v:.1f}" for k, v in ceil["kernels_gflops"].items())
-    read = [f"ceiling: the best dense float32 kernel on one thread in the same process, {ceil['best_kernel']} at "
-            f"{ceil['ceiling_gflops']:.1f} GFLOP/s ({kern})"]
+    read = [f"ceiling: the best dense float32 kernel on one thread in the same process (fastest repeat), "
+            f"{ceil['best_kernel']} at {ceil['ceiling_gflops']:.1f} GFLOP/s ({kern})"]
     for r in data["rows"]:
         if r["unit"] == "steps":
-            verdict = ("out of reach of a faster implementation of the same arithmetic on this machine"
-                       if r["bound"] < TRAIN_TARGET else "not ruled out by this bound")
-            read.append(f"{r['workload']}: {100 * r['share_of_ceiling']:.0f}% of the ceiling, so even at the "
-                        f"ceiling's rate at most {r['bound']:.2f}× faster per CPU-second; training target "
-                        f"{TRAIN_TARGET:g}×: {verdict}")
+            need = r.get("share_needed", TRAIN_TARGET * r["share_of_ceiling"])
+            verdict = ("out of reach of a faster implementation of the same arithmetic on this machine" if need > 1
+                       else "not ruled out by the arithmetic, but only with its convolutions nearer the best kernel's "
+                            "rate than oneDNN runs them")
+            read.append(f"{r['workload']}: {100 * r['share_of_ceiling']:.0f}% of the ceiling (at the ceiling's "
+                        f"rate {r['bound']:.2f}× faster per CPU-second); the training target {TRAIN_TARGET:g}× needs "
+                        f"{100 * need:.0f}% of it: {verdict}")
         elif "needed_gflops" in r:
             over = r["needed_over_ceiling_all_cores"]
             verdict = (f"out of reach of this network on this machine ({over:.1f}× the ceiling on all "

@@ -58,6 +58,9 @@ class ReportConfig:
     """Samples per control step (median); DESIGN §8."""
     governor: bool = False
     """Reference governor on the DDPM controllers' requested setpoint (DESIGN §8)."""
+    setpoint_lead: float = 0.0
+    """``eval.baselines.SetpointLead`` around the DDPM controllers: they are asked for ``sp + lead (sp - previous
+    sp)`` (0: off; in [0, 2]); the baselines are not wrapped."""
     offline_windows: int = 256
     """Held-out windows for the offline methods (0: skip offline evaluation)."""
     generalisation: bool = False
@@ -76,7 +79,8 @@ class ReportConfig:
         models = tuple(m for spec in args.model for m in spec.split(",") if m)
         return cls(models=models, data=args.data, out=args.out, episodes=args.episodes, T=args.T, plants=args.plants,
                    scenarios=tuple(args.scenarios.split(",")), sampler=args.sampler, steps=args.steps,
-                   samples=args.samples, governor=args.governor, offline_windows=args.offline_windows,
+                   samples=args.samples, governor=args.governor,
+                   setpoint_lead=getattr(args, "setpoint_lead", 0.0), offline_windows=args.offline_windows,
                    generalisation=args.generalisation, seed=args.seed,
                    allow_train_data=getattr(args, "allow_train_data", False),
                    progress=not getattr(args, "no_progress", False))
@@ -96,6 +100,8 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=d["steps"], help="denoising steps (default 10)")
     p.add_argument("--samples", type=int, default=d["samples"], help="samples per control step (median)")
     p.add_argument("--governor", action="store_true", help="reference governor: request at most a step_p95 step toward the setpoint")
+    p.add_argument("--setpoint-lead", type=float, default=0.0,
+                   help="ask the DDPM controllers for sp + LEAD (sp - previous sp), LEAD in [0, 2] (0: off)")
     p.add_argument("--offline-windows", type=int, default=d["offline_windows"],
                    help="held-out windows for the offline methods (0: skip)")
     p.add_argument("--generalisation", action="store_true", help="also run closed loop on every topology")
@@ -222,9 +228,12 @@ def _model_names(runs: dict) -> dict[str, str]:
 def _controllers(cfg: ReportConfig, runs: dict, names: dict[str, str]) -> dict:
     from diffusion import DiffusionController
 
-    return {names[m]: DiffusionController(run, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
+    from .baselines import SetpointLead
+
+    ctls = {names[m]: DiffusionController(run, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
                                           seed=cfg.seed, governor=cfg.governor)
             for m, run in runs.items()}
+    return {k: SetpointLead(c, cfg.setpoint_lead) for k, c in ctls.items()} if cfg.setpoint_lead else ctls
 
 
 def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
@@ -240,6 +249,9 @@ def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
     if not cfg.models:
         raise InputError("give at least one --model")
     ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed)  # checks, before minutes of work
+    from .baselines import check_lead
+
+    check_lead(cfg.setpoint_lead)
     if cfg.plants < 1:
         raise InputError(f"plants must be >= 1, got {cfg.plants}")
     info = _data_info(cfg.data)
@@ -262,7 +274,8 @@ def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
         "summary": warning + (f"{len(cfg.models)} model(s) on held-out {info['topology']} `{info['family']}` plants, "
                     f"N = {info['N']}; closed loop: {cfg.plants} fresh plants × {cfg.episodes} episodes × "
                     f"{cfg.T} steps per scenario; {cfg.sampler} {cfg.steps} steps, {cfg.samples} sample(s)"
-                    f"{', governor' if cfg.governor else ''}."),
+                    f"{', governor' if cfg.governor else ''}"
+                    f"{f', setpoint lead {cfg.setpoint_lead:g}' if cfg.setpoint_lead else ''}."),
         "provenance": provenance(cfg.seed, asdict(cfg)),
         "data": info,
         "held_out_check": held_out,

@@ -146,11 +146,12 @@ def test_ceiling_counts_a_convolutions_flops_and_renders_its_verdicts():
                           "needed_over_ceiling_all_cores": needed_over}]}
 
     text = render_ceiling(stage(1.43, 5.8))
-    assert "at most 1.43× faster per CPU-second" in text and "out of reach of a faster implementation" in text
+    assert "70% of the ceiling (at the ceiling's rate 1.43× faster per CPU-second)" in text
+    assert "needs 105% of it: out of reach of a faster implementation" in text
     assert "out of reach of this network on this machine (5.8× the ceiling on all 2 cores)" in text
     assert "1.60× the wall steps/s of one thread (repeats 1.40–1.70×" in text
     text = render_ceiling({"stages": {"ceiling": stage(2.5, 0.8)}})
-    assert "not ruled out by this bound" in text and "within the ceiling on all 2 cores (0.80× of it)" in text
+    assert "needs 60% of it: not ruled out by the arithmetic" in text and "within the ceiling on all 2 cores (0.80× of it)" in text
 
 
 @pytest.mark.slow

@@ -71,3 +71,27 @@ def test_allow_train_data_runs_and_the_report_says_so(trained):
     assert metrics["summary"].startswith("WARNING: evaluated on training data (--allow-train-data)")
     assert metrics["held_out_check"]["allow_train_data"] is True
     assert np.isfinite(metrics["closed_loop"]["independent/gain"]["zero"]["oracle"]["median_band_reward"])
+
+
+def test_eval_report_setpoint_lead_wraps_only_the_ddpm_and_leaves_constant_setpoints_alone(trained):
+    """``eval report --setpoint-lead``: a constant setpoint gives the same DDPM scores as no lead, a moving one
+    (``fast``) does not; the baselines are the same; the summary names the lead; a bad lead exits 2 at once."""
+    from eval.evaluate import ReportConfig, evaluate
+
+    tmp, cfg = trained
+    base = dict(models=(str(tmp / "run"),), data=cfg.out, episodes=2, plants=1, T=6, offline_windows=0,
+                scenarios=("constant", "fast"), baselines=("pid",), allow_train_data=True, progress=False)
+    runs = {lead: evaluate(ReportConfig(out=str(tmp / f"lead{lead}"), setpoint_lead=lead, **base),
+                           progress=lambda s: None)[0] for lead in (0.0, 0.5)}
+    cl = {lead: m["closed_loop"]["independent/gain"] for lead, m in runs.items()}
+    ddpm = [k for k in cl[0.0]["constant"] if k.startswith("ddpm")][0]
+    assert cl[0.5]["constant"][ddpm]["median_band_reward"] == cl[0.0]["constant"][ddpm]["median_band_reward"]
+    assert cl[0.5]["fast"][ddpm]["median_nrmse"] != cl[0.0]["fast"][ddpm]["median_nrmse"]
+    same = ("median_band_reward", "median_nrmse")
+    assert [cl[0.5]["fast"]["pid"][k] for k in same] == [cl[0.0]["fast"]["pid"][k] for k in same]
+    assert "setpoint lead 0.5" in runs[0.5]["summary"] and "setpoint lead" not in runs[0.0]["summary"]
+    argv = [sys.executable, "-m", "eval", "report", "--model", str(tmp / "run"), "--data", cfg.out, "--out",
+            str(tmp / "bad"), "--setpoint-lead", "3", "--allow-train-data"]
+    res = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and res.stderr.strip().count("\n") == 0 and "setpoint_lead" in res.stderr
+    assert not (tmp / "bad").exists()
