@@ -48,7 +48,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory to write (e.g. runs/x)")
     p.add_argument("--mode", choices=MODES, help="training mode (default fixed-target)")
     p.add_argument("--preset", choices=tuple(PRESETS),
-                   help="network preset (default tiny; cell: a per-cell MLP denoiser, not a UNet; cell-nbr: the same fed its 4 neighbours' means, for diffusion-coupled grids)")
+                   help="network preset (default tiny; cell: a per-cell MLP denoiser, not a UNet; cell-nbr: the same fed its 4 neighbours' means, for diffusion-coupled grids; cell-global: fed the grid's moments, for mimo grids)")
     p.add_argument("--steps", type=int, help="optimiser steps in total (default 1000)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--overwrite", action="store_true",

@@ -17,6 +17,13 @@ stencil, ``neighbour_padding`` ``circular`` for periodic grids, ``replicate`` fo
 ``c (sum_j y_j - 4 y_k) = 4 c (mean_j y_j - y_k)``, so the cell sees it (``neighbour_mean``; tested against the
 plant's W). It is still fully convolutional and takes any N, but a cell's output now depends on its neighbours.
 
+The preset ``cell-global`` (``moments=True``) also feeds every cell the grid's first and second moments: the
+mean over the grid of each channel and of each product of two channels (C + C (C + 1) / 2 numbers, the same for
+every cell; ``grid_moments``). On a ``mimo`` grid no cell's own channels say what its action does: the response
+to the last action is the whole grid's ``s_t - e^{-dt} s_{t-1}``, and the best plant-blind action is a multiple of
+the last action fixed by inner products of such grid vectors (``eval.info_limit``), which are sums of these
+moments. A cell's output then depends on the whole grid; it still takes any N.
+
 It is a diffusers ``ModelMixin``/``ConfigMixin``, so ``save_pretrained``/``from_pretrained``, the EMA, the
 samplers and ``DiffusionController`` treat it as they treat ``UNet2DModel``; ``diffusion.run.load_run`` picks the
 class from ``unet/config.json``'s ``_class_name``. ``block_out_channels = (hidden,)`` records that it does not
@@ -33,7 +40,7 @@ from diffusers.models.modeling_utils import ModelMixin
 from diffusers.models.unets.unet_2d import UNet2DOutput
 from torch import nn
 
-__all__ = ["CellMLPDenoiser", "neighbour_mean", "PADDINGS"]
+__all__ = ["CellMLPDenoiser", "neighbour_mean", "grid_moments", "PADDINGS"]
 
 PADDINGS = ("circular", "replicate")
 """Grid boundaries of the neighbour stencil: periodic (``circular``) or zero-flux (``replicate``)."""
@@ -51,19 +58,32 @@ def neighbour_mean(x: torch.Tensor, padding: str = "circular") -> torch.Tensor:
     return 0.25 * (p[:, :, :-2, 1:-1] + p[:, :, 2:, 1:-1] + p[:, :, 1:-1, :-2] + p[:, :, 1:-1, 2:])
 
 
+def grid_moments(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C + C (C + 1) / 2, H, W): per sample, the grid mean of each channel and of each product
+    x_i x_j (i <= j), broadcast to every cell."""
+    B, C, H, W = x.shape
+    flat = x.reshape(B, C, H * W)
+    i, j = torch.triu_indices(C, C, device=x.device)
+    second = torch.einsum("bin,bjn->bij", flat, flat)[:, i, j] / (H * W)
+    m = torch.cat([flat.mean(dim=2), second], dim=1)
+    return m[:, :, None, None].expand(B, m.shape[1], H, W)
+
+
 class CellMLPDenoiser(ModelMixin, ConfigMixin):
     """The same MLP on every cell, conditioned on the diffusion timestep (module docstring)."""
 
     @register_to_config
     def __init__(self, sample_size: int = 8, in_channels: int = 5, out_channels: int = 5, hidden: int = 128,
                  layers: int = 3, time_channels: int = 32, block_out_channels: tuple[int, ...] | None = None,
-                 neighbours: bool = False, neighbour_padding: str = "circular"):
+                 neighbours: bool = False, neighbour_padding: str = "circular", moments: bool = False):
         super().__init__()
         if neighbour_padding not in PADDINGS:
             raise ValueError(f"unknown neighbour padding {neighbour_padding!r}; choose one of {', '.join(PADDINGS)}")
         self.time_proj = Timesteps(time_channels, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.time_embedding = TimestepEmbedding(time_channels, hidden)
-        self.inp = nn.Conv2d(in_channels * (2 if neighbours else 1), hidden, 1)
+        features = in_channels * (2 if neighbours else 1) + (in_channels + in_channels * (in_channels + 1) // 2
+                                                             if moments else 0)
+        self.inp = nn.Conv2d(features, hidden, 1)
         self.blocks = nn.ModuleList(nn.Conv2d(hidden, hidden, 1) for _ in range(layers - 1))
         self.temb = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers))
         self.out = nn.Conv2d(hidden, out_channels, 1)
@@ -76,10 +96,14 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
         return self.time_embedding(self.time_proj(t).to(sample.dtype))
 
     def _features(self, sample: torch.Tensor) -> torch.Tensor:
-        """The network's per-cell input: the channels, and with ``neighbours`` their 4-neighbour means after them."""
-        if not self.config.neighbours:
-            return sample
-        return torch.cat([sample, neighbour_mean(sample, self.config.neighbour_padding)], dim=1)
+        """The network's per-cell input: the channels, then with ``neighbours`` their 4-neighbour means, then with
+        ``moments`` the grid's moments (``grid_moments``)."""
+        parts = [sample]
+        if self.config.neighbours:
+            parts.append(neighbour_mean(sample, self.config.neighbour_padding))
+        if getattr(self.config, "moments", False):
+            parts.append(grid_moments(sample))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
     def forward(self, sample: torch.Tensor, timestep, return_dict: bool = True):
         emb = self._embedding(sample, timestep)

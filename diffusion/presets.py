@@ -9,6 +9,7 @@
 | `small` | (32, 64, 128) | 2 | lowest level | 4 | 3.9 M |
 | `paper` | (32, 32, 64, 64, 128, 128) | 2 | second-lowest level | 32 | 7.1 M |
 | `cell` | (128,): per-cell MLP | 3 hidden | none | 1 | 0.10 M |
+| `cell-global` | (128,): per-cell MLP + grid moments | 3 hidden | none | 1 | 0.10 M |
 
 ``cell`` is not a UNet: ``diffusion.cellnet.CellMLPDenoiser``, 1 x 1 convolutions only, so each cell sees
 only its own channels (for ``independent`` grids; it cannot see a coupling). ``paper`` is the draft's network (the block layout of diffusers' unconditional-training example at a
@@ -43,11 +44,13 @@ PRESETS: dict[str, dict] = {
     ),
     "cell": dict(block_out_channels=(128,), hidden=128, layers=3),
     "cell-nbr": dict(block_out_channels=(128,), hidden=128, layers=3, neighbours=True),
+    "cell-global": dict(block_out_channels=(128,), hidden=128, layers=3, moments=True),
 }
 """``UNet2DModel`` keyword arguments of each preset (besides sample_size, in_channels, out_channels)."""
 
-CELL_PRESETS = ("cell", "cell-nbr")
-"""Presets built as ``diffusion.cellnet.CellMLPDenoiser`` (``cell-nbr``: with the 4-neighbour means)."""
+CELL_PRESETS = ("cell", "cell-nbr", "cell-global")
+"""Presets built as ``diffusion.cellnet.CellMLPDenoiser`` (``cell-nbr``: with the 4-neighbour means;
+``cell-global``: with the grid's first and second moments, for ``mimo`` grids)."""
 
 
 def downsampling(preset: str) -> int:

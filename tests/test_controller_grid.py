@@ -115,7 +115,7 @@ def test_cell_preset_trains_and_resumes_like_a_unet(tmp_path):
     assert type(run.unet).__name__ == "CellMLPDenoiser" and run.config["preset"] == "cell"
 
 
-@pytest.mark.parametrize("preset", ["cell", "cell-nbr"])
+@pytest.mark.parametrize("preset", ["cell", "cell-nbr", "cell-global"])
 def test_cell_preset_gemm_forward_equals_its_conv_reference(preset):
     """The cell denoiser's batched-GEMM forward (the fast path) gives the 1 x 1-convolution network's values and
     gradients, in training and inference mode and for a channels-last input."""
@@ -158,6 +158,34 @@ def test_neighbour_means_carry_a_diffusion_grids_coupling(boundary, padding):
     with torch.no_grad():
         d = (net(x2, torch.tensor(10)).sample - net(x, torch.tensor(10)).sample).abs()[0].sum(0)
     assert d[0, 0] > 0 and d[3, 3] == 0
+
+
+def test_grid_moments_hold_the_five_channel_limits_inner_products():
+    """``cell-global``'s extra channels are the grid means of every channel and every product of two, the same in
+    every cell; so the inner products of the five-channel limit (``<s - c s_prev, s_next - c s>``) are linear in
+    them; and any cell's change moves every cell's output."""
+    from diffusion.cellnet import grid_moments
+
+    x = torch.from_numpy(np.random.default_rng(3).standard_normal((2, 5, 4, 6)))
+    m = grid_moments(x)
+    assert m.shape == (2, 5 + 15, 4, 6) and torch.equal(m[:, :, 0, 0], m[:, :, 3, 5])
+    flat = x.reshape(2, 5, -1).numpy()
+    pairs = [(i, j) for i in range(5) for j in range(i, 5)]
+    want = np.concatenate([flat.mean(2), np.stack([(flat[:, i] * flat[:, j]).mean(1) for i, j in pairs], 1)], 1)
+    np.testing.assert_allclose(m[:, :, 0, 0].numpy(), want, atol=1e-12)
+    c, (sp, s, sn) = 0.9, (1, 2, 4)
+    inner = ((flat[:, s] - c * flat[:, sp]) * (flat[:, sn] - c * flat[:, s])).mean(1)
+    k = {p: 5 + n for n, p in enumerate(pairs)}
+    lin = m[:, k[(s, sn)], 0, 0] - c * m[:, k[(s, s)], 0, 0] - c * m[:, k[(sp, sn)], 0, 0] + c * c * m[:, k[(sp, s)], 0, 0]
+    np.testing.assert_allclose(lin.numpy(), inner, atol=1e-12)
+    torch.manual_seed(0)
+    net = make_unet("cell-global", 5, 6)
+    x = torch.zeros(1, 5, 6, 6)
+    x2 = x.clone()
+    x2[0, 2, 5, 5] = 1.0  # the far corner
+    with torch.no_grad():
+        d = (net(x2, torch.tensor(10)).sample - net(x, torch.tensor(10)).sample).abs()[0].sum(0)
+    assert d[0, 0] > 0
 
 
 def test_init_noise_zero_is_one_deterministic_point_estimate(run_dir):
