@@ -6,6 +6,10 @@ Policies (what the generator's ``--policy`` chooses):
   and repeated over blocks.
 - ``smooth``: the same white actions Gaussian-smoothed in time, rescaled to the white noise's spread and
   clipped to [-1, 1] (the draft's smooth generator).
+- ``rescale``: each step the whole grid's last action times one random factor ``λ ~ U(-2, 2)``, clipped to
+  [-1, 1]; at t = 0 and with probability 0.3 per step a fresh ``random`` action instead. Plant-blind
+  exploration in which the next action is a multiple of the last one: on a ``mimo`` grid that is the one
+  direction whose response a controller seeing only the five channels knows (``eval.info_limit``).
 - ``setpoint``: track a setpoint schedule (a DESIGN §6 scenario) with ``oracle_action`` plus Gaussian
   exploration noise (input-block grid), clipped. Episode-start convention of the contracts: ``a_0 = 0``
   (a probe step every controller shares); the controller acts from t = 1 on.
@@ -37,13 +41,19 @@ __all__ = [
     "block_uniform",
     "random_actions",
     "smooth_actions",
+    "rescale_actions",
     "oracle_action",
     "draw_episode",
     "stack_episodes",
     "rollout",
 ]
 
-POLICIES: tuple[str, ...] = ("random", "smooth", "setpoint")
+POLICIES: tuple[str, ...] = ("random", "smooth", "rescale", "setpoint")
+
+RESCALE_FACTOR: float = 2.0
+"""``rescale``: the factor on the last action is uniform in [-RESCALE_FACTOR, RESCALE_FACTOR]."""
+RESCALE_FRESH: float = 0.3
+"""``rescale``: probability per step of a fresh uniform action instead of a multiple of the last one."""
 
 _ORACLE_CACHE: "weakref.WeakKeyDictionary[Plant, tuple]" = weakref.WeakKeyDictionary()
 
@@ -85,6 +95,19 @@ def smooth_actions(rng: np.random.Generator, T: int, N: int, input_block: int = 
     kernel /= kernel.sum()
     smooth = gaussian_filter1d(white, sigma, axis=0, mode="nearest") / np.sqrt(np.sum(kernel**2))
     return np.clip(smooth, -1.0, 1.0)
+
+
+def rescale_actions(rng: np.random.Generator, T: int, N: int, input_block: int = 1) -> np.ndarray:
+    """``rescale`` policy: (T, N, N) float32; ``a_t = clip(λ_t a_{t-1}, -1, 1)`` with one ``λ_t ~ U(-2, 2)`` for
+    the grid, or a fresh uniform action at t = 0 and with probability ``RESCALE_FRESH``."""
+    fresh = block_uniform(rng, (T,), N, input_block)
+    lam = rng.uniform(-RESCALE_FACTOR, RESCALE_FACTOR, T).astype(np.float32)
+    new = rng.random(T) < RESCALE_FRESH
+    out = np.empty_like(fresh)
+    out[0] = fresh[0]
+    for t in range(1, T):
+        out[t] = fresh[t] if new[t] else np.clip(lam[t] * out[t - 1], -1.0, 1.0)
+    return out
 
 
 def _oracle_operators(plant: Plant):
@@ -150,6 +173,8 @@ def draw_episode(
         return {"actions": random_actions(rng, T, N, input_block)}
     if policy == "smooth":
         return {"actions": smooth_actions(rng, T, N, input_block, smooth_sigma)}
+    if policy == "rescale":
+        return {"actions": rescale_actions(rng, T, N, input_block)}
     if policy == "setpoint":
         sp = make_setpoints(scenario, plant, 1, T, rng)[0]
         return {"setpoints": sp, "noise": block_uniform(rng, (T,), N, input_block, scale=noise)}

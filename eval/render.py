@@ -114,7 +114,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "mimo_validation": (tuple(f"data/results/recipe_validation/mimo_gain8_{v}_validation.json" for v in (
         "cell", "cell_k5", "cell_init0", "tiny", "tiny_k5", "cell_p512", "cell_p512_k5", "cell_random",
         "cell_random_init0", "cell-global_random_init0", "cell-global_p512_init0", "cell-global_smooth_init0",
-        "cell_smooth_init0")),
+        "cell_smooth_init0", "cell-global_rescale_init0", "cell_rescale_init0")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion_fo": (tuple(f"data/results/recipe_validation/first-order8_diffusion-v-h2-{v}_validation.json"
                                              for v in ("2000-cell", "2000-cell-k5", "2000-cell-init0", "2000-cell-datafast",

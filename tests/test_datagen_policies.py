@@ -121,3 +121,27 @@ def test_setpoint_policy_episode_and_noise():
     assert np.abs(actions - quiet).mean() > 0.05  # exploration noise changes the actions
     with pytest.raises(ValueError, match="unknown policy"):
         draw_episode("greedy", plant, 5, rng)
+
+
+def test_rescale_actions_are_multiples_of_the_last_action_or_fresh():
+    """``rescale``: every step is either ``clip(λ a_{t-1}, -1, 1)`` with one λ in [-2, 2] for the whole grid, or a
+    fresh uniform action (at t = 0 and about 30% of steps); input blocks repeat; same seed, same actions."""
+    from datagen.policies import RESCALE_FACTOR, RESCALE_FRESH, rescale_actions
+
+    a = rescale_actions(np.random.default_rng(4), 400, 6, input_block=2)
+    assert a.dtype == np.float32 and a.shape == (400, 6, 6) and np.abs(a).max() <= 1.0
+    assert np.array_equal(a[:, ::2, ::2], a[:, 1::2, 1::2])
+    multiple = []
+    for t in range(1, 400):
+        prev, cur = a[t - 1].ravel(), a[t].ravel()
+        free = np.abs(prev) > 1e-3
+        if not free.any():  # a run of small factors: the last action is ~0, and so is any multiple of it
+            multiple.append(bool(np.abs(cur).max() < 1e-2))
+            continue
+        lam = np.median(cur[free] / prev[free])
+        is_multiple = abs(lam) <= RESCALE_FACTOR and np.allclose(cur, np.clip(lam * prev, -1, 1), atol=1e-6)
+        multiple.append(is_multiple)
+    assert abs((1 - np.mean(multiple)) - RESCALE_FRESH) < 0.08
+    assert np.array_equal(a, rescale_actions(np.random.default_rng(4), 400, 6, input_block=2))
+    ep = draw_episode("rescale", make_plant("mimo", 4, "gain", rng=0), 20, np.random.default_rng(1))
+    assert set(ep) == {"actions"} and ep["actions"].shape == (20, 4, 4)
