@@ -66,6 +66,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results": (("data/results/study_gain8_k1.json",), "eval.study_report:render_results"),
     **{f"results-cell-{k}": ((f"data/results/{v}.json",), "eval.results_large:render_results_large")
        for k, v in CELL_RESULTS.items()},
+    "results-cell-N32-lead-fast16": (("data/results/study_gain32_cell_lead_fast16.json",),
+                                     "eval.results_large:render_results_large"),
     "issue12_grid": (tuple(f"data/results/{CELL_RESULTS[k]}.json" for k in GRID_ROWS),
                      "eval.results_grid:render_results_grid"),
     "results-v-gain8": (("data/results/study_gain8_v.json",), "eval.results_large:render_results_large"),
