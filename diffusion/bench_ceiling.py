@@ -21,7 +21,7 @@ already runs near the fastest dense float32 rate this CPU reaches. This stage me
 - per workload: achieved GFLOP/s (counted FLOPs / CPU seconds of the fastest repeat, against the ceiling's
   fastest repeat: the least noisy pair on a shared machine), its share of the ceiling, and
   ``bound = ceiling / achieved``: what an implementation of the same arithmetic at the ceiling's rate would gain
-  per CPU-second. For the training target, ``share_needed = 1.5 x share``: above 1 no faster implementation of the
+  per CPU-second. For the training target, 1.5 x that share above 1 means no faster implementation of the
   same step meets it; for the student target, ``needed_gflops`` = counted FLOPs per cell-action x 500 per ms,
   against the ceiling times the machine's cores.
 - **threads**: the same training step on one thread and on all cores, back to back in each repeat (wall
@@ -33,7 +33,6 @@ already runs near the fastest dense float32 rate this CPU reaches. This stage me
 from __future__ import annotations
 
 import os
-import statistics
 import time
 
 import numpy as np
@@ -138,8 +137,6 @@ def run_ceiling(quick: bool = False) -> dict:
         r["achieved_gflops"] = r["gflop"] / r["cpu_s_best"]
         r["share_of_ceiling"] = r["achieved_gflops"] / ceiling["ceiling_gflops"]
         r["bound"] = ceiling["ceiling_gflops"] / r["achieved_gflops"]
-        if r["unit"] == "steps":
-            r["share_needed"] = TRAIN_TARGET * r["share_of_ceiling"]
         if "needed_gflops" in r:
             r["needed_over_ceiling_all_cores"] = r["needed_gflops"] / (ceiling["ceiling_gflops"] * cores)
     wall = {1: [], cores: []}

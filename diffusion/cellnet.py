@@ -101,7 +101,7 @@ class CellMLPDenoiser(ModelMixin, ConfigMixin):
         parts = [sample]
         if self.config.neighbours:
             parts.append(neighbour_mean(sample, self.config.neighbour_padding))
-        if getattr(self.config, "moments", False):
+        if self.config.moments:
             parts.append(grid_moments(sample))
         return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 

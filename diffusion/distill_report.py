@@ -142,7 +142,7 @@ def render_ceiling(data: dict) -> str:
             f"{ceil['best_kernel']} at {ceil['ceiling_gflops']:.1f} GFLOP/s ({kern})"]
     for r in data["rows"]:
         if r["unit"] == "steps":
-            need = r.get("share_needed", TRAIN_TARGET * r["share_of_ceiling"])
+            need = TRAIN_TARGET * r["share_of_ceiling"]
             verdict = ("out of reach of a faster implementation of the same arithmetic on this machine" if need > 1
                        else "not ruled out by the arithmetic, but only with its convolutions nearer the best kernel's "
                             "rate than oneDNN runs them")
