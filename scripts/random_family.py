@@ -11,7 +11,8 @@ Declared setting (affordable on 2 shared cores): N = 8, independent topology, ``
 |gain| log-uniform 0.07-20, mixed sign, feedthrough share 1/6, dt 0.1); data = the ``setpoint`` policy
 (oracle + noise 0.3, varying setpoints; 512 runs x 50 steps on 16 training plants, seed 0); tiny preset,
 ``fixed-target``, hindsight ``s_next`` target, history 2, ``--steps`` training steps at lr 1e-3, one model per
-training seed; controller DDIM-10, ``--samples`` samples.
+training seed; controller DDIM-10, ``--samples`` samples (``--init-noise 0``: one deterministic pass from the
+prior's mean).
 
 ``--norm`` (issue 18's per-cell normalisation, ``eval.adaptive``):
 
@@ -131,6 +132,8 @@ def main(argv=None) -> int:
     p.add_argument("--norm", choices=NORMS, default="estimator")
     p.add_argument("--probe-steps", type=int, default=1)
     p.add_argument("--samples", type=int, default=1)
+    p.add_argument("--init-noise", type=float, default=1.0,
+                   help="the sampler's initial-noise scale (0: deterministic DDIM from the prior's mean)")
     p.add_argument("--governor", action="store_true")
     p.add_argument("--distill", type=int, default=0, metavar="STEPS",
                    help="control with a one-pass student distilled for STEPS steps from each DDPM (0: the DDPM)")
@@ -164,6 +167,7 @@ def main(argv=None) -> int:
     t_start, c_start = time.perf_counter(), time.process_time()
     settings = {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds, "norm": args.norm,
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
+                "init_noise": args.init_noise,
                 "split": args.split, "distill": args.distill, "prediction": args.prediction,
                 "preset": args.preset}
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
@@ -220,7 +224,8 @@ def main(argv=None) -> int:
     base = compare(baselines, plants, cfg, progress=log)
     ddpm = []
     for s, run in zip(args.seeds, runs):
-        sampling = {} if args.distill else {"sampler": "ddim", "steps": 10, "samples": args.samples}
+        sampling = ({} if args.distill else {"sampler": "ddim", "steps": 10, "samples": args.samples}) | (
+            {} if args.init_noise == 1.0 else {"init_noise": args.init_noise})
         inner = DiffusionController.from_pretrained(run, seed=s, governor=args.governor, **sampling)
         if args.norm == "none":
             ctl = ProbeController(inner, amplitude=0.5, steps=args.probe_steps, name="ddpm")
@@ -250,7 +255,8 @@ def main(argv=None) -> int:
                                                      else "eval.adaptive.ProbeController"),
                                       "training_windows": ("eval.adaptive.normalised_windows"
                                                            if args.norm != "none" else "raw")},
-                    "controller": ({"sampler": "ddim", "steps": 10, "samples": args.samples} if not args.distill else
+                    "controller": ({"sampler": "ddim", "steps": 10, "samples": args.samples,
+                                    "init_noise": args.init_noise} if not args.distill else
                                    {"student": "one pass (diffusion.distill)", "distill_steps": args.distill, "lr": 1e-3,
                                     **DISTILL})
                                   | {"probe": 0.5, "probe_steps": args.probe_steps, "governor": args.governor},
