@@ -62,6 +62,15 @@ def render_random_family(data: dict) -> str:
     return "\n".join(lines) + "\n\n" + setting + " " + " ".join(reads) + "\n"
 
 
+def _chosen_mean(rows: list[dict], chosen: str, best: dict) -> str:
+    """Where the chosen variant is not the best line's, both mean ratios to four places (else nothing)."""
+    mean = lambda r: sum(r["ratio_to_oracle"].values()) / len(r["ratio_to_oracle"])  # noqa: E731
+    row = next((r for r in rows if r["variant"] == chosen), None)
+    if row is None or row is best:
+        return ""
+    return f" (mean ratio {mean(row):.4f}, against {mean(best):.4f} for {best['variant']})"
+
+
 def render_random_family_validation(data: dict) -> str:
     """Markdown table of the validation sweep (``data/results/random_family_validation.json``): variant, what
     it is, episodes, and the ratio to the oracle per scenario; one line naming the best plant-blind variant."""
@@ -79,5 +88,6 @@ def render_random_family_validation(data: dict) -> str:
             f"{sp['episode_seed']}), one training seed: not test results. Best plant-blind DDPM variant: "
             f"{best['variant']} (mean ratio {sum(best['ratio_to_oracle'].values()) / len(cols):.2f}), >= 0.9x "
             f"the oracle in {len(hit)} of {len(cols)} scenarios."
-            + (f" Chosen: {data['chosen']['variant']} ({data['chosen']['why']})." if data.get("chosen") else "")
+            + (f" Chosen: {data['chosen']['variant']}{_chosen_mean(rows, data['chosen']['variant'], best)} "
+               f"({data['chosen']['why']})." if data.get("chosen") else "")
             + "\n")

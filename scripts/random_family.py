@@ -131,6 +131,7 @@ def main(argv=None) -> int:
     p.add_argument("--split", choices=sorted(SPLITS), default="test")
     p.add_argument("--norm", choices=NORMS, default="estimator")
     p.add_argument("--probe-steps", type=int, default=1)
+    p.add_argument("--probe-amplitude", type=float, default=0.5, help="the probe action of the first calls")
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--init-noise", type=float, default=1.0,
                    help="the sampler's initial-noise scale (0: deterministic DDIM from the prior's mean)")
@@ -167,7 +168,7 @@ def main(argv=None) -> int:
     t_start, c_start = time.perf_counter(), time.process_time()
     settings = {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds, "norm": args.norm,
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
-                "init_noise": args.init_noise,
+                "init_noise": args.init_noise, "probe_amplitude": args.probe_amplitude,
                 "split": args.split, "distill": args.distill, "prediction": args.prediction,
                 "preset": args.preset}
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
@@ -228,9 +229,10 @@ def main(argv=None) -> int:
             {} if args.init_noise == 1.0 else {"init_noise": args.init_noise})
         inner = DiffusionController.from_pretrained(run, seed=s, governor=args.governor, **sampling)
         if args.norm == "none":
-            ctl = ProbeController(inner, amplitude=0.5, steps=args.probe_steps, name="ddpm")
+            ctl = ProbeController(inner, amplitude=args.probe_amplitude, steps=args.probe_steps, name="ddpm")
         else:
-            ctl = NormalisedController(inner, GainEstimator(), probe_steps=args.probe_steps, name="ddpm")
+            ctl = NormalisedController(inner, GainEstimator(), probe_steps=args.probe_steps,
+                                       amplitude=args.probe_amplitude, name="ddpm")
         ddpm.append(compare({"ddpm": ctl, "oracle": OracleController()}, plants, cfg, progress=log))
 
     scen = {}
@@ -259,7 +261,8 @@ def main(argv=None) -> int:
                                     "init_noise": args.init_noise} if not args.distill else
                                    {"student": "one pass (diffusion.distill)", "distill_steps": args.distill, "lr": 1e-3,
                                     **DISTILL})
-                                  | {"probe": 0.5, "probe_steps": args.probe_steps, "governor": args.governor},
+                                  | {"probe": args.probe_amplitude, "probe_steps": args.probe_steps,
+                                     "governor": args.governor},
                     "pid": pid.to_dict()},
         "estimator_check": estimator_check,
         "protocol": {

@@ -1,14 +1,15 @@
 """Validation-split harness of issue 18's recipe choice: closed loop of DDPM variants against the oracle, RLS and zero.
 
-    nice -n 10 python scripts/random_family_validation.py 4 8 name=RUN:UNIT:PROBE:SAMPLES:GOV ... \
+    nice -n 10 python scripts/random_family_validation.py 4 8 name=RUN:UNIT:PROBE:SAMPLES:GOV[:INIT[:AMP]] ... \
         [--out runs/random_family_validation_sweep.json]
 
-PLANTS EPISODES, then one spec per variant (``name=RUN:UNIT:PROBE:SAMPLES:GOV[:INIT]``): RUN a trained model folder; UNIT ``none`` (raw windows,
+PLANTS EPISODES, then one spec per variant: RUN a trained model folder; UNIT ``none`` (raw windows,
 ``ProbeController``), ``true`` (``NormalisedController`` with the TRUE gains: an informed diagnostic) or ``est``
 (``NormalisedController`` with ``GainEstimator``: plant-blind); PROBE probe calls; SAMPLES k of DDIM-10 (0: the
 run's own defaults, a distilled student's one pass); GOV 0, 1 (the model's governor, training step_p95) or a step
 limit in normalised units; INIT the sampler's initial-noise scale (default 1; 0: deterministic DDIM from the
-prior's mean, ``SamplerConfig.init_noise``). Validation split of issue 11: held-out plants seed 1, episode seed 1, T = 50.
+prior's mean, ``SamplerConfig.init_noise``); AMP the probe action (default 0.5). Validation split of issue 11:
+held-out plants seed 1, episode seed 1, T = 50.
 Prints per scenario the ratio of each variant's median band reward to the oracle's. With ``--out FILE`` it also
 writes them, atomically, as JSON with the split, sizes, specs, the models' run.json configs, commit and versions
 (a FILE that exists gets this sweep's rows added, a variant of the same name replaced). The committed
@@ -37,14 +38,15 @@ if "--out" in argv:
     i = argv.index("--out")
     OUT, argv = Path(argv[i + 1]), argv[:i] + argv[i + 2:]
 P, E = int(argv[0]), int(argv[1])
-specs = argv[2:]   # name=run:unit:probe:samples:gov[:init]
+specs = argv[2:]   # name=run:unit:probe:samples:gov[:init[:amp]]
 
 
-def _fields(spec: str) -> tuple[str, str, str, str, str, float]:
-    """``name=run:unit:probe:samples:gov[:init]`` -> (run, unit, probe, k, gov, init_noise); gov 0, init 1 if left out."""
+def _fields(spec: str) -> tuple[str, str, str, str, str, float, float]:
+    """``name=run:unit:probe:samples:gov[:init[:amp]]`` -> (run, unit, probe, k, gov, init_noise, amplitude);
+    gov 0, init 1 and amp 0.5 where left out."""
     parts = spec.split("=", 1)[1].split(":")
-    run, unit, probe, k, gov, init = (parts + ["0", "1"][len(parts) - 4:])[:6]
-    return run, unit, probe, k, gov, float(init)
+    run, unit, probe, k, gov, init, amp = (parts + ["0", "1", "0.5"][len(parts) - 4:])[:7]
+    return run, unit, probe, k, gov, float(init), float(amp)
 
 
 plants = heldout_plants("independent", 8, "random", n=P, seed=1, cell_options=CO)
@@ -53,17 +55,17 @@ cfg = ClosedLoopConfig(episodes=E, T=50, seed=1)
 ctls = {"oracle": OracleController(), "rls": RLSController(), "zero": ZeroController()}
 for sp in specs:
     name = sp.split("=")[0]
-    run, unit, probe, k, gov, init = _fields(sp)
+    run, unit, probe, k, gov, init, amp = _fields(sp)
     kw = ({} if int(k) == 0 else dict(sampler="ddim", steps=10, samples=int(k))) | (
         {} if init == 1.0 else {"init_noise": init})
     inner = DiffusionController.from_pretrained(run, seed=0, governor=float(gov) == 1.0, **kw)
     if unit == "none":
-        ctls[name] = ProbeController(inner, amplitude=0.5)
+        ctls[name] = ProbeController(inner, amplitude=amp)
     else:
         est = FixedGain(G) if unit == "true" else GainEstimator()
         lim = float(gov) if float(gov) not in (0.0, 1.0) else None
         if lim: inner.governor = False
-        ctls[name] = NormalisedController(inner, est, probe_steps=int(probe), step_limit=lim)
+        ctls[name] = NormalisedController(inner, est, probe_steps=int(probe), step_limit=lim, amplitude=amp)
 t = time.time(); c = time.process_time()
 res = compare(ctls, plants, cfg)
 out = {}
@@ -76,10 +78,10 @@ print("cpu", cpu, "wall", wall)
 
 
 def _what(spec: str) -> str:
-    run, unit, probe, k, gov, init = _fields(spec)
+    run, unit, probe, k, gov, init, amp = _fields(spec)
     units = {"none": "raw windows, ProbeController", "true": "TRUE gains (informed diagnostic)",
              "est": "GainEstimator (plant-blind)"}[unit]
-    return (f"{run}: {units}, {probe} probe step(s), "
+    return (f"{run}: {units}, {probe} probe step(s)" + ("" if amp == 0.5 else f" of {amp:g}") + ", "
             + (f"DDIM-10 k={k}" if int(k) else "the run's own sampler")
             + ("" if init == 1.0 else f" from initial noise {init:g}" + (" (deterministic)" if init == 0 else ""))
             + f", governor {gov}")

@@ -223,6 +223,21 @@ def test_render_random_family_validation_reads_the_committed_json():
     assert f"Chosen: {data['chosen']['variant']}" in md
 
 
+def test_validation_line_gives_both_means_when_the_chosen_variant_is_not_the_best():
+    """A choice the rule makes against the best line (a tuned constant left out) shows both means, to 4 places."""
+    from eval.random_family import render_random_family_validation
+
+    row = lambda v, r, what="GainEstimator (plant-blind)": {"variant": v, "what": what, "size": "4 x 8",  # noqa: E731
+                                                             "ratio_to_oracle": {"zero": r, "constant": r}}
+    data = {"split": {"name": "validation", "plant_seed": 1, "episode_seed": 1},
+            "rows": [row("k5", 0.939), row("amp", 0.9393)], "chosen": {"variant": "k5", "why": "no tuned constant"}}
+    md = render_random_family_validation(data)
+    assert "Best plant-blind DDPM variant: amp" in md
+    assert "Chosen: k5 (mean ratio 0.9390, against 0.9393 for amp) (no tuned constant)." in md
+    data["chosen"]["variant"] = "amp"
+    assert "Chosen: amp (no tuned constant)." in render_random_family_validation(data)
+
+
 # --- sign-aware wrapper (issue 16: a DDPM that follows a gain flip) ------------------------------------
 
 
