@@ -3,6 +3,9 @@ attribute set (seed, config, versions, commit) that HDF5 files and results JSON 
 
     from datagen.provenance import provenance
     attrs = provenance(seed=0, config=asdict(cfg))   # {"config": json, "versions": json, "seed": 0, "git_commit": ...}
+
+``git_dirty`` (only when the source tree has uncommitted edits to tracked Python files) names those files, so a
+result made from code that no commit holds is not mistaken for that commit's.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
-__all__ = ["package_versions", "git_commit", "provenance"]
+__all__ = ["package_versions", "git_commit", "git_dirty", "source_state", "provenance"]
 
 _PACKAGES = ("numpy", "scipy", "control", "h5py", "torch", "diffusers", "accelerate", "setpoint-diffusion")
 
@@ -43,6 +46,30 @@ def git_commit() -> str | None:
     return res.stdout.strip() or None if res.returncode == 0 else None
 
 
+def git_dirty() -> str:
+    """The tracked Python files of the source tree that differ from its commit, space-separated ("" when clean
+    or unknown): an artefact made from uncommitted code says so beside ``git_commit``."""
+    try:
+        res = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", "*.py"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    if res.returncode != 0:
+        return ""
+    return " ".join(sorted(line[3:].strip() for line in res.stdout.splitlines() if line.strip()))
+
+
+def source_state() -> dict[str, str | None]:
+    """``{"git_commit": ...}``, plus ``"git_dirty"`` (``git_dirty()``) when tracked Python files were modified."""
+    dirty = git_dirty()
+    return {"git_commit": git_commit(), **({"git_dirty": dirty} if dirty else {})}
+
+
 def provenance(seed: int | None, config: dict) -> dict[str, str | int]:
     """Attributes every artefact carries: seed, config (JSON), versions (JSON), git commit when known."""
     out: dict[str, str | int] = {
@@ -51,7 +78,9 @@ def provenance(seed: int | None, config: dict) -> dict[str, str | int]:
     }
     if seed is not None:
         out["seed"] = int(seed)
-    commit = git_commit()
-    if commit:
-        out["git_commit"] = commit
+    state = source_state()
+    if state["git_commit"]:
+        out["git_commit"] = state["git_commit"]
+    if "git_dirty" in state:
+        out["git_dirty"] = state["git_dirty"]
     return out

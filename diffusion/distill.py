@@ -56,7 +56,7 @@ import torch
 
 from datagen.errors import InputError
 from datagen.outputs import atomic_path, write_json
-from datagen.provenance import git_commit, package_versions
+from datagen.provenance import package_versions, source_state
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .conditioning import conditioning_input, loss_mask, masked_mse, resolve_conditioning
@@ -225,7 +225,7 @@ def _meta(cfg, teacher, tensors, step, train_loss, val_loss, val_mae, label_seco
                     "val_windows": int(len(tensors["val_windows"])), "val_action_mae": val_mae,
                     "label_seconds": label_seconds, "data": cfg.data},
         "config": asdict(cfg),
-        "versions": package_versions(), "git_commit": git_commit(),
+        "versions": package_versions(), **source_state(),
     }
 
 

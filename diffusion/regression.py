@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from datagen.errors import InputError
-from datagen.provenance import git_commit, package_versions
+from datagen.provenance import package_versions, source_state
 
 __all__ = ["RegressionConfig", "train_regression", "RegressionController", "load_controller", "main"]
 
@@ -182,7 +182,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
         "train_loss": float(np.mean(losses[-50:])), "val_mse": val, "train_seconds": seconds, "train_cpu_seconds": cpu,
         "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist(),
                  **training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
-        "config": asdict(cfg), "seed": cfg.seed, "versions": package_versions(), "git_commit": git_commit(),
+        "config": asdict(cfg), "seed": cfg.seed, "versions": package_versions(), **source_state(),
         "weights_sha256": _sha256(tmp / WEIGHTS),
     }
     (tmp / "regression.json").write_text(json.dumps(meta, indent=1) + "\n")

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from datagen.errors import InputError
-from datagen.provenance import git_commit, package_versions
+from datagen.provenance import package_versions, source_state
 from datagen.threads import resolve_threads, torch_threads
 
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -353,7 +353,7 @@ def _meta(state: TrainState, step: int, complete: bool) -> dict:
                  # generation seed, topology, family and plant hashes: evaluation refuses these plants
                  **training_plants(data.path)},
         "config": asdict(cfg),
-        "versions": package_versions(), "git_commit": git_commit(),
+        "versions": package_versions(), **source_state(),
     }
 
 

@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 
 from datagen.errors import InputError
-from datagen.provenance import git_commit, package_versions
+from datagen.provenance import package_versions, source_state
 
 from .info_limit import BASELINE as LIMIT
 from .info_limit import FiveChannelLimit
@@ -267,7 +267,7 @@ def run_study(cfg: StudyConfig, log: Callable[[str], None] = print) -> dict:
         "kind": "study",
         "protocol": proto.to_dict(),
         "config": cfg.to_dict(),
-        "git_commit": git_commit(),
+        **source_state(),
         "versions": package_versions(),
         "seeds": {"training": list(proto.training_seeds), "plant_seed": proto.seeds.plant_seed,
                   "episode_seed": proto.seeds.episode_seed, "bootstrap_seed": proto.bootstrap_seed,

@@ -89,7 +89,7 @@ def _what(spec: str) -> str:
 
 if OUT is not None:
     from datagen.outputs import write_json
-    from datagen.provenance import git_commit, package_versions
+    from datagen.provenance import package_versions, source_state
 
     doc = json.loads(OUT.read_text()) if OUT.exists() else {
         "section": "random_family_validation", "split": {"name": "validation", "plant_seed": 1, "episode_seed": 1},
@@ -106,7 +106,7 @@ if OUT is not None:
          "size": f"{P} plants x {E} episodes", "T": 50, "cell_options": CO,
          "ratio_to_oracle": {sc: out[sc][n] for sc in cfg.scenarios},
          "baselines_ratio_to_oracle": {sc: {b: out[sc][b] for b in ("rls", "zero")} for sc in cfg.scenarios},
-         "cpu_seconds": round(cpu, 1), "git_commit": git_commit(), "versions": package_versions()}
+         "cpu_seconds": round(cpu, 1), **source_state(), "versions": package_versions()}
         for n in sorted(names)]
     write_json(OUT, doc)
     print("wrote", OUT)

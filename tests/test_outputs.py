@@ -169,3 +169,34 @@ def test_distill_and_regression_create_the_parents_of_their_out(tmp_path, data, 
     assert regression_main(["--data", str(data), "--network", "mlp", "--steps", "1",
                             "--out", str(tmp_path / "file" / "reg")]) == 2
     assert "cannot create output folder" in capsys.readouterr().err
+
+
+def test_an_artefact_from_uncommitted_code_names_the_modified_files(tmp_path):
+    """``provenance`` records ``git_dirty`` (the tracked .py files that differ from the commit) only when some do:
+    a clean tree's attributes are unchanged, an edited one's say which files no commit holds."""
+    import importlib.util
+    import shutil
+    import subprocess
+
+    src = Path(__file__).resolve().parent.parent / "datagen" / "provenance.py"
+    repo = tmp_path / "repo"
+    (repo / "pkg").mkdir(parents=True)
+    shutil.copy(src, repo / "pkg" / "provenance.py")
+    (repo / "pkg" / "other.py").write_text("x = 1\n")
+    (repo / "notes.md").write_text("data\n")
+    git = lambda *a: subprocess.run(["git", "-C", str(repo), *a], check=True, capture_output=True)  # noqa: E731
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    spec = importlib.util.spec_from_file_location("_prov_copy", repo / "pkg" / "provenance.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    clean = mod.provenance(0, {"a": 1})
+    assert "git_dirty" not in clean and len(clean["git_commit"]) == 40
+    (repo / "notes.md").write_text("changed data\n")   # not source: still clean
+    (repo / "new.py").write_text("untracked\n")        # untracked: not part of any commit's code either way
+    assert "git_dirty" not in mod.provenance(0, {"a": 1})
+    (repo / "pkg" / "other.py").write_text("x = 2\n")
+    dirty = mod.provenance(0, {"a": 1})
+    assert dirty["git_dirty"] == "pkg/other.py" and dirty["git_commit"] == clean["git_commit"]
+    assert mod.source_state() == {"git_commit": clean["git_commit"], "git_dirty": "pkg/other.py"}
