@@ -51,7 +51,7 @@ def git_dirty() -> str:
     or unknown): an artefact made from uncommitted code says so beside ``git_commit``."""
     try:
         res = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", "*.py"],
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ":/*.py"],
             cwd=Path(__file__).resolve().parent,
             capture_output=True,
             text=True,

@@ -26,9 +26,11 @@ The runner's shared first action is ``a_0 = 0``, which identifies nothing, so th
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-__all__ = ["FiveChannelLimit", "BASELINE"]
+__all__ = ["FiveChannelLimit", "BASELINE", "render_mimo_fit"]
 
 BASELINE = "five-channel-limit"
 """Its name as an ``eval study`` baseline and a results column."""
@@ -82,3 +84,28 @@ class FiveChannelLimit:
         bound = 1.0 / np.where(peak > 0, peak, 1.0)
         lam = np.clip(lam, -bound, bound)
         return np.clip(lam[:, None] * a, -1.0, 1.0).reshape(shape).astype(np.float32)
+
+
+def render_mimo_fit(data: dict) -> str:
+    """README block ``mimo_fit`` from ``scripts/mimo_fit.py``'s JSON: per model its relative error on its own
+    training windows beside the limit's, and one reading computed from the rows."""
+    rows = data["rows"]
+    lines = ["| model | preset | data policy | training plants | windows | DDPM rel. RMSE | limit rel. RMSE "
+             "| factor rank corr. DDPM / limit |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        e = r["relative_rmse"]
+        fc = r.get("factor_rank_correlation")
+        lines.append(f"| `{Path(r['model']).name}` | `{r['preset']}` | `{r['policy']}` | {r['data_plants']} | "
+                     f"{r['windows']} | {e['ddpm']:.2f} | {e['five-channel-limit']:.2f} | "
+                     + (f"{fc['ddpm']:.2f} / {fc['five-channel-limit']:.2f}" if fc else "–") + " |")
+    worse = [r for r in rows if r["relative_rmse"]["ddpm"] > r["relative_rmse"]["five-channel-limit"]]
+    reading = (f"On its own training windows the DDPM's error is above the limit's for {len(worse)} of {len(rows)} "
+               f"models")
+    resc = [r for r in rows if r.get("factor_rank_correlation")]
+    if resc:
+        fc = lambda who: ", ".join(f"{r['factor_rank_correlation'][who]:.2f}" for r in resc)  # noqa: E731
+        reading += (f"; on `rescale` data the rank correlation of the grid factor with the true one is "
+                    f"{fc('five-channel-limit')} for the limit and {fc('ddpm')} for the DDPM")
+    return ("\n".join(lines) + f"\n\nRelative RMSE: RMS of (action − the window's a_t) over RMS of a_t (1 = the zero "
+            f"action). {reading}. Commit `{str(data.get('git_commit'))[:10]}`"
+            + (f" (uncommitted edits: {data['git_dirty']})" if data.get("git_dirty") else "") + ".\n")

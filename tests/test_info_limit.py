@@ -74,3 +74,21 @@ def test_mimo_target_reads_the_zero_action_and_its_interval():
                      "constant": {"ddpm": c(0.80, hi=0.86), "zero": c(0.85)},
                      "varying": {"ddpm": c(0.70), "zero": c(0.95)}}}
     assert mimo_targets(doc) == {"zero": ["constant", "varying"], "zero_beyond": ["varying"]}
+
+
+def test_mimo_fit_table_reads_its_rows():
+    """The ``mimo_fit`` block: one row per model, the errors to 2 places, the rank correlation only on rescale data,
+    and a reading that counts the models whose error is above the limit's."""
+    from eval.info_limit import render_mimo_fit
+
+    row = lambda name, policy, ddpm, lim, fc=None: {  # noqa: E731
+        "model": f"runs/m/{name}", "preset": "cell", "policy": policy, "data_plants": 16, "windows": 64,
+        "relative_rmse": {"ddpm": ddpm, "five-channel-limit": lim, "zero": 1.0},
+        **({"factor_rank_correlation": fc} if fc else {})}
+    data = {"rows": [row("a", "smooth", 0.25, 0.25), row("b", "rescale", 0.70, 0.62, {"ddpm": 0.65, "five-channel-limit": 0.89})],
+            "git_commit": "0123456789abcdef", "git_dirty": "x.py"}
+    md = render_mimo_fit(data)
+    assert "| `a` | `cell` | `smooth` | 16 | 64 | 0.25 | 0.25 | – |" in md
+    assert "| `b` | `cell` | `rescale` | 16 | 64 | 0.70 | 0.62 | 0.65 / 0.89 |" in md
+    assert "above the limit's for 1 of 2 models" in md and "0.89 for the limit and 0.65 for the DDPM" in md
+    assert "`0123456789`" in md and "uncommitted edits: x.py" in md

@@ -199,4 +199,6 @@ def test_an_artefact_from_uncommitted_code_names_the_modified_files(tmp_path):
     (repo / "pkg" / "other.py").write_text("x = 2\n")
     dirty = mod.provenance(0, {"a": 1})
     assert dirty["git_dirty"] == "pkg/other.py" and dirty["git_commit"] == clean["git_commit"]
-    assert mod.source_state() == {"git_commit": clean["git_commit"], "git_dirty": "pkg/other.py"}
+    (repo / "top.py").write_text("y = 1\n")   # a source file outside the module's own folder counts too
+    git("add", "top.py")
+    assert mod.source_state() == {"git_commit": clean["git_commit"], "git_dirty": "pkg/other.py top.py"}
