@@ -31,37 +31,26 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def git_commit() -> str | None:
-    """The commit of the source tree this code runs from, or None when unknown."""
+def _git(*args: str) -> str | None:
+    """stdout of ``git args`` run in this package's folder, or None when git is missing or fails."""
     try:
-        res = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
+        res = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                             timeout=5)
     except (OSError, subprocess.SubprocessError):
         return None
-    return res.stdout.strip() or None if res.returncode == 0 else None
+    return res.stdout if res.returncode == 0 else None
+
+
+def git_commit() -> str | None:
+    """The commit of the source tree this code runs from, or None when unknown."""
+    return (_git("rev-parse", "HEAD") or "").strip() or None
 
 
 def git_dirty() -> str:
     """The tracked Python files of the source tree that differ from its commit, space-separated ("" when clean
     or unknown): an artefact made from uncommitted code says so beside ``git_commit``."""
-    try:
-        res = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no", "--", ":/*.py"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return ""
-    if res.returncode != 0:
-        return ""
-    return " ".join(sorted(line[3:].strip() for line in res.stdout.splitlines() if line.strip()))
+    out = _git("status", "--porcelain", "--untracked-files=no", "--", ":/*.py") or ""  # ":/": from the top
+    return " ".join(sorted(line[3:].strip() for line in out.splitlines() if line.strip()))
 
 
 def source_state() -> dict[str, str | None]:
@@ -78,9 +67,5 @@ def provenance(seed: int | None, config: dict) -> dict[str, str | int]:
     }
     if seed is not None:
         out["seed"] = int(seed)
-    state = source_state()
-    if state["git_commit"]:
-        out["git_commit"] = state["git_commit"]
-    if "git_dirty" in state:
-        out["git_dirty"] = state["git_dirty"]
+    out.update({k: v for k, v in source_state().items() if v})  # git_commit when known, git_dirty when dirty
     return out
