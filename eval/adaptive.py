@@ -9,8 +9,8 @@ from the eq. 4 variables ``(a_{t-1}, s_{t-1}, s_t, sp_{t+1})`` the controller is
   cell's response to the probe in its ``a_{t-1}, s_{t-1}, s_t`` (and history) channels. Used around the DDPM
   controller, whose history channels carry the identification.
 - ``GainEstimator``: a per-cell running estimate of the signed DC gain, from the stream of
-  ``(a_{t-1}, s_{t-1}, s_t)`` alone (recursive least squares on an ARX(2, 2) model, no forgetting; the
-  estimate is ``(b1 + b2) / (1 - a1 - a2)``, clipped into ``gain_range``). ``FixedGain(g)`` is the informed
+  ``(a_{t-1}, s_{t-1}, s_t)`` alone (recursive least squares on an ARX model, ARX(2, 2) by default, no
+  forgetting; the estimate is ``(b1 + b2) / (1 - a1 - a2)``, clipped into ``gain_range``). ``FixedGain(g)`` is the informed
   stand-in (known gains) for tests and diagnostics.
 - ``NormalisedController(inner, estimator)``: per-cell normalisation for a model trained on normalised windows
   (issue 18). At each call the estimator's signed gain ``g_hat`` turns the cell into a positive unit-gain one:
@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ProbeController", "RLSController", "GainEstimator", "FixedGain", "NormalisedController",
-           "normalised_windows"]
+__all__ = ["ProbeController", "RLSController", "GainEstimator", "exact_estimator", "FixedGain",
+           "NormalisedController", "normalised_windows"]
 
 def _rls_init(M: int, d: int, p0: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-cell RLS state for ``d`` unknowns: ``theta`` (M, d) zeros and ``P`` (M, d, d) = ``p0 I``."""
@@ -167,14 +167,22 @@ class RLSController:
 
 
 class GainEstimator:
-    """Per-cell signed DC gain from the cell's own steps: RLS on ``s_t = a1 s_{t-1} + a2 s_{t-2} + b1 a_{t-1} + b2 a_{t-2}``.
+    """Per-cell signed DC gain from the cell's own steps: RLS on an ARX(``order``, ``input_lags``) model.
+
+    The model is ``s_t = a1 s_{t-1} + ... + a_n s_{t-n} + b1 a_{t-1} + ... + b_m a_{t-m}`` (n = ``order``,
+    m = ``input_lags``, default n) and the estimate ``(b1 + ... + b_m) / (1 - a1 - ... - a_n)``. A cell of
+    order n is exactly such a model with m = n, or m = n + 1 when it has feedthrough (the action then reaches
+    the output one step earlier, DESIGN §2), so ``GainEstimator(order=3, input_lags=4)`` is exact for the whole
+    ``random`` family; the default ARX(2, 2) is exact for order <= 2 without feedthrough.
 
     Call ``update(s_prev, a_prev, s)`` once per step, from the episode's first call on (any array shape, one
-    estimate per element), then ``gain()``. The first equation needs ``s_{t-2}``, so it comes at the second
-    call; before it (and wherever ``1 - a1 - a2`` is not clear of 0) the estimate is the fallback
-    ``+max(|s_0|, |s_1|)``. Outputs are divided by a per-cell unit fixed at the first call (that same maximum),
-    so the estimate scales with the cell: ``gain`` of the cell ``k * s`` is ``k`` times that of ``s``, sign
-    included. ``|g_hat|`` is clipped into ``gain_range`` (the family's declared range, not the plant's).
+    estimate per element), then ``gain()``. The first equation needs ``max(n, m)`` past steps, so it comes at
+    call ``max(n, m)``; before it (and wherever ``|1 - a1 - ... - a_n|`` is not above ``min_den``) the estimate
+    is the fallback ``+max(|s_0|, |s_1|)``, or with ``early`` that estimator's, which is then fed the same
+    stream and answers until this model has as many equations as unknowns (``n + m``): a larger model is
+    underdetermined for its first calls, a smaller one is not. Outputs are divided by a per-cell unit fixed at the first call (that same
+    maximum), so the estimate scales with the cell: ``gain`` of the cell ``k * s`` is ``k`` times that of
+    ``s``, sign included. ``|g_hat|`` is clipped into ``gain_range`` (the family's declared range, not the plant's).
 
     Parameters
     ----------
@@ -184,45 +192,77 @@ class GainEstimator:
         Initial covariance scale (large: trust the data, an almost exact least-squares fit).
     lam : float
         Forgetting factor in (0, 1] (1: the cells are time-invariant).
+    order : int >= 1
+        Output lags n of the ARX model.
+    input_lags : int >= 1, optional
+        Action lags m (default: ``order``).
+    min_den : float > 0
+        Smallest ``|1 - a1 - ... - a_n|`` that makes an estimate (a cell with several slow poles has a small one).
+    early : GainEstimator, optional
+        The estimate of the first calls, before this model is determined (see above).
     """
 
-    def __init__(self, gain_range=(0.05, 30.0), p0: float = 1e6, lam: float = 1.0):
+    def __init__(self, gain_range=(0.05, 30.0), p0: float = 1e6, lam: float = 1.0, order: int = 2,
+                 input_lags: int | None = None, min_den: float = 1e-3, early: "GainEstimator | None" = None):
         lo, hi = (float(v) for v in gain_range)
         if not 0 < lo <= hi:
             raise ValueError(f"gain range must be 0 < low <= high, got {gain_range}")
         if not 0 < lam <= 1:
             raise ValueError(f"forgetting factor must be in (0, 1], got {lam}")
+        m = order if input_lags is None else input_lags
+        if int(order) != order or order < 1 or int(m) != m or m < 1:
+            raise ValueError(f"order and input lags must be integers >= 1, got {order} and {m}")
+        if not min_den > 0:
+            raise ValueError(f"min_den must be > 0, got {min_den}")
         self.gain_range, self.p0, self.lam = (lo, hi), float(p0), float(lam)
+        self.order, self.input_lags, self.min_den, self.early = int(order), int(m), float(min_den), early
         self.reset()
 
     def reset(self) -> None:
         self._theta = None
+        if self.early is not None:
+            self.early.reset()
 
     def update(self, s_prev, a_prev, s) -> None:
+        if self.early is not None:
+            self.early.update(s_prev, a_prev, s)
         self._shape, (s_prev, a_prev, s) = _cells(s_prev, a_prev, s)
+        n, m = self.order, self.input_lags
         if self._theta is None or self._theta.shape[0] != s.size:
-            M = s.size
-            self._theta, self._P = _rls_init(M, 4, self.p0)
+            self._theta, self._P = _rls_init(s.size, n + m, self.p0)
             self._unit = _first_unit(s, s_prev)
             self._n = 0
-        else:
+            self._s_lags, self._a_lags = [], []  # s_{t-1}, s_{t-2}, ... and a_{t-1}, a_{t-2}, ..., newest first
+        self._s_lags = [s_prev] + self._s_lags[:n - 1]
+        self._a_lags = [a_prev] + self._a_lags[:m - 1]
+        if len(self._s_lags) == n and len(self._a_lags) == m:
             u = self._unit
-            phi = np.stack([s_prev / u, self._s2 / u, a_prev, self._a2], axis=-1)
+            phi = np.stack([x / u for x in self._s_lags] + self._a_lags, axis=-1)
             self._theta, self._P = _rls_step(self._theta, self._P, phi, s / u, self.lam)
             self._n += 1
-        self._s2, self._a2 = s_prev, a_prev
 
     def gain(self) -> np.ndarray:
         """Signed estimate per cell, the shape of the last ``s``, float64, ``|g| in gain_range``."""
         if self._theta is None:
             raise RuntimeError("GainEstimator.gain() before any update()")
-        th = self._theta
-        den = 1.0 - th[:, 0] - th[:, 1]
-        ok = (self._n > 0) & (np.abs(den) > 1e-3)
-        g = np.where(ok, self._unit * (th[:, 2] + th[:, 3]) / np.where(ok, den, 1.0), self._unit)
+        th, n = self._theta, self.order
+        if self.early is not None and self._n < n + self.input_lags:
+            return self.early.gain()
+        den = 1.0 - th[:, :n].sum(axis=1)
+        ok = (self._n > 0) & (np.abs(den) > self.min_den)
+        g = np.where(ok, self._unit * th[:, n:].sum(axis=1) / np.where(ok, den, 1.0), self._unit)
         g = np.where(np.isfinite(g) & (g != 0), g, self._unit)
         lo, hi = self.gain_range
         return (np.sign(g) * np.clip(np.abs(g), lo, hi)).reshape(self._shape)
+
+
+def exact_estimator(max_order: int = 3, gain_range=(0.05, 30.0)) -> GainEstimator:
+    """The ``GainEstimator`` that is exact for cells of order <= ``max_order``, feedthrough included (the
+    ``random`` family's ``--max-order``): ARX(``max_order``, ``max_order + 1``), an almost exact least-squares
+    fit (``p0 = 1e10``), ``min_den = 1e-6``; the default ARX(2, 2) answers its first ``2 max_order + 1``
+    equations, while it is underdetermined."""
+    return GainEstimator(gain_range, p0=1e10, order=max_order, input_lags=max_order + 1, min_den=1e-6,
+                         early=GainEstimator(gain_range))
 
 
 class FixedGain:

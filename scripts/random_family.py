@@ -24,6 +24,11 @@ prior's mean).
   plant-blind at test time; the train/test mismatch is what this variant measures).
 - ``none``: raw windows, the episode-start probe (``ProbeController``): the earlier recipe.
 
+``--estimator exact``: the controller's estimator is ``exact_estimator(3)`` (ARX(3, 4) once it has 7 equations,
+ARX(2, 2) before: exact for cells of order <= 3 with feedthrough) in place of ``GainEstimator()`` (ARX(2, 2),
+which misses the DC gain of some order-3 and feedthrough cells). Still plant-blind: the order bound is the
+family's declared ``--max-order``, like its gain range.
+
 ``--split validation`` (plant seed 1, episode seed 1) is where variants are compared; ``--split test``
 (plant seed 2, episode seed 2) is what the README reports (issue 11's protocol). PID gains are tuned on
 training plants (``eval.tuning.tune``, training-plant seed 1); PID and bang-bang read the sign (and PID the
@@ -135,6 +140,9 @@ def main(argv=None) -> int:
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--init-noise", type=float, default=1.0,
                    help="the sampler's initial-noise scale (0: deterministic DDIM from the prior's mean)")
+    p.add_argument("--estimator", choices=("arx22", "exact"), default="arx22",
+                   help="the controller's gain estimator: GainEstimator() (ARX(2, 2)) or exact_estimator(3) "
+                        "(ARX(3, 4), exact for the family's order <= 3 with feedthrough)")
     p.add_argument("--governor", action="store_true")
     p.add_argument("--distill", type=int, default=0, metavar="STEPS",
                    help="control with a one-pass student distilled for STEPS steps from each DDPM (0: the DDPM)")
@@ -158,7 +166,7 @@ def main(argv=None) -> int:
     from diffusion import DiffusionController
     from diffusion.run import cached_run_options, clear_run
     from diffusion.train import TrainConfig, train
-    from eval.adaptive import GainEstimator, NormalisedController, ProbeController, RLSController
+    from eval.adaptive import GainEstimator, NormalisedController, ProbeController, RLSController, exact_estimator
     from eval.baselines import BangBangController, OracleController, ZeroController
     from eval.closedloop import ClosedLoopConfig, heldout_plants
     from eval.compare import compare
@@ -168,7 +176,7 @@ def main(argv=None) -> int:
     t_start, c_start = time.perf_counter(), time.process_time()
     settings = {"cell_options": CELL_OPTIONS, "steps": args.steps, "seeds": args.seeds, "norm": args.norm,
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
-                "init_noise": args.init_noise, "probe_amplitude": args.probe_amplitude,
+                "init_noise": args.init_noise, "probe_amplitude": args.probe_amplitude, "estimator": args.estimator,
                 "split": args.split, "distill": args.distill, "prediction": args.prediction,
                 "preset": args.preset}
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
@@ -231,7 +239,8 @@ def main(argv=None) -> int:
         if args.norm == "none":
             ctl = ProbeController(inner, amplitude=args.probe_amplitude, steps=args.probe_steps, name="ddpm")
         else:
-            ctl = NormalisedController(inner, GainEstimator(), probe_steps=args.probe_steps,
+            est = exact_estimator(CELL_OPTIONS["max_order"]) if args.estimator == "exact" else GainEstimator()
+            ctl = NormalisedController(inner, est, probe_steps=args.probe_steps,
                                        amplitude=args.probe_amplitude, name="ddpm")
         ddpm.append(compare({"ddpm": ctl, "oracle": OracleController()}, plants, cfg, progress=log))
 
@@ -252,7 +261,9 @@ def main(argv=None) -> int:
         "section": "random_family",
         "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()},
                     "train": dict(TRAIN, steps=args.steps, prediction=args.prediction, preset=args.preset), "seeds": args.seeds,
-                    "normalisation": {"norm": args.norm, "estimator": "eval.adaptive.GainEstimator()",
+                    "normalisation": {"norm": args.norm,
+                                      "estimator": ("eval.adaptive.exact_estimator(3)" if args.estimator == "exact"
+                                                    else "eval.adaptive.GainEstimator()"),
                                       "controller": ("eval.adaptive.NormalisedController" if args.norm != "none"
                                                      else "eval.adaptive.ProbeController"),
                                       "training_windows": ("eval.adaptive.normalised_windows"

@@ -4,9 +4,10 @@
         [--out runs/random_family_validation_sweep.json]
 
 PLANTS EPISODES, then one spec per variant: RUN a trained model folder; UNIT ``none`` (raw windows,
-``ProbeController``), ``true`` (``NormalisedController`` with the TRUE gains: an informed diagnostic) or ``est``
-(``NormalisedController`` with ``GainEstimator``: plant-blind); PROBE probe calls; SAMPLES k of DDIM-10 (0: the
-run's own defaults, a distilled student's one pass); GOV 0, 1 (the model's governor, training step_p95) or a step
+``ProbeController``), ``true`` (``NormalisedController`` with the TRUE gains: an informed diagnostic), ``est``
+(``NormalisedController`` with ``GainEstimator``: plant-blind) or ``est3`` (the same with
+``exact_estimator(3)``, the ARX model of the family's order <= 3 with feedthrough); PROBE
+probe calls; SAMPLES k of DDIM-10 (0: the run's own defaults, a distilled student's one pass); GOV 0, 1 (the model's governor, training step_p95) or a step
 limit in normalised units; INIT the sampler's initial-noise scale (default 1; 0: deterministic DDIM from the
 prior's mean, ``SamplerConfig.init_noise``); AMP the probe action (default 0.5). Validation split of issue 11:
 held-out plants seed 1, episode seed 1, T = 50.
@@ -26,7 +27,7 @@ import torch
 
 torch.set_num_threads(1)
 from diffusion import DiffusionController
-from eval.adaptive import NormalisedController, GainEstimator, FixedGain, RLSController, ProbeController
+from eval.adaptive import NormalisedController, GainEstimator, FixedGain, RLSController, ProbeController, exact_estimator
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import heldout_plants, ClosedLoopConfig
 from eval.compare import compare
@@ -62,7 +63,7 @@ for sp in specs:
     if unit == "none":
         ctls[name] = ProbeController(inner, amplitude=amp)
     else:
-        est = FixedGain(G) if unit == "true" else GainEstimator()
+        est = FixedGain(G) if unit == "true" else (exact_estimator(3) if unit == "est3" else GainEstimator())
         lim = float(gov) if float(gov) not in (0.0, 1.0) else None
         if lim: inner.governor = False
         ctls[name] = NormalisedController(inner, est, probe_steps=int(probe), step_limit=lim, amplitude=amp)
@@ -80,7 +81,8 @@ print("cpu", cpu, "wall", wall)
 def _what(spec: str) -> str:
     run, unit, probe, k, gov, init, amp = _fields(spec)
     units = {"none": "raw windows, ProbeController", "true": "TRUE gains (informed diagnostic)",
-             "est": "GainEstimator (plant-blind)"}[unit]
+             "est": "GainEstimator (plant-blind)",
+             "est3": "exact_estimator(3): ARX(3, 4) after ARX(2, 2) (plant-blind, exact for order <= 3)"}[unit]
     return (f"{run}: {units}, {probe} probe step(s)" + ("" if amp == 0.5 else f" of {amp:g}") + ", "
             + (f"DDIM-10 k={k}" if int(k) else "the run's own sampler")
             + ("" if init == 1.0 else f" from initial noise {init:g}" + (" (deterministic)" if init == 0 else ""))

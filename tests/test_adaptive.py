@@ -169,6 +169,38 @@ def test_gain_estimator_recovers_the_dc_gain_of_random_cells_against_python_cont
     assert (g < 0).any() and (g > 0).any() and np.abs(g).max() / np.abs(g).min() > 10
 
 
+def test_exact_estimator_recovers_the_gain_of_order_3_cells_with_feedthrough():
+    """``exact_estimator(3)`` (ARX(3, 4)) recovers every cell's DC gain (python-control's, through ``dc_gain``)
+    to 1 % (the RLS prior's ridge on cells with several slow poles) on order-3 ``random`` cells, half of them
+    with feedthrough, after 60 steps of random actions from the plant's own reset; the default ARX(2, 2)
+    misses some of those cells by more than 10 %. Until the larger model has 7 equations (call 10) it answers
+    with the ARX(2, 2) estimate."""
+    from datagen.setpoints import dc_gain
+    from eval.adaptive import GainEstimator, exact_estimator
+    from eval.closedloop import heldout_plants
+
+    co = {"max_order": 3, "gain_range": [0.07, 20.0], "sign": "mixed", "feedthrough": 0.5}
+    plant = heldout_plants("independent", 8, "random", n=1, seed=3, cell_options=co)[0]
+    g = np.diag(dc_gain(plant)).reshape(8, 8)
+    rng = np.random.default_rng(0)
+    x = plant.reset(2, rng)
+    s_prev = plant.output(x)
+    a_prev = np.zeros_like(s_prev)
+    x, s = plant.step(x, a_prev)  # the closed loop's shared first step a_0 = 0: the first call sees s_0, a_0, s_1
+    exact, arx22 = exact_estimator(3, gain_range=(1e-3, 1e3)), GainEstimator(gain_range=(1e-3, 1e3))
+    for call in range(1, 61):
+        for est in (exact, arx22):
+            est.update(s_prev, a_prev, s)
+        if call in (2, 9):
+            np.testing.assert_array_equal(exact.gain(), arx22.gain())
+        a = rng.uniform(-1, 1, s.shape)
+        x, s_next = plant.step(x, a)
+        s_prev, s, a_prev = s, s_next, a
+    np.testing.assert_allclose(exact.gain(), np.broadcast_to(g, (2, 8, 8)), rtol=1e-2)
+    assert (np.abs(arx22.gain() / g - 1) > 0.1).any()
+    assert (g < 0).any() and (g > 0).any()
+
+
 def test_training_windows_are_the_windows_the_controller_feeds_its_model():
     """``normalised_windows`` (training) and ``NormalisedController`` (closed loop) give the inner model the
     same normalised channels, history included, on the same run."""
