@@ -10,7 +10,8 @@ from the eq. 4 variables ``(a_{t-1}, s_{t-1}, s_t, sp_{t+1})`` the controller is
   controller, whose history channels carry the identification.
 - ``GainEstimator``: a per-cell running estimate of the signed DC gain, from the stream of
   ``(a_{t-1}, s_{t-1}, s_t)`` alone (recursive least squares on an ARX model, ARX(2, 2) by default, no
-  forgetting; the estimate is ``(b1 + b2) / (1 - a1 - a2)``, clipped into ``gain_range``). ``FixedGain(g)`` is the informed
+  forgetting; the estimate is ``(b1 + b2) / (1 - a1 - a2)``, clipped into ``gain_range``; ``exact_estimator(3)``
+  is the ARX(3, 4) one, exact for the ``random`` family's order-3 cells). ``FixedGain(g)`` is the informed
   stand-in (known gains) for tests and diagnostics.
 - ``NormalisedController(inner, estimator)``: per-cell normalisation for a model trained on normalised windows
   (issue 18). At each call the estimator's signed gain ``g_hat`` turns the cell into a positive unit-gain one:
@@ -180,9 +181,10 @@ class GainEstimator:
     call ``max(n, m)``; before it (and wherever ``|1 - a1 - ... - a_n|`` is not above ``min_den``) the estimate
     is the fallback ``+max(|s_0|, |s_1|)``, or with ``early`` that estimator's, which is then fed the same
     stream and answers until this model has as many equations as unknowns (``n + m``): a larger model is
-    underdetermined for its first calls, a smaller one is not. Outputs are divided by a per-cell unit fixed at the first call (that same
-    maximum), so the estimate scales with the cell: ``gain`` of the cell ``k * s`` is ``k`` times that of
-    ``s``, sign included. ``|g_hat|`` is clipped into ``gain_range`` (the family's declared range, not the plant's).
+    underdetermined for its first calls, a smaller one is not. Outputs are divided by a per-cell unit fixed at
+    the first call (that same maximum), so the estimate scales with the cell: ``gain`` of the cell ``k * s`` is
+    ``k`` times that of ``s``, sign included. ``|g_hat|`` is clipped into ``gain_range`` (the family's declared
+    range, not the plant's).
 
     Parameters
     ----------

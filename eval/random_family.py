@@ -38,7 +38,11 @@ def render_random_family(data: dict) -> str:
                      + (f" ({', '.join(hit)})" if hit else "") + ".")
         if pid:
             above = [c for c in cols if scen[c][_DDPM]["mean"] >= scen[c][pid]["mean"]]
-            reads.append(f"DDPM at least as good as PID given the sign in {len(above)} of {len(cols)} scenarios.")
+            below = [c for c in cols if c not in above]
+            overlap = [c for c in below if scen[c][_DDPM]["ratio_ci95"][1] >= scen[c][pid]["ratio_ci95"][0]]
+            reads.append(f"DDPM at least as good as PID given the sign in {len(above)} of {len(cols)} scenarios"
+                         + (f"; below it in {', '.join(below)}, with overlapping 95% intervals in "
+                            f"{len(overlap)} of {len(below)}" if below else "") + ".")
         if rls:
             above = [c for c in cols if scen[c][_DDPM]["mean"] >= scen[c][rls]["mean"]]
             reads.append(f"DDPM at least as good as the model-free RLS baseline in {len(above)} of {len(cols)}.")
@@ -49,12 +53,14 @@ def render_random_family(data: dict) -> str:
         reads.append(f"Issue 18's target (>= 0.9x oracle and >= PID in zero, constant and varying, test split): "
                      f"{'met' if ok else 'not met'}.")
     norm = data.get("setting", {}).get("normalisation", {}).get("norm", "none")
+    est = data.get("setting", {}).get("normalisation", {}).get("estimator", "GainEstimator()")
+    est = "GainEstimator" if est == "eval.adaptive.GainEstimator()" else est.replace("eval.adaptive.", "")
     split = prot["split"] if prot["split"] == "test" else f"{prot['split'].upper()} (not test)"
     setting = (f"{split} split (plant seed {prot['plant_seed']}, episode seed {prot['episode_seed']}), "
                f"{prot['plants']} plants x {prot['episodes']} episodes, T = {prot['T']}, "
                f"{prot['training_seeds']} DDPM training seeds; per-cell normalisation: "
                + {"none": "none (raw windows, probe).",
-                  "true": "training windows in true-DC-gain units, control through GainEstimator (plant-blind).",
+                  "true": f"training windows in true-DC-gain units, control through {est} (plant-blind).",
                   "estimator": "GainEstimator units in training and control (plant-blind)."}.get(norm, norm + "."))
     short = [s for s in prot.get("not_met", []) if "plants x" in s or "training seed" in s]
     if short:

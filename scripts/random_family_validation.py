@@ -6,9 +6,9 @@
 PLANTS EPISODES, then one spec per variant: RUN a trained model folder; UNIT ``none`` (raw windows,
 ``ProbeController``), ``true`` (``NormalisedController`` with the TRUE gains: an informed diagnostic), ``est``
 (``NormalisedController`` with ``GainEstimator``: plant-blind) or ``est3`` (the same with
-``exact_estimator(3)``, the ARX model of the family's order <= 3 with feedthrough); PROBE
-probe calls; SAMPLES k of DDIM-10 (0: the run's own defaults, a distilled student's one pass); GOV 0, 1 (the model's governor, training step_p95) or a step
-limit in normalised units; INIT the sampler's initial-noise scale (default 1; 0: deterministic DDIM from the
+``exact_estimator(3)``, the ARX model of the family's order <= 3 with feedthrough); PROBE probe calls; SAMPLES
+k of DDIM-10 (0: the run's own defaults, a distilled student's one pass); GOV 0, 1 (the model's governor,
+training step_p95) or a step limit in normalised units; INIT the sampler's initial-noise scale (default 1; 0: deterministic DDIM from the
 prior's mean, ``SamplerConfig.init_noise``); AMP the probe action (default 0.5). Validation split of issue 11:
 held-out plants seed 1, episode seed 1, T = 50.
 Prints per scenario the ratio of each variant's median band reward to the oracle's. With ``--out FILE`` it also
@@ -27,7 +27,8 @@ import torch
 
 torch.set_num_threads(1)
 from diffusion import DiffusionController
-from eval.adaptive import NormalisedController, GainEstimator, FixedGain, RLSController, ProbeController, exact_estimator
+from eval.adaptive import (NormalisedController, GainEstimator, FixedGain, RLSController, ProbeController,
+                           exact_estimator)
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import heldout_plants, ClosedLoopConfig
 from eval.compare import compare

@@ -66,6 +66,29 @@ def test_render_random_family_reads_the_committed_json():
     assert data["protocol"]["split"] == "test" and "git_commit" in data and "versions" in data
 
 
+def test_render_random_family_says_whether_a_shortfall_to_pid_is_inside_the_intervals():
+    """Below PID in a scenario, the reading says in how many the two 95% intervals overlap, and names the
+    controller's estimator; the target stays "not met" (it asks for the mean)."""
+    from eval.random_family import render_random_family
+
+    def row(mean, lo, hi):
+        return {"mean": mean, "ratio": mean / 0.8, "ratio_ci95": [lo, hi], "ci95": [0, 1]}
+
+    scen = {sc: {"ddpm (no plant knowledge)": row(0.76, 0.94, 0.96), "pid (sign, reach given)": row(0.74, 0.91, 0.94),
+                 "oracle": row(0.8, 1, 1)} for sc in ("zero", "varying")}
+    scen["constant"] = {"ddpm (no plant knowledge)": row(0.74, 0.92, 0.935), "pid (sign, reach given)": row(0.75, 0.93, 0.95),
+                        "oracle": row(0.8, 1, 1)}
+    data = {"scenarios": scen, "setting": {"normalisation": {"norm": "true", "estimator": "eval.adaptive.exact_estimator(3)"}},
+            "protocol": {"split": "test", "plant_seed": 2, "episode_seed": 2, "plants": 8, "episodes": 16, "T": 50,
+                         "training_seeds": 3}}
+    md = render_random_family(data)
+    assert "at least as good as PID given the sign in 2 of 3 scenarios; below it in constant, with overlapping 95% " \
+           "intervals in 1 of 1." in md
+    assert "control through exact_estimator(3)" in md and "test split): not met." in md
+    scen["constant"]["ddpm (no plant knowledge)"]["ratio_ci95"] = [0.90, 0.925]
+    assert "overlapping 95% intervals in 0 of 1." in render_random_family(data)
+
+
 # -- per-cell normalisation (issue 18: NormalisedController, GainEstimator, normalised_windows) ---------------
 
 
