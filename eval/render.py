@@ -88,6 +88,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "random_family_cell_h4": (("data/results/random_family_cell_h4.json",), "eval.random_family:render_random_family"),
     "random_family_cell_h4_18000": (("data/results/random_family_cell_h4_18000.json",),
                                     "eval.random_family:render_random_family"),
+    "random_family_cell_h4_36000": (("data/results/random_family_cell_h4_36000.json",),
+                                    "eval.random_family:render_random_family"),
     "random_family_validation": (("data/results/random_family_validation.json",),
                                  "eval.random_family:render_random_family_validation"),
     "issue12_large_test": (("data/results/issue12_large_test.json",), "eval.render_issue12:render_issue12"),
