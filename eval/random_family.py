@@ -52,6 +52,13 @@ def render_random_family(data: dict) -> str:
             scen[c][_DDPM]["ratio"] >= 0.9 and scen[c][_DDPM]["mean"] >= scen[c][pid]["mean"] for c in target)
         reads.append(f"Issue 18's target (>= 0.9x oracle and >= PID in zero, constant and varying, test split): "
                      f"{'met' if ok else 'not met'}.")
+    for c in cols:
+        for ref, v in data.get("paired", {}).get(c, {}).items():
+            if ref == pid and _DDPM in names and scen[c][_DDPM]["mean"] < scen[c][pid]["mean"]:
+                lo, hi = v["ratio_ci95"]
+                reads.append(f"On the same episodes in {c}, DDPM / PID = {v['ratio']:.3f} [{lo:.3f}, {hi:.3f}] "
+                             "(paired 95% interval), "
+                             + ("which includes 1." if lo <= 1 <= hi else f"entirely {'below' if hi < 1 else 'above'} 1."))
     norm = data.get("setting", {}).get("normalisation", {}).get("norm", "none")
     est = data.get("setting", {}).get("normalisation", {}).get("estimator", "GainEstimator()")
     est = "GainEstimator" if est == "eval.adaptive.GainEstimator()" else est.replace("eval.adaptive.", "")

@@ -252,6 +252,12 @@ def main(argv=None) -> int:
         for name in baselines:
             rows[name] = bootstrap([base.results[sc][name].band], [orc])
         scen[sc] = rows
+    # DDPM against each reference on the same episodes: the ratio of medians with a paired bootstrap (the same
+    # resampled episodes for both), so a shortfall can be told from the episodes' spread
+    paired = {sc: {name: {k: v for k, v in bootstrap([c.results[sc]["ddpm"].band for c in ddpm],
+                                                      [base.results[sc][name].band] * len(ddpm)).items()
+                          if k in ("ratio", "ratio_ci95")}
+                   for name in baselines if name.startswith(("pid", "rls"))} for sc in cfg.scenarios}
     short = []
     if args.plants < 8 or args.episodes < 16:
         short.append(f"{args.plants} plants x {args.episodes} episodes (protocol: >= 8 x 16), for the CPU budget")
@@ -289,6 +295,9 @@ def main(argv=None) -> int:
             "not_met": short + [f"{args.preset} preset, short training: an affordable setting, not a tuned one"],
         },
         "scenarios": scen,
+        "paired": paired,
+        "paired_statistic": "mean over training seeds of the DDPM's median band reward over the reference's on "
+                            "the same episodes; 95% bootstrap over episodes, resampled jointly",
         "seconds": time.perf_counter() - t_start,
         "cpu_seconds": time.process_time() - c_start,
         **prov,

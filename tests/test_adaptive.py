@@ -87,6 +87,13 @@ def test_render_random_family_says_whether_a_shortfall_to_pid_is_inside_the_inte
     assert "control through exact_estimator(3)" in md and "test split): not met." in md
     scen["constant"]["ddpm (no plant knowledge)"]["ratio_ci95"] = [0.90, 0.925]
     assert "overlapping 95% intervals in 0 of 1." in render_random_family(data)
+    data["paired"] = {"constant": {"pid (sign, reach given)": {"ratio": 0.99, "ratio_ci95": [0.97, 1.01]}},
+                      "zero": {"pid (sign, reach given)": {"ratio": 1.02, "ratio_ci95": [1.01, 1.03]}}}
+    md = render_random_family(data)
+    assert "On the same episodes in constant, DDPM / PID = 0.990 [0.970, 1.010] (paired 95% interval), which " \
+           "includes 1." in md and "in zero, DDPM / PID" not in md  # only where DDPM is below PID
+    data["paired"]["constant"]["pid (sign, reach given)"]["ratio_ci95"] = [0.97, 0.995]
+    assert "(paired 95% interval), entirely below 1." in render_random_family(data)
 
 
 # -- per-cell normalisation (issue 18: NormalisedController, GainEstimator, normalised_windows) ---------------
