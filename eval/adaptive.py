@@ -172,9 +172,10 @@ class GainEstimator:
 
     The model is ``s_t = a1 s_{t-1} + ... + a_n s_{t-n} + b1 a_{t-1} + ... + b_m a_{t-m}`` (n = ``order``,
     m = ``input_lags``, default n) and the estimate ``(b1 + ... + b_m) / (1 - a1 - ... - a_n)``. A cell of
-    order n is exactly such a model with m = n, or m = n + 1 when it has feedthrough (the action then reaches
-    the output one step earlier, DESIGN §2), so ``GainEstimator(order=3, input_lags=4)`` is exact for the whole
-    ``random`` family; the default ARX(2, 2) is exact for order <= 2 without feedthrough.
+    order n is exactly such a model with m = n, or m = n + 1 when it has feedthrough (the held action's direct
+    share ``D a_{t-1}`` in ``s_t``, ``datagen.random_cells``, is one more input lag), so
+    ``GainEstimator(order=3, input_lags=4)`` is exact for the whole ``random`` family; the default ARX(2, 2) is
+    exact for order <= 2 without feedthrough.
 
     Call ``update(s_prev, a_prev, s)`` once per step, from the episode's first call on (any array shape, one
     estimate per element), then ``gain()``. The first equation needs ``max(n, m)`` past steps, so it comes at
@@ -261,8 +262,8 @@ class GainEstimator:
 def exact_estimator(max_order: int = 3, gain_range=(0.05, 30.0)) -> GainEstimator:
     """The ``GainEstimator`` that is exact for cells of order <= ``max_order``, feedthrough included (the
     ``random`` family's ``--max-order``): ARX(``max_order``, ``max_order + 1``), an almost exact least-squares
-    fit (``p0 = 1e10``), ``min_den = 1e-6``; the default ARX(2, 2) answers its first ``2 max_order + 1``
-    equations, while it is underdetermined."""
+    fit (``p0 = 1e10``), ``min_den = 1e-6``. Until it has ``2 max_order + 1`` equations (as many as unknowns)
+    the default ARX(2, 2) answers for it."""
     return GainEstimator(gain_range, p0=1e10, order=max_order, input_lags=max_order + 1, min_den=1e-6,
                          early=GainEstimator(gain_range))
 
