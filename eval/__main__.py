@@ -7,6 +7,7 @@
     python -m eval reference --N 16 --out data/eval_reference_N16.json
     python -m eval bench [--quick] [--only build,datagen,train,control,closedloop] [--out bench.json]
     python -m eval serve --controller {ddpm,rls,pid,bang-bang,zero} [--model RUN] [--gain G]   # JSON lines
+        [--estimator {none,arx22,exact}]
 """
 
 from __future__ import annotations
@@ -147,7 +148,8 @@ def _serve(args) -> int:
     from .serve import ServeConfig, serve
 
     cfg = ServeConfig(controller=args.controller, model=args.model, gain=args.gain, kp=args.kp, ki=args.ki,
-                      kd=args.kd, samples=args.samples, steps=args.steps, probe=args.probe, seed=args.seed)
+                      kd=args.kd, samples=args.samples, steps=args.steps, probe=args.probe, seed=args.seed,
+                      estimator=args.estimator)
     return serve(cfg)
 
 
@@ -203,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--quick", action="store_true", help="toy sizes (tests/test_demo.py's): about a minute")
     d.set_defaults(func=_demo)
 
-    from .serve import SERVE_CONTROLLERS, ServeConfig
+    from .serve import SERVE_CONTROLLERS, SERVE_ESTIMATORS, ServeConfig
 
     sd = ServeConfig()
     v = sub.add_parser("serve", help="a controller over JSON lines on stdin/stdout (eval.serve)")
@@ -217,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--steps", type=int, default=sd.steps, help="ddpm: DDIM steps")
     v.add_argument("--probe", type=float, default=sd.probe, help="ddpm/rls: episode-start probe action")
     v.add_argument("--seed", type=int, default=sd.seed)
+    v.add_argument("--estimator", default=sd.estimator, metavar="{" + ",".join(SERVE_ESTIMATORS) + "}",
+                   help="ddpm: per-cell gain normalisation of a model trained on gain-normalised windows "
+                        "(arx22, exact; default none: raw windows behind the probe)")
     v.set_defaults(func=_serve)
     return p
 

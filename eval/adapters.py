@@ -40,7 +40,9 @@ class GymPolicy:
 
     def __init__(self, controller, grid: int | None = None):
         self.controller = controller
-        self.grid = int(grid if grid is not None else getattr(controller, "grid", 1))
+        if grid is None:
+            grid = getattr(controller, "grid", None)  # a wrapper forwards its inner model's (None: any size)
+        self.grid = int(grid if grid is not None else 1)
         if self.grid < 1:
             raise ValueError(f"grid must be >= 1, got {self.grid}")
         self._batch = None

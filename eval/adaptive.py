@@ -89,6 +89,11 @@ class ProbeController:
         self.name = name or f"probe+{getattr(inner, 'name', type(inner).__name__)}"
         self._calls = 0
 
+    @property
+    def grid(self) -> int | None:
+        """The inner controller's grid side (``eval.adapters.as_gym_policy`` tiles observations over it)."""
+        return getattr(self.inner, "grid", None)
+
     def reset(self, batch: int | None = None) -> None:
         self._calls = 0
         if callable(getattr(self.inner, "reset", None)):
@@ -328,6 +333,11 @@ class NormalisedController:
         self.history = int(getattr(inner, "history", 0) or 0)
         self.name = name or f"normalised+{getattr(inner, 'name', type(inner).__name__)}"
         self.reset()
+
+    @property
+    def grid(self) -> int | None:
+        """The inner controller's grid side (``eval.adapters.as_gym_policy`` tiles observations over it)."""
+        return getattr(self.inner, "grid", None)
 
     def reset(self, batch: int | None = None) -> None:
         self.estimator.reset()

@@ -2,6 +2,7 @@
 
     python -m eval serve --controller rls
     python -m eval serve --controller ddpm --model runs/x [--samples 1 --steps 10]
+    python -m eval serve --controller ddpm --model runs/x --estimator exact      # a gain-normalised model
     python -m eval serve --controller pid --gain -3.2 [--kp 0.5 --ki 0.1]        # informed: the DC gain's sign/size
 
 Protocol: one JSON object per line in, one per line out (flushed), in order.
@@ -25,9 +26,10 @@ from dataclasses import dataclass
 
 from datagen.errors import InputError
 
-__all__ = ["SERVE_CONTROLLERS", "ServeConfig", "build_controller", "serve"]
+__all__ = ["SERVE_CONTROLLERS", "SERVE_ESTIMATORS", "ServeConfig", "build_controller", "serve"]
 
 SERVE_CONTROLLERS: tuple[str, ...] = ("ddpm", "rls", "pid", "bang-bang", "zero")
+SERVE_ESTIMATORS: tuple[str, ...] = ("none", "arx22", "exact")
 
 
 @dataclass(frozen=True)
@@ -54,11 +56,15 @@ class ServeConfig:
     """ddpm / rls: the episode-start probe action (``eval.adaptive``)."""
     seed: int = 0
     """DDPM sampling seed."""
+    estimator: str = "none"
+    """ddpm: ``none`` (a model trained on raw windows, behind the episode-start probe), or, for a model trained
+    on windows in per-cell DC-gain units (``scripts/random_family.py --norm``), the plant-blind estimator of
+    ``NormalisedController``: ``arx22`` (``GainEstimator()``) or ``exact`` (``exact_estimator(3)``)."""
 
 
 def build_controller(cfg: ServeConfig):
     """The controller ``cfg`` names, ready for ``eval.adapters.as_gym_policy``; ``InputError`` on bad input."""
-    from .adaptive import ProbeController, RLSController
+    from .adaptive import GainEstimator, NormalisedController, ProbeController, RLSController, exact_estimator
     from .baselines import BangBangController, PIDController, ZeroController
 
     if cfg.controller not in SERVE_CONTROLLERS:
@@ -68,11 +74,18 @@ def build_controller(cfg: ServeConfig):
             raise InputError("--controller ddpm needs --model RUN (a trained run folder)")
         from diffusion import DiffusionController
 
+        if cfg.estimator not in SERVE_ESTIMATORS:
+            raise InputError(f"unknown estimator {cfg.estimator!r}; choose one of {', '.join(SERVE_ESTIMATORS)}")
         inner = DiffusionController.from_pretrained(cfg.model, sampler="ddim", steps=cfg.steps, samples=cfg.samples,
                                                     seed=cfg.seed)
-        return ProbeController(inner, amplitude=cfg.probe, name="ddpm")
+        if cfg.estimator == "none":
+            return ProbeController(inner, amplitude=cfg.probe, name="ddpm")
+        est = exact_estimator(3) if cfg.estimator == "exact" else GainEstimator()
+        return NormalisedController(inner, est, probe_steps=1, amplitude=cfg.probe, name="ddpm")
     if cfg.model:
         raise InputError(f"--model applies to --controller ddpm, not {cfg.controller}")
+    if cfg.estimator != "none":
+        raise InputError(f"--estimator applies to --controller ddpm, not {cfg.controller}")
     if cfg.controller == "rls":
         return RLSController(probe=cfg.probe)
     if cfg.controller == "zero":

@@ -135,6 +135,29 @@ def test_serve_round_trip_matches_the_python_policy():
     assert rc == 0 and replies[0]["action"][0] > 0  # negative gain: action up to bring s down
 
 
+@pytest.mark.parametrize("estimator", ["none", "exact"])
+def test_serve_ddpm_round_trip_matches_the_python_policy(tmp_path, estimator):
+    """``serve --controller ddpm`` (behind the probe, or gain-normalised with ``--estimator exact``) answers each
+    observation with the in-process policy's action: the wrappers hand the model's 8x8 grid to the tiling."""
+    from test_adaptive import _random_ddpm_run
+
+    from eval.serve import ServeConfig, build_controller
+
+    run = _random_ddpm_run(tmp_path / "run")
+    obs = [[0.0, 0.2, 0.2, 1.0], [0.5, 0.2, 0.4, 1.0], [0.3, 0.4, 0.5, 1.0], [0.1, 0.5, 0.55, 1.0]]
+    args = ["--controller", "ddpm", "--model", str(run), "--estimator", estimator]
+    rc, replies, err = _serve(args, [json.dumps({"reset": True})] + [json.dumps({"obs": o}) for o in obs])
+    assert rc == 0, err
+    assert all("action" in r for r in replies[1:]), replies
+    pol = as_gym_policy(build_controller(ServeConfig(controller="ddpm", model=str(run), estimator=estimator)))
+    assert pol.grid == 8
+    pol.reset()
+    for o, rep in zip(obs, replies[1:]):
+        a = pol(np.array(o))
+        assert rep["action"] == pytest.approx(a.tolist(), abs=1e-6) and np.all(np.abs(a) <= 1)
+    assert replies[1]["action"] == [0.5]  # the probe
+
+
 def test_serve_bad_input_exits_2():
     p = subprocess.run([sys.executable, "-m", "eval", "serve", "--controller", "pid"], input="", capture_output=True,
                        text=True, timeout=60)
