@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ProbeController", "RLSController", "GainEstimator", "exact_estimator", "FixedGain",
-           "NormalisedController", "normalised_windows"]
+__all__ = ["ProbeController", "RLSController", "GainEstimator", "exact_estimator", "ESTIMATORS", "make_estimator",
+           "FixedGain", "NormalisedController", "normalised_windows"]
 
 def _rls_init(M: int, d: int, p0: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-cell RLS state for ``d`` unknowns: ``theta`` (M, d) zeros and ``P`` (M, d, d) = ``p0 I``."""
@@ -271,6 +271,17 @@ def exact_estimator(max_order: int = 3, gain_range=(0.05, 30.0)) -> GainEstimato
     the default ARX(2, 2) answers for it."""
     return GainEstimator(gain_range, p0=1e10, order=max_order, input_lags=max_order + 1, min_den=1e-6,
                          early=GainEstimator(gain_range))
+
+
+ESTIMATORS: tuple[str, ...] = ("arx22", "exact")
+"""Names of the plant-blind estimators ``make_estimator`` builds (``scripts/random_family.py --estimator``, ``eval serve``)."""
+
+
+def make_estimator(name: str, max_order: int = 3) -> GainEstimator:
+    """``arx22``: ``GainEstimator()``; ``exact``: ``exact_estimator(max_order)``; ValueError for another name."""
+    if name not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")
+    return exact_estimator(max_order) if name == "exact" else GainEstimator()
 
 
 class FixedGain:

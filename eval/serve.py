@@ -26,10 +26,12 @@ from dataclasses import dataclass
 
 from datagen.errors import InputError
 
+from .adaptive import ESTIMATORS
+
 __all__ = ["SERVE_CONTROLLERS", "SERVE_ESTIMATORS", "ServeConfig", "build_controller", "serve"]
 
 SERVE_CONTROLLERS: tuple[str, ...] = ("ddpm", "rls", "pid", "bang-bang", "zero")
-SERVE_ESTIMATORS: tuple[str, ...] = ("none", "arx22", "exact")
+SERVE_ESTIMATORS: tuple[str, ...] = ("none", *ESTIMATORS)
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,7 @@ class ServeConfig:
 
 def build_controller(cfg: ServeConfig):
     """The controller ``cfg`` names, ready for ``eval.adapters.as_gym_policy``; ``InputError`` on bad input."""
-    from .adaptive import GainEstimator, NormalisedController, ProbeController, RLSController, exact_estimator
+    from .adaptive import NormalisedController, ProbeController, RLSController, make_estimator
     from .baselines import BangBangController, PIDController, ZeroController
 
     if cfg.controller not in SERVE_CONTROLLERS:
@@ -80,8 +82,8 @@ def build_controller(cfg: ServeConfig):
                                                     seed=cfg.seed)
         if cfg.estimator == "none":
             return ProbeController(inner, amplitude=cfg.probe, name="ddpm")
-        est = exact_estimator(3) if cfg.estimator == "exact" else GainEstimator()
-        return NormalisedController(inner, est, probe_steps=1, amplitude=cfg.probe, name="ddpm")
+        return NormalisedController(inner, make_estimator(cfg.estimator), probe_steps=1, amplitude=cfg.probe,
+                                    name="ddpm")
     if cfg.model:
         raise InputError(f"--model applies to --controller ddpm, not {cfg.controller}")
     if cfg.estimator != "none":

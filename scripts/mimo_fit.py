@@ -33,10 +33,10 @@ def fit(run: Path, windows: int, seed: int = 0) -> dict:
     import h5py
 
     from diffusion import DiffusionController
+    from diffusion.run import read_run_json
     from eval.info_limit import FiveChannelLimit
 
-    cfg = json.loads((run / "run.json").read_text())
-    tc = cfg.get("config", cfg)
+    tc = read_run_json(run)["config"]
     data = Path(tc["data"])
     data = data if data.is_absolute() else ROOT / data
     with h5py.File(data, "r") as f:

@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.adaptive import ESTIMATORS
+
 ROOT = Path(__file__).resolve().parent.parent
 CELL_OPTIONS = {"max_order": 3, "gain_range": [0.07, 20.0], "sign": "mixed", "feedthrough": 1 / 6}
 DATA = dict(topology="independent", grid=8, family="random", runs=512, plants=16, steps=50, policy="setpoint",
@@ -140,7 +142,7 @@ def main(argv=None) -> int:
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--init-noise", type=float, default=1.0,
                    help="the sampler's initial-noise scale (0: deterministic DDIM from the prior's mean)")
-    p.add_argument("--estimator", choices=("arx22", "exact"), default="arx22",
+    p.add_argument("--estimator", choices=ESTIMATORS, default="arx22",
                    help="the controller's gain estimator: GainEstimator() (ARX(2, 2)) or exact_estimator(3) "
                         "(ARX(3, 4), exact for the family's order <= 3 with feedthrough)")
     p.add_argument("--governor", action="store_true")
@@ -166,7 +168,7 @@ def main(argv=None) -> int:
     from diffusion import DiffusionController
     from diffusion.run import cached_run_options, clear_run
     from diffusion.train import TrainConfig, train
-    from eval.adaptive import GainEstimator, NormalisedController, ProbeController, RLSController, exact_estimator
+    from eval.adaptive import NormalisedController, ProbeController, RLSController, make_estimator
     from eval.baselines import BangBangController, OracleController, ZeroController
     from eval.closedloop import ClosedLoopConfig, heldout_plants
     from eval.compare import compare
@@ -239,7 +241,7 @@ def main(argv=None) -> int:
         if args.norm == "none":
             ctl = ProbeController(inner, amplitude=args.probe_amplitude, steps=args.probe_steps, name="ddpm")
         else:
-            est = exact_estimator(CELL_OPTIONS["max_order"]) if args.estimator == "exact" else GainEstimator()
+            est = make_estimator(args.estimator, CELL_OPTIONS["max_order"])
             ctl = NormalisedController(inner, est, probe_steps=args.probe_steps,
                                        amplitude=args.probe_amplitude, name="ddpm")
         ddpm.append(compare({"ddpm": ctl, "oracle": OracleController()}, plants, cfg, progress=log))

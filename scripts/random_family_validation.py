@@ -27,8 +27,7 @@ import torch
 
 torch.set_num_threads(1)
 from diffusion import DiffusionController
-from eval.adaptive import (NormalisedController, GainEstimator, FixedGain, RLSController, ProbeController,
-                           exact_estimator)
+from eval.adaptive import NormalisedController, FixedGain, RLSController, ProbeController, make_estimator
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import heldout_plants, ClosedLoopConfig
 from eval.compare import compare
@@ -64,7 +63,7 @@ for sp in specs:
     if unit == "none":
         ctls[name] = ProbeController(inner, amplitude=amp)
     else:
-        est = FixedGain(G) if unit == "true" else (exact_estimator(3) if unit == "est3" else GainEstimator())
+        est = FixedGain(G) if unit == "true" else make_estimator({"est": "arx22", "est3": "exact"}[unit])
         lim = float(gov) if float(gov) not in (0.0, 1.0) else None
         if lim: inner.governor = False
         ctls[name] = NormalisedController(inner, est, probe_steps=int(probe), step_limit=lim, amplitude=amp)
