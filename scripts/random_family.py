@@ -93,42 +93,48 @@ def cell_gains(f) -> np.ndarray:
     return np.stack(gains)[f["run_plant"][...]].reshape(-1, N, N)
 
 
-def write_normalised(src: Path, dst: Path, norm: str, history: int) -> dict:
-    """A dataset of normalised windows (``eval.adaptive.normalised_windows``) for ``diffusion.train``."""
+def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int) -> dict:
+    """A dataset of normalised windows (``eval.adaptive.normalised_windows``) for ``diffusion.train``: the runs of
+    every file in ``srcs``, in order (all with the same steps per run)."""
     import h5py
 
     from datagen.outputs import atomic_path
     from eval.adaptive import GainEstimator, normalised_windows
 
-    with h5py.File(src, "r") as f:
-        S, A, attrs = f["states"][...], f["actions"][...], dict(f.attrs)
-        gain = cell_gains(f)
-    if norm == "true":
-        s, a = normalised_windows(S, A, history, gain=gain)
-    else:
-        s, a = normalised_windows(S, A, history, estimator=GainEstimator())
-    w = np.stack([s[:, :-2], a[:, :-1], s[:, 1:-1], a[:, 1:], s[:, 2:]], axis=2)
+    S_all, A_all, W_all, ratio = [], [], [], []
+    for src in srcs:
+        with h5py.File(src, "r") as f:
+            S, A = f["states"][...], f["actions"][...]
+            attrs = dict(f.attrs) if not S_all else attrs
+            gain = cell_gains(f)
+        if norm == "true":
+            s, a = normalised_windows(S, A, history, gain=gain)
+        else:
+            s, a = normalised_windows(S, A, history, estimator=GainEstimator())
+        w = np.stack([s[:, :-2], a[:, :-1], s[:, 1:-1], a[:, 1:], s[:, 2:]], axis=2)
+        S_all.append(s), A_all.append(a), W_all.append(w.reshape((-1,) + w.shape[2:]))
+        # how far the estimator's units are from the true gains on the training runs (the train/test gap of "true")
+        est, r = GainEstimator(), []
+        for t in range(1, A.shape[1]):
+            est.update(S[:, t - 1], A[:, t - 1], S[:, t])
+            r.append(est.gain() / gain)
+        ratio.append(np.stack(r, axis=1))  # (R, T-1, N, N), estimate / truth after step t = 1 ...
     tmp = atomic_path(dst)
     with h5py.File(tmp, "w") as f:
         f.attrs.update(attrs)
-        f.attrs["T"] = a.shape[1]
-        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": src.name})
-        f.create_dataset("states", data=s)
-        f.create_dataset("actions", data=a)
-        f.create_dataset("windows", data=w.reshape((-1,) + w.shape[2:]))
+        f.attrs["T"] = A_all[0].shape[1]
+        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": [s.name for s in srcs]}
+                                           if len(srcs) > 1 else {"norm": norm, "history": history,
+                                                                  "source": srcs[0].name})
+        f.create_dataset("states", data=np.concatenate(S_all))
+        f.create_dataset("actions", data=np.concatenate(A_all))
+        f.create_dataset("windows", data=np.concatenate(W_all))
     os.replace(tmp, dst)
-    # how far the estimator's units are from the true gains on the training runs (the train/test gap of "true")
-    from eval.adaptive import GainEstimator as _G
-
-    est, ratio = _G(), []
-    for t in range(1, A.shape[1]):
-        est.update(S[:, t - 1], A[:, t - 1], S[:, t])
-        ratio.append(est.gain() / gain)
-    ratio = np.stack(ratio, axis=1)  # (R, T-1, N, N), estimate / truth after step t = 1 ...
+    ratio = np.concatenate(ratio)
     return {"estimate_over_true_gain_on_training_runs": {
         f"t={t}": {"sign_right": float(np.mean(ratio[:, t - 1] > 0)),
                    "within_1.5x": float(np.mean((ratio[:, t - 1] > 1 / 1.5) & (ratio[:, t - 1] < 1.5)))}
-        for t in (2, 3, 5, 10, 20, 49)}}
+        for t in (2, 3, 5, 10, 20, 49) if t <= ratio.shape[1]}}
 
 
 def main(argv=None) -> int:
@@ -154,6 +160,9 @@ def main(argv=None) -> int:
                    help="what the UNet predicts (train --prediction)")
     p.add_argument("--history", type=int, default=2, help="history steps of the model (train --history)")
     p.add_argument("--preset", default="tiny", help="network preset (train --preset; cell: the per-cell denoiser)")
+    p.add_argument("--mix-constant", type=int, default=0, metavar="RUNS",
+                   help="add RUNS runs of the constant scenario (setpoint steps held, on 16 other training plants, "
+                        "generate seed 1) to the varying-scenario training data")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
@@ -180,7 +189,7 @@ def main(argv=None) -> int:
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
                 "init_noise": args.init_noise, "probe_amplitude": args.probe_amplitude, "estimator": args.estimator,
                 "split": args.split, "distill": args.distill, "prediction": args.prediction,
-                "preset": args.preset}
+                "preset": args.preset} | ({"mix_constant": args.mix_constant} if args.mix_constant else {})
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -189,11 +198,20 @@ def main(argv=None) -> int:
     data = work / "train.h5"
     if not data.exists():
         generate(GenerateConfig(out=str(data), seed=0, overwrite=True, single_file=True, **DATA))
+    sources = [data]
+    if args.mix_constant:
+        sources.append(work / f"train_constant{args.mix_constant}.h5")
+        if not sources[-1].exists():
+            generate(GenerateConfig(out=str(sources[-1]), seed=1, overwrite=True, single_file=True,
+                                    **(DATA | {"scenario": "constant", "runs": args.mix_constant})))
+    mix = f"_mixc{args.mix_constant}" if args.mix_constant else ""
     estimator_check = None
     if args.norm != "none":
-        train_data = work / f"train_{args.norm}_h{TRAIN['history']}.h5"
-        estimator_check = write_normalised(data, train_data, args.norm, TRAIN["history"]) if not train_data.exists() \
-            else None
+        train_data = work / f"train_{args.norm}_h{TRAIN['history']}{mix}.h5"
+        estimator_check = write_normalised(sources, train_data, args.norm, TRAIN["history"]) \
+            if not train_data.exists() else None
+    elif args.mix_constant:
+        raise SystemExit("--mix-constant needs --norm true or estimator (the raw file is one dataset)")
     else:
         train_data = data
     log(f"data {train_data}")
@@ -202,6 +220,7 @@ def main(argv=None) -> int:
         pred = "" if args.prediction == "epsilon" else f"_{args.prediction}"  # epsilon runs keep their names
         pred += "" if args.preset == "tiny" else f"_{args.preset}"
         pred += "" if args.history == 2 else f"_h{args.history}"
+        pred += mix
         out = work / f"ddpm_{args.norm}_steps{args.steps}{pred}_seed{s}"
         todo = cached_run_options(out)  # None: trained; a killed training (run.json "complete": false) resumes
         if todo is not None:
@@ -267,7 +286,9 @@ def main(argv=None) -> int:
         short.append(f"only {len(args.seeds)} training seed(s) (protocol: >= 3), for the CPU budget")
     result = {
         "section": "random_family",
-        "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()},
+        "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()}
+                    | ({"mix_constant": {"runs": args.mix_constant, "scenario": "constant", "plants": DATA["plants"],
+                                         "seed": 1}} if args.mix_constant else {}),
                     "train": dict(TRAIN, steps=args.steps, prediction=args.prediction, preset=args.preset), "seeds": args.seeds,
                     "normalisation": {"norm": args.norm,
                                       "estimator": ("eval.adaptive.exact_estimator(3)" if args.estimator == "exact"

@@ -438,3 +438,30 @@ def test_sign_estimator_is_scale_invariant_and_checks_its_arguments():
         SignEstimator(lam=0)
     with pytest.raises(RuntimeError):
         SignEstimator().sign()
+
+
+def test_normalised_training_file_of_two_sources_is_their_runs_in_order(tmp_path):
+    """scripts/random_family.py --mix-constant: the training file holds each source's normalised runs, in order."""
+    import importlib.util
+
+    import h5py
+
+    from datagen.generate import GenerateConfig, generate
+
+    spec = importlib.util.spec_from_file_location("_rf", ROOT / "scripts" / "random_family.py")
+    rf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rf)
+    srcs = []
+    for seed, scenario in ((0, "varying"), (1, "constant")):
+        srcs.append(tmp_path / f"{scenario}.h5")
+        generate(GenerateConfig(out=str(srcs[-1]), seed=seed, single_file=True,
+                                **(rf.DATA | {"grid": 4, "runs": 3, "plants": 2, "steps": 12, "scenario": scenario})))
+    one = [tmp_path / "a.h5", tmp_path / "b.h5"]
+    for src, dst in zip(srcs, one):
+        rf.write_normalised([src], dst, "true", 2)
+    rf.write_normalised(srcs, tmp_path / "mix.h5", "true", 2)
+    with h5py.File(tmp_path / "mix.h5") as m, h5py.File(one[0]) as a, h5py.File(one[1]) as b:
+        for key in ("states", "actions", "windows"):
+            assert np.array_equal(m[key][...], np.concatenate([a[key][...], b[key][...]]))
+        assert m["windows"].shape[0] == 2 * a["windows"].shape[0] > 0
+        assert json.loads(m.attrs["normalised"])["source"] == ["varying.h5", "constant.h5"]
