@@ -29,6 +29,10 @@ ARX(2, 2) before: exact for cells of order <= 3 with feedthrough) in place of ``
 which misses the DC gain of some order-3 and feedthrough cells). Still plant-blind: the order bound is the
 family's declared ``--max-order``, like its gain range.
 
+``--mix-constant RUNS``: the training data also holds RUNS runs of the ``constant`` scenario (each a setpoint step
+from rest, then held), on 16 other training plants (generate seed 1), normalised like the rest. The ``varying``
+data moves its setpoints smoothly and holds none, so this is the data coverage of ``constant``'s opening step.
+
 ``--split validation`` (plant seed 1, episode seed 1) is where variants are compared; ``--split test``
 (plant seed 2, episode seed 2) is what the README reports (issue 11's protocol). PID gains are tuned on
 training plants (``eval.tuning.tune``, training-plant seed 1); PID and bang-bang read the sign (and PID the
