@@ -30,7 +30,7 @@ which misses the DC gain of some order-3 and feedthrough cells). Still plant-bli
 family's declared ``--max-order``, like its gain range.
 
 ``--mix-constant RUNS``: the training data also holds RUNS runs of the ``constant`` scenario (each a setpoint step
-from rest, then held), on 16 other training plants (generate seed 1), normalised like the rest. The ``varying``
+from the run's initial state, then held), on 16 other training plants (generate seed 1), normalised like the rest. The ``varying``
 data moves its setpoints smoothly and holds none, so this is the data coverage of ``constant``'s opening step.
 
 ``--split validation`` (plant seed 1, episode seed 1) is where variants are compared; ``--split test``
