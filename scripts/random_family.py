@@ -105,11 +105,12 @@ def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int) -> di
     from datagen.outputs import atomic_path
     from eval.adaptive import GainEstimator, normalised_windows
 
+    with h5py.File(srcs[0], "r") as f:
+        attrs = dict(f.attrs)
     S_all, A_all, W_all, ratio = [], [], [], []
     for src in srcs:
         with h5py.File(src, "r") as f:
             S, A = f["states"][...], f["actions"][...]
-            attrs = dict(f.attrs) if not S_all else attrs
             gain = cell_gains(f)
         if norm == "true":
             s, a = normalised_windows(S, A, history, gain=gain)
@@ -127,9 +128,8 @@ def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int) -> di
     with h5py.File(tmp, "w") as f:
         f.attrs.update(attrs)
         f.attrs["T"] = A_all[0].shape[1]
-        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": [s.name for s in srcs]}
-                                           if len(srcs) > 1 else {"norm": norm, "history": history,
-                                                                  "source": srcs[0].name})
+        source = srcs[0].name if len(srcs) == 1 else [s.name for s in srcs]
+        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": source})
         f.create_dataset("states", data=np.concatenate(S_all))
         f.create_dataset("actions", data=np.concatenate(A_all))
         f.create_dataset("windows", data=np.concatenate(W_all))
@@ -171,6 +171,10 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
     args = p.parse_args(argv)
+    if args.mix_constant and args.norm == "none":
+        p.error("--mix-constant needs --norm true or estimator (the raw file is one dataset)")
+    # the extra runs' generate options, also recorded in the result's setting
+    mix_data = {"runs": args.mix_constant, "scenario": "constant", "plants": DATA["plants"], "seed": 1}
 
     import torch
 
@@ -206,16 +210,13 @@ def main(argv=None) -> int:
     if args.mix_constant:
         sources.append(work / f"train_constant{args.mix_constant}.h5")
         if not sources[-1].exists():
-            generate(GenerateConfig(out=str(sources[-1]), seed=1, overwrite=True, single_file=True,
-                                    **(DATA | {"scenario": "constant", "runs": args.mix_constant})))
+            generate(GenerateConfig(out=str(sources[-1]), overwrite=True, single_file=True, **(DATA | mix_data)))
     mix = f"_mixc{args.mix_constant}" if args.mix_constant else ""
     estimator_check = None
     if args.norm != "none":
         train_data = work / f"train_{args.norm}_h{TRAIN['history']}{mix}.h5"
         estimator_check = write_normalised(sources, train_data, args.norm, TRAIN["history"]) \
             if not train_data.exists() else None
-    elif args.mix_constant:
-        raise SystemExit("--mix-constant needs --norm true or estimator (the raw file is one dataset)")
     else:
         train_data = data
     log(f"data {train_data}")
@@ -291,8 +292,7 @@ def main(argv=None) -> int:
     result = {
         "section": "random_family",
         "setting": {"data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in DATA.items()}
-                    | ({"mix_constant": {"runs": args.mix_constant, "scenario": "constant", "plants": DATA["plants"],
-                                         "seed": 1}} if args.mix_constant else {}),
+                    | ({"mix_constant": mix_data} if args.mix_constant else {}),
                     "train": dict(TRAIN, steps=args.steps, prediction=args.prediction, preset=args.preset), "seeds": args.seeds,
                     "normalisation": {"norm": args.norm,
                                       "estimator": ("eval.adaptive.exact_estimator(3)" if args.estimator == "exact"
