@@ -376,7 +376,7 @@ class NormalisedController:
         return self.inner.act(f(s_prev), np.asarray(a_prev, np.float32), s_n, sp_n)
 
 
-def normalised_windows(states, actions, history: int, estimator=None, gain=None):
+def normalised_windows(states, actions, history: int, estimator=None, gain=None, first: int | None = None):
     """Training runs in the units ``NormalisedController`` feeds its inner model: one short run per window.
 
     Parameters
@@ -390,11 +390,16 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None)
         the window at step t is divided by its estimate after step t.
     gain : (R, N, N) array, optional
         Known gains instead of an estimator (informed; one unit per run and cell).
+    first : int, optional
+        Step of the first window, 1 … 1+H (default 1+H: every channel comes from the run). Below 1+H the
+        windows of the opening are included too, their history before the run's start filled as the
+        controller fills it (``DiffusionController.window``): ``s_0`` and a zero action. That is the window
+        the model is fed at those steps in closed loop, and the opening is where the estimate is least sure.
 
     Returns
     -------
-    states (R', H+3, N, N), actions (R', H+2, N, N) float32: R' = R (T - 1 - H) short runs, each holding
-    ``s_{t-1-H} … s_{t+1}`` and ``a_{t-1-H} … a_t`` of one window at step t = 1+H … T-1, states divided by
+    states (R', H+3, N, N), actions (R', H+2, N, N) float32: R' = R (T - first) short runs, each holding
+    ``s_{t-1-H} … s_{t+1}`` and ``a_{t-1-H} … a_t`` of one window at step t = first … T-1, states divided by
     that window's unit; a dataset of them has exactly one window per run (``diffusion.data``).
     """
     S = np.asarray(states, np.float64)
@@ -403,6 +408,9 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None)
     T, H = T1 - 1, int(history)
     if (estimator is None) == (gain is None):
         raise ValueError("give exactly one of estimator and gain")
+    first = 1 + H if first is None else int(first)
+    if not 1 <= first <= 1 + H:
+        raise ValueError(f"first window step must be in 1 … {1 + H}, got {first}")
     if gain is not None:
         units = np.broadcast_to(np.asarray(gain, np.float64)[:, None], S.shape)
     else:
@@ -411,10 +419,15 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None)
         for t in range(1, T):
             estimator.update(S[:, t - 1], A[:, t - 1], S[:, t])
             units[:, t] = estimator.gain()
-    ts = np.arange(1 + H, T)
+    # the run with the controller's history before its start: s_0 repeated, zero actions (pad = 1 + H - first)
+    pad = 1 + H - first
+    S = np.concatenate([np.repeat(S[:, :1], pad, axis=1), S], axis=1)
+    A = np.concatenate([np.zeros((R, pad) + A.shape[2:]), A], axis=1)
+    ts = np.arange(first, T)
     out_s = np.empty((R, len(ts), H + 3) + S.shape[2:], np.float32)
     out_a = np.empty((R, len(ts), H + 2) + S.shape[2:], np.float32)
     for j, t in enumerate(ts):
-        out_s[:, j] = S[:, t - 1 - H:t + 2] / units[:, t][:, None]
-        out_a[:, j] = A[:, t - 1 - H:t + 1]
+        i = t + pad  # step t's index in the padded run
+        out_s[:, j] = S[:, i - 1 - H:i + 2] / units[:, t][:, None]
+        out_a[:, j] = A[:, i - 1 - H:i + 1]
     return out_s.reshape((-1,) + out_s.shape[2:]), out_a.reshape((-1,) + out_a.shape[2:])

@@ -16,7 +16,7 @@ prior's mean).
 
 ``--norm`` (issue 18's per-cell normalisation, ``eval.adaptive``):
 
-- ``estimator`` (default): the model is trained on windows normalised by ``GainEstimator`` run along each
+- ``estimator`` (default): the model is trained on windows normalised by the controller's estimator (``--estimator``) run along each
   training run (``normalised_windows``: states divided by the running estimate of the cell's signed DC gain,
   one short run per window), and controls through ``NormalisedController`` (the same estimator, from the
   cell's own ``(a_{t-1}, s_{t-1}, s_t)``; ``--probe-steps`` probe calls of +0.5 first). No plant knowledge.
@@ -28,6 +28,10 @@ prior's mean).
 ARX(2, 2) before: exact for cells of order <= 3 with feedthrough) in place of ``GainEstimator()`` (ARX(2, 2),
 which misses the DC gain of some order-3 and feedthrough cells). Still plant-blind: the order bound is the
 family's declared ``--max-order``, like its gain range.
+
+``--opening``: the training windows start at step 1, not 1 + history (``normalised_windows(first=1)``): the
+opening steps' windows, whose history before the run's start the controller fills with ``s_0`` and zero actions,
+are in the training data too. Without it the model never sees the windows it is fed for its first calls.
 
 ``--mix-constant RUNS``: the training data also holds RUNS runs of the ``constant`` scenario (each a setpoint step
 from the run's initial state, then held), on 16 other training plants (generate seed 1), normalised like the rest. The ``varying``
@@ -97,13 +101,18 @@ def cell_gains(f) -> np.ndarray:
     return np.stack(gains)[f["run_plant"][...]].reshape(-1, N, N)
 
 
-def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int) -> dict:
+def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int, estimator: str = "arx22",
+                     first: int | None = None) -> dict:
     """A dataset of normalised windows (``eval.adaptive.normalised_windows``) for ``diffusion.train``: the runs of
-    every file in ``srcs``, in order (all with the same steps per run)."""
+    every file in ``srcs``, in order (all with the same steps per run). ``estimator`` names the controller's
+    estimator (``make_estimator``): the units of ``norm="estimator"``, and the one checked against the true gains;
+    ``first`` is ``normalised_windows``' first window step (None: 1 + history)."""
     import h5py
 
     from datagen.outputs import atomic_path
-    from eval.adaptive import GainEstimator, normalised_windows
+    from eval.adaptive import make_estimator, normalised_windows
+
+    make = lambda: make_estimator(estimator, CELL_OPTIONS["max_order"])  # noqa: E731
 
     with h5py.File(srcs[0], "r") as f:
         attrs = dict(f.attrs)
@@ -113,13 +122,13 @@ def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int) -> di
             S, A = f["states"][...], f["actions"][...]
             gain = cell_gains(f)
         if norm == "true":
-            s, a = normalised_windows(S, A, history, gain=gain)
+            s, a = normalised_windows(S, A, history, gain=gain, first=first)
         else:
-            s, a = normalised_windows(S, A, history, estimator=GainEstimator())
+            s, a = normalised_windows(S, A, history, estimator=make(), first=first)
         w = np.stack([s[:, :-2], a[:, :-1], s[:, 1:-1], a[:, 1:], s[:, 2:]], axis=2)
         S_all.append(s), A_all.append(a), W_all.append(w.reshape((-1,) + w.shape[2:]))
         # how far the estimator's units are from the true gains on the training runs (the train/test gap of "true")
-        est, r = GainEstimator(), []
+        est, r = make(), []
         for t in range(1, A.shape[1]):
             est.update(S[:, t - 1], A[:, t - 1], S[:, t])
             r.append(est.gain() / gain)
@@ -129,7 +138,9 @@ def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int) -> di
         f.attrs.update(attrs)
         f.attrs["T"] = A_all[0].shape[1]
         source = srcs[0].name if len(srcs) == 1 else [s.name for s in srcs]
-        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": source})
+        f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": source}
+                                           | ({"estimator": estimator} if norm == "estimator" else {})
+                                           | ({"first": first} if first is not None else {}))
         f.create_dataset("states", data=np.concatenate(S_all))
         f.create_dataset("actions", data=np.concatenate(A_all))
         f.create_dataset("windows", data=np.concatenate(W_all))
@@ -167,12 +178,17 @@ def main(argv=None) -> int:
     p.add_argument("--mix-constant", type=int, default=0, metavar="RUNS",
                    help="add RUNS runs of the constant scenario (setpoint steps held, on 16 other training plants, "
                         "generate seed 1) to the varying-scenario training data")
+    p.add_argument("--opening", action="store_true",
+                   help="train on the opening steps' windows too (from step 1, history before the start as the "
+                        "controller fills it)")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
     args = p.parse_args(argv)
     if args.mix_constant and args.norm == "none":
         p.error("--mix-constant needs --norm true or estimator (the raw file is one dataset)")
+    if args.opening and args.norm == "none":
+        p.error("--opening needs --norm true or estimator (the raw file's windows are diffusion.data's)")
     # the extra runs' generate options, also recorded in the result's setting
     mix_data = {"runs": args.mix_constant, "scenario": "constant", "plants": DATA["plants"], "seed": 1}
 
@@ -197,7 +213,8 @@ def main(argv=None) -> int:
                 "probe_steps": args.probe_steps, "samples": args.samples, "governor": args.governor,
                 "init_noise": args.init_noise, "probe_amplitude": args.probe_amplitude, "estimator": args.estimator,
                 "split": args.split, "distill": args.distill, "prediction": args.prediction,
-                "preset": args.preset} | ({"mix_constant": args.mix_constant} if args.mix_constant else {})
+                "preset": args.preset} | ({"mix_constant": args.mix_constant} if args.mix_constant else {}) | (
+                   {"opening": True} if args.opening else {})
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -211,11 +228,15 @@ def main(argv=None) -> int:
         sources.append(work / f"train_constant{args.mix_constant}.h5")
         if not sources[-1].exists():
             generate(GenerateConfig(out=str(sources[-1]), overwrite=True, single_file=True, **(DATA | mix_data)))
+    # what the training file and the models are named after, beyond norm and history (empty: the earlier recipes)
     mix = f"_mixc{args.mix_constant}" if args.mix_constant else ""
+    mix += "_exact" if args.norm == "estimator" and args.estimator == "exact" else ""
+    mix += "_open" if args.opening else ""
     estimator_check = None
     if args.norm != "none":
         train_data = work / f"train_{args.norm}_h{TRAIN['history']}{mix}.h5"
-        estimator_check = write_normalised(sources, train_data, args.norm, TRAIN["history"]) \
+        estimator_check = write_normalised(sources, train_data, args.norm, TRAIN["history"], args.estimator,
+                                           first=1 if args.opening else None) \
             if not train_data.exists() else None
     else:
         train_data = data
@@ -300,6 +321,7 @@ def main(argv=None) -> int:
                                       "controller": ("eval.adaptive.NormalisedController" if args.norm != "none"
                                                      else "eval.adaptive.ProbeController"),
                                       "training_windows": ("eval.adaptive.normalised_windows"
+                                                           + ("(first=1)" if args.opening else "")
                                                            if args.norm != "none" else "raw")},
                     "controller": ({"sampler": "ddim", "steps": 10, "samples": args.samples,
                                     "init_noise": args.init_noise} if not args.distill else

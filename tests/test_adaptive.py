@@ -273,6 +273,47 @@ def test_training_windows_are_the_windows_the_controller_feeds_its_model():
             np.testing.assert_allclose(pa, w_a[:, H + 1 - k], atol=1e-7)
 
 
+def test_opening_windows_are_the_windows_the_controller_feeds_its_model_at_its_first_calls(tmp_path):
+    """``normalised_windows(first=1)``: the opening steps' windows (history before the run's start) equal the
+    window ``DiffusionController.window`` builds inside ``NormalisedController`` at those calls, padding included,
+    and the later windows are those of the default ``first``."""
+    from diffusion import DiffusionController
+    from diffusion.data import channel_names
+    from eval.adaptive import NormalisedController, exact_estimator, normalised_windows
+
+    H, T, B = 4, 9, 3
+    s, a, _ = _stream(steps=T, B=B, seed=7)
+    S, A = s.transpose(1, 0, 2, 3), a.transpose(1, 0, 2, 3)
+    ws, wa = normalised_windows(S, A, H, estimator=exact_estimator(3), first=1)
+    late_s, late_a = normalised_windows(S, A, H, estimator=exact_estimator(3))
+    per_run = T - 1
+    assert ws.shape == (B * per_run, H + 3, 8, 8) and late_s.shape == (B * (T - 1 - H), H + 3, 8, 8)
+    w_s, w_a = ws.reshape(B, per_run, H + 3, 8, 8), wa.reshape(B, per_run, H + 2, 8, 8)
+    np.testing.assert_array_equal(w_s[:, H:], late_s.reshape(B, T - 1 - H, H + 3, 8, 8))
+    np.testing.assert_array_equal(w_a[:, H:], late_a.reshape(B, T - 1 - H, H + 2, 8, 8))
+
+    class Recording(DiffusionController):
+        def act(self, s_prev, a_prev, s_, sp):
+            self.seen.append(self.window(s_prev, a_prev, s_, sp))
+            return np.zeros_like(s_)
+
+    inner = Recording.from_pretrained(_random_ddpm_run(tmp_path / "h4", history=H), steps=2, seed=0)
+    inner.seen = []
+    ctl = NormalisedController(inner, exact_estimator(3), probe_steps=1)
+    ctl.reset(B)
+    for t in range(1, T):
+        ctl.act(s[t - 1], a[t - 1], s[t], s[t + 1])  # setpoint = the hindsight target s_{t+1}
+    names = channel_names(H)
+    for t in range(2, T):  # call t (the first call is the probe's): window j = t - 1
+        win, j = inner.seen[t - 2], t - 1
+        want = {"s_prev": w_s[:, j, H], "s": w_s[:, j, H + 1], "s_next": w_s[:, j, H + 2], "a_prev": w_a[:, j, H]}
+        for k in range(2, H + 2):
+            want[f"s_prev{k}"], want[f"a_prev{k}"] = w_s[:, j, H + 1 - k], w_a[:, j, H + 1 - k]
+        for c, v in want.items():
+            np.testing.assert_allclose(win[:, names.index(c)], v, rtol=1e-5, atol=1e-6, err_msg=f"t={t} {c}")
+    assert not w_a[:, 0, :H].any() and (w_s[:, 0, :H + 1] == w_s[:, 0, H:H + 1]).all()  # padding at t = 1
+
+
 def test_render_random_family_validation_reads_the_committed_json():
     from eval.random_family import render_random_family_validation
 
