@@ -68,7 +68,7 @@ def render_random_family(data: dict) -> str:
                f"{prot['training_seeds']} DDPM training seeds; per-cell normalisation: "
                + {"none": "none (raw windows, probe).",
                   "true": f"training windows in true-DC-gain units, control through {est} (plant-blind).",
-                  "estimator": "GainEstimator units in training and control (plant-blind)."}.get(norm, norm + "."))
+                  "estimator": f"{est} units in training and control (plant-blind)."}.get(norm, norm + "."))
     short = [s for s in prot.get("not_met", []) if "plants x" in s or "training seed" in s]
     if short:
         setting += " Below the protocol: " + "; ".join(short) + "."
