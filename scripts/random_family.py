@@ -16,10 +16,11 @@ prior's mean).
 
 ``--norm`` (issue 18's per-cell normalisation, ``eval.adaptive``):
 
-- ``estimator`` (default): the model is trained on windows normalised by the controller's estimator (``--estimator``) run along each
-  training run (``normalised_windows``: states divided by the running estimate of the cell's signed DC gain,
-  one short run per window), and controls through ``NormalisedController`` (the same estimator, from the
-  cell's own ``(a_{t-1}, s_{t-1}, s_t)``; ``--probe-steps`` probe calls of +0.5 first). No plant knowledge.
+- ``estimator`` (default): the model is trained on windows normalised by the controller's estimator
+  (``--estimator``) run along each training run (``normalised_windows``: states divided by the running estimate
+  of the cell's signed DC gain, one short run per window), and controls through ``NormalisedController`` (the
+  same estimator, from the cell's own ``(a_{t-1}, s_{t-1}, s_t)``; ``--probe-steps`` probe calls of +0.5 first).
+  No plant knowledge.
 - ``true``: trained on windows divided by the true DC gains; controlled with the *estimator* (so still
   plant-blind at test time; the train/test mismatch is what this variant measures).
 - ``none``: raw windows, the episode-start probe (``ProbeController``): the earlier recipe.

@@ -506,3 +506,19 @@ def test_normalised_training_file_of_two_sources_is_their_runs_in_order(tmp_path
             assert np.array_equal(m[key][...], np.concatenate([a[key][...], b[key][...]]))
         assert m["windows"].shape[0] == 2 * a["windows"].shape[0] > 0
         assert json.loads(m.attrs["normalised"])["source"] == ["varying.h5", "constant.h5"]
+
+
+def test_random_family_refuses_options_raw_windows_cannot_take_before_any_work(tmp_path, capsys):
+    """scripts/random_family.py: --opening or --mix-constant with --norm none is exit 2 and one line, no work folder."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_rf", ROOT / "scripts" / "random_family.py")
+    rf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rf)
+    for flag in (["--opening"], ["--mix-constant", "8"]):
+        with pytest.raises(SystemExit) as e:
+            rf.main(["--norm", "none", *flag, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o.json")])
+        assert e.value.code == 2
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert flag[0] in last and "--norm" in last
+        assert not (tmp_path / "w").exists() and not (tmp_path / "o.json").exists()
