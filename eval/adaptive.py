@@ -421,8 +421,9 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None,
             units[:, t] = estimator.gain()
     # the run with the controller's history before its start: s_0 repeated, zero actions (pad = 1 + H - first)
     pad = 1 + H - first
-    S = np.concatenate([np.repeat(S[:, :1], pad, axis=1), S], axis=1)
-    A = np.concatenate([np.zeros((R, pad) + A.shape[2:]), A], axis=1)
+    if pad:
+        S = np.concatenate([np.repeat(S[:, :1], pad, axis=1), S], axis=1)
+        A = np.concatenate([np.zeros((R, pad) + A.shape[2:]), A], axis=1)
     ts = np.arange(first, T)
     out_s = np.empty((R, len(ts), H + 3) + S.shape[2:], np.float32)
     out_a = np.empty((R, len(ts), H + 2) + S.shape[2:], np.float32)

@@ -230,12 +230,12 @@ def main(argv=None) -> int:
         if not sources[-1].exists():
             generate(GenerateConfig(out=str(sources[-1]), overwrite=True, single_file=True, **(DATA | mix_data)))
     # what the training file and the models are named after, beyond norm and history (empty: the earlier recipes)
-    mix = f"_mixc{args.mix_constant}" if args.mix_constant else ""
-    mix += "_exact" if args.norm == "estimator" and args.estimator == "exact" else ""
-    mix += "_open" if args.opening else ""
+    data_variant = f"_mixc{args.mix_constant}" if args.mix_constant else ""
+    data_variant += "_exact" if args.norm == "estimator" and args.estimator == "exact" else ""
+    data_variant += "_open" if args.opening else ""
     estimator_check = None
     if args.norm != "none":
-        train_data = work / f"train_{args.norm}_h{TRAIN['history']}{mix}.h5"
+        train_data = work / f"train_{args.norm}_h{TRAIN['history']}{data_variant}.h5"
         estimator_check = write_normalised(sources, train_data, args.norm, TRAIN["history"], args.estimator,
                                            first=1 if args.opening else None) \
             if not train_data.exists() else None
@@ -247,7 +247,7 @@ def main(argv=None) -> int:
         pred = "" if args.prediction == "epsilon" else f"_{args.prediction}"  # epsilon runs keep their names
         pred += "" if args.preset == "tiny" else f"_{args.preset}"
         pred += "" if args.history == 2 else f"_h{args.history}"
-        pred += mix
+        pred += data_variant
         out = work / f"ddpm_{args.norm}_steps{args.steps}{pred}_seed{s}"
         todo = cached_run_options(out)  # None: trained; a killed training (run.json "complete": false) resumes
         if todo is not None:

@@ -481,17 +481,23 @@ def test_sign_estimator_is_scale_invariant_and_checks_its_arguments():
         SignEstimator().sign()
 
 
-def test_normalised_training_file_of_two_sources_is_their_runs_in_order(tmp_path):
-    """scripts/random_family.py --mix-constant: the training file holds each source's normalised runs, in order."""
+def _random_family_script():
+    """``scripts/random_family.py`` as a module (it is a script, not part of a package)."""
     import importlib.util
-
-    import h5py
-
-    from datagen.generate import GenerateConfig, generate
 
     spec = importlib.util.spec_from_file_location("_rf", ROOT / "scripts" / "random_family.py")
     rf = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(rf)
+    return rf
+
+
+def test_normalised_training_file_of_two_sources_is_their_runs_in_order(tmp_path):
+    """scripts/random_family.py --mix-constant: the training file holds each source's normalised runs, in order."""
+    import h5py
+
+    from datagen.generate import GenerateConfig, generate
+
+    rf = _random_family_script()
     srcs = []
     for seed, scenario in ((0, "varying"), (1, "constant")):
         srcs.append(tmp_path / f"{scenario}.h5")
@@ -510,11 +516,7 @@ def test_normalised_training_file_of_two_sources_is_their_runs_in_order(tmp_path
 
 def test_random_family_refuses_options_raw_windows_cannot_take_before_any_work(tmp_path, capsys):
     """scripts/random_family.py: --opening or --mix-constant with --norm none is exit 2 and one line, no work folder."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("_rf", ROOT / "scripts" / "random_family.py")
-    rf = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rf)
+    rf = _random_family_script()
     for flag in (["--opening"], ["--mix-constant", "8"]):
         with pytest.raises(SystemExit) as e:
             rf.main(["--norm", "none", *flag, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o.json")])
