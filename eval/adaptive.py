@@ -19,6 +19,8 @@ from the eq. 4 variables ``(a_{t-1}, s_{t-1}, s_t, sp_{t+1})`` the controller is
   cell of any sign and size looks like a DC gain of about +1 and a reach of about 1. The first ``probe_steps``
   calls apply ``+amplitude`` (the episode-start probe) while the estimator learns. Training windows are
   normalised by the same estimator run on the training runs (``normalised_windows``), so train and test match.
+- ``saturated_windows``: relabelled copies of training windows whose target is beyond one step's reach, labelled
+  with the saturated action (the clipped one-step inverse there), from each cell's ``one_step_response``.
 - ``RLSController``: a model-free adaptive one-step inverse (the classical self-tuning regulator). Per cell, a
   recursive-least-squares ARX model ``s_{t+1} = th . [s_t, s_{t-1}, a_t, a_{t-1}, 1]`` (forgetting factor
   ``lam``) is updated from each new observation; the action solves that model for ``sp_{t+1}``, clipped to
@@ -39,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["ProbeController", "RLSController", "GainEstimator", "exact_estimator", "ESTIMATORS", "make_estimator",
-           "FixedGain", "NormalisedController", "normalised_windows"]
+           "FixedGain", "NormalisedController", "normalised_windows", "one_step_response", "saturated_windows"]
 
 def _rls_init(M: int, d: int, p0: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-cell RLS state for ``d`` unknowns: ``theta`` (M, d) zeros and ``P`` (M, d, d) = ``p0 I``."""
@@ -432,3 +434,45 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None,
         out_s[:, j] = S[:, i - 1 - H:i + 2] / units[:, t][:, None]
         out_a[:, j] = A[:, i - 1 - H:i + 1]
     return out_s.reshape((-1,) + out_s.shape[2:]), out_a.reshape((-1,) + out_a.shape[2:])
+
+
+def one_step_response(cell_A, cell_B, cell_C) -> np.ndarray:
+    """(K,) per cell: how much ``s_{t+1}`` moves per unit of ``a_t`` with the past held, ``C B`` of the discrete cell
+    (``C B_d + D`` with feedthrough, whose cells carry the held input as a state: ``datagen.random_cells``).
+    ``cell_A`` is unused; it is taken so that a plant's or a dataset's three cell arrays can be passed as they are."""
+    return np.einsum("kij,kjl->kil", np.asarray(cell_C, np.float64), np.asarray(cell_B, np.float64))[:, 0, 0]
+
+
+def saturated_windows(states, actions, response, rng, share: float = 0.5, span: float = 2.0):
+    """Relabelled copies of training windows that teach the model the clipped one-step inverse (issue 18).
+
+    The data policy's windows never ask for an ``s_{t+1}`` beyond what ``|a_t| <= 1`` reaches, but a controller
+    asked for the setpoint often does (a setpoint step): there the one-step oracle saturates, and a model that
+    has only seen reachable targets answers with a moderate action (on the validation split, where the oracle
+    saturates in ``constant``, the chosen DDPM's mean ``|a|`` was 0.55-0.8, the RLS baseline's 0.99). Each copy
+    keeps a window's history and ``s_t``, takes ``a_t = ±1`` (random sign) and moves ``s_{t+1}`` to that action's
+    edge, ``s_{t+1} + response (a' - a_t)``, and beyond it by ``U(0, span)`` in the direction ``a'`` moves it.
+    For that target the clipped one-step inverse is exactly ``a'`` (tested against ``oracle_action``).
+
+    Parameters
+    ----------
+    states (R, H+3, N, N), actions (R, H+2, N, N) : short runs of one window each (``normalised_windows``).
+    response (R, N, N) : each window's cell ``one_step_response``, in the window's units (divided by its unit).
+    rng : numpy Generator; which windows are copied, the signs and the distances.
+    share : expected share of windows copied.
+    span : the largest distance beyond the edge, in the window's units (2: a unit-gain cell's reachable width).
+
+    Returns
+    -------
+    states (R', H+3, N, N), actions (R', H+2, N, N) float32: the copies, R' ~ share R.
+    """
+    S = np.asarray(states, np.float64)
+    A = np.asarray(actions, np.float64)
+    h = np.asarray(response, np.float64)
+    pick = np.flatnonzero(rng.random(S.shape[0]) < share)
+    S, A, h = S[pick].copy(), A[pick].copy(), h[pick]
+    label = rng.choice([-1.0, 1.0], size=A[:, -1].shape)
+    edge = S[:, -1] + h * (label - A[:, -1])
+    S[:, -1] = edge + np.sign(h * label) * rng.uniform(0.0, span, size=edge.shape)
+    A[:, -1] = label
+    return S.astype(np.float32), A.astype(np.float32)

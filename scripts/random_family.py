@@ -38,6 +38,12 @@ are in the training data too. Without it the model never sees the windows it is 
 from the run's initial state, then held), on 16 other training plants (generate seed 1), normalised like the rest. The ``varying``
 data moves its setpoints smoothly and holds none, so this is the data coverage of ``constant``'s opening step.
 
+``--saturate`` (``--norm true``): the training data also holds relabelled copies of about half its windows
+(``eval.adaptive.saturated_windows``) whose target ``s_{t+1}`` lies beyond what ``|a_t| <= 1`` reaches, labelled
+with the saturated action, which is the clipped one-step inverse there. The data policy never asks for an
+unreachable target, but a controller asked for a setpoint step does, and the model answered with moderate actions
+where the one-step oracle saturates.
+
 ``--split validation`` (plant seed 1, episode seed 1) is where variants are compared; ``--split test``
 (plant seed 2, episode seed 2) is what the README reports (issue 11's protocol). PID gains are tuned on
 training plants (``eval.tuning.tune``, training-plant seed 1); PID and bang-bang read the sign (and PID the
@@ -102,30 +108,48 @@ def cell_gains(f) -> np.ndarray:
     return np.stack(gains)[f["run_plant"][...]].reshape(-1, N, N)
 
 
+def cell_responses(f) -> np.ndarray:
+    """Every cell's one-step response ``C B`` (``eval.adaptive.one_step_response``) for every run of an open
+    dataset file (independent grids), (R, N, N)."""
+    from eval.adaptive import one_step_response
+
+    h = [one_step_response(*(f[f"plants/{p}/cell_{m}"][...] for m in "ABC")) for p in range(len(f["plants"]))]
+    return np.stack(h)[f["run_plant"][...]].reshape(-1, *f["states"].shape[-2:])
+
+
 def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int, estimator: str = "arx22",
-                     first: int | None = None) -> dict:
+                     first: int | None = None, saturate: bool = False) -> dict:
     """A dataset of normalised windows (``eval.adaptive.normalised_windows``) for ``diffusion.train``: the runs of
     every file in ``srcs``, in order (all with the same steps per run). ``estimator`` names the controller's
     estimator (``make_estimator``): the units of ``norm="estimator"``, and the one checked against the true gains;
-    ``first`` is ``normalised_windows``' first window step (None: 1 + history)."""
+    ``first`` is ``normalised_windows``' first window step (None: 1 + history). ``saturate`` (``norm="true"``
+    only) appends each source's ``saturated_windows`` copies after its windows (generator seed ``[0, source]``)."""
     import h5py
 
     from datagen.outputs import atomic_path
-    from eval.adaptive import make_estimator, normalised_windows
+    from eval.adaptive import make_estimator, normalised_windows, saturated_windows
+
+    if saturate and norm != "true":
+        raise ValueError("saturated windows need the true gains' units (norm='true')")
 
     make = lambda: make_estimator(estimator, CELL_OPTIONS["max_order"])  # noqa: E731
 
     with h5py.File(srcs[0], "r") as f:
         attrs = dict(f.attrs)
     S_all, A_all, W_all, ratio = [], [], [], []
-    for src in srcs:
+    for i, src in enumerate(srcs):
         with h5py.File(src, "r") as f:
             S, A = f["states"][...], f["actions"][...]
             gain = cell_gains(f)
+            response = cell_responses(f) if saturate else None
         if norm == "true":
             s, a = normalised_windows(S, A, history, gain=gain, first=first)
         else:
             s, a = normalised_windows(S, A, history, estimator=make(), first=first)
+        if saturate:  # windows are run-major: each run's cells' response, once per window of the run
+            h = np.repeat(response / gain, s.shape[0] // S.shape[0], axis=0)
+            s2, a2 = saturated_windows(s, a, h, np.random.default_rng([0, i]))
+            s, a = np.concatenate([s, s2]), np.concatenate([a, a2])
         w = np.stack([s[:, :-2], a[:, :-1], s[:, 1:-1], a[:, 1:], s[:, 2:]], axis=2)
         S_all.append(s), A_all.append(a), W_all.append(w.reshape((-1,) + w.shape[2:]))
         # how far the estimator's units are from the true gains on the training runs (the train/test gap of "true")
@@ -141,7 +165,9 @@ def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int, estim
         source = srcs[0].name if len(srcs) == 1 else [s.name for s in srcs]
         f.attrs["normalised"] = json.dumps({"norm": norm, "history": history, "source": source}
                                            | ({"estimator": estimator} if norm == "estimator" else {})
-                                           | ({"first": first} if first is not None else {}))
+                                           | ({"first": first} if first is not None else {})
+                                           | ({"saturated": "eval.adaptive.saturated_windows(share=0.5, span=2)"}
+                                              if saturate else {}))
         f.create_dataset("states", data=np.concatenate(S_all))
         f.create_dataset("actions", data=np.concatenate(A_all))
         f.create_dataset("windows", data=np.concatenate(W_all))
@@ -182,6 +208,9 @@ def main(argv=None) -> int:
     p.add_argument("--opening", action="store_true",
                    help="train on the opening steps' windows too (from step 1, history before the start as the "
                         "controller fills it)")
+    p.add_argument("--saturate", action="store_true",
+                   help="add relabelled windows whose target is beyond one step's reach, labelled with the "
+                        "saturated action (eval.adaptive.saturated_windows; needs --norm true)")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)
     p.add_argument("--recipe-note", default="", help="how the recipe was chosen (recorded in the JSON)")
@@ -190,6 +219,8 @@ def main(argv=None) -> int:
         p.error("--mix-constant needs --norm true or estimator (the raw file is one dataset)")
     if args.opening and args.norm == "none":
         p.error("--opening needs --norm true or estimator (the raw file's windows are diffusion.data's)")
+    if args.saturate and args.norm != "true":
+        p.error("--saturate needs --norm true (the relabelled targets are in the true gains' units)")
     # the extra runs' generate options, also recorded in the result's setting
     mix_data = {"runs": args.mix_constant, "scenario": "constant", "plants": DATA["plants"], "seed": 1}
 
@@ -215,7 +246,7 @@ def main(argv=None) -> int:
                 "init_noise": args.init_noise, "probe_amplitude": args.probe_amplitude, "estimator": args.estimator,
                 "split": args.split, "distill": args.distill, "prediction": args.prediction,
                 "preset": args.preset} | ({"mix_constant": args.mix_constant} if args.mix_constant else {}) | (
-                   {"opening": True} if args.opening else {})
+                   {"opening": True} if args.opening else {}) | ({"saturate": True} if args.saturate else {})
     prov = provenance(0, settings)  # taken now, at the start: the commit whose code this run imported
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -233,11 +264,12 @@ def main(argv=None) -> int:
     data_variant = f"_mixc{args.mix_constant}" if args.mix_constant else ""
     data_variant += "_exact" if args.norm == "estimator" and args.estimator == "exact" else ""
     data_variant += "_open" if args.opening else ""
+    data_variant += "_sat" if args.saturate else ""
     estimator_check = None
     if args.norm != "none":
         train_data = work / f"train_{args.norm}_h{TRAIN['history']}{data_variant}.h5"
         estimator_check = write_normalised(sources, train_data, args.norm, TRAIN["history"], args.estimator,
-                                           first=1 if args.opening else None) \
+                                           first=1 if args.opening else None, saturate=args.saturate) \
             if not train_data.exists() else None
     else:
         train_data = data
@@ -323,6 +355,7 @@ def main(argv=None) -> int:
                                                      else "eval.adaptive.ProbeController"),
                                       "training_windows": ("eval.adaptive.normalised_windows"
                                                            + ("(first=1)" if args.opening else "")
+                                                           + (" + saturated_windows" if args.saturate else "")
                                                            if args.norm != "none" else "raw")},
                     "controller": ({"sampler": "ddim", "steps": 10, "samples": args.samples,
                                     "init_noise": args.init_noise} if not args.distill else

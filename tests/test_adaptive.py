@@ -517,10 +517,79 @@ def test_normalised_training_file_of_two_sources_is_their_runs_in_order(tmp_path
 def test_random_family_refuses_options_raw_windows_cannot_take_before_any_work(tmp_path, capsys):
     """scripts/random_family.py: --opening or --mix-constant with --norm none is exit 2 and one line, no work folder."""
     rf = _random_family_script()
-    for flag in (["--opening"], ["--mix-constant", "8"]):
+    for flag in (["--opening"], ["--mix-constant", "8"], ["--saturate"]):
         with pytest.raises(SystemExit) as e:
             rf.main(["--norm", "none", *flag, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o.json")])
         assert e.value.code == 2
         last = capsys.readouterr().err.strip().splitlines()[-1]
         assert flag[0] in last and "--norm" in last
         assert not (tmp_path / "w").exists() and not (tmp_path / "o.json").exists()
+
+
+def test_saturated_windows_ask_beyond_one_step_reach_and_carry_the_clipped_oracle_action():
+    """``saturated_windows`` on real runs of mixed-sign cells with feedthrough: each copy's target, back in the
+    cell's units, is one the clipped one-step oracle (``oracle_action`` at the run's true state) answers with
+    exactly the copy's action ±1, and unclipped with |a| >= 1; everything else in the window is the original's."""
+    from datagen import make_plant
+    from datagen.policies import oracle_action
+    from datagen.random_cells import RandomCellOptions
+    from datagen.setpoints import dc_gain
+    from eval.adaptive import normalised_windows, one_step_response, saturated_windows
+
+    N, H, T, R = 4, 2, 9, 3
+    plant = make_plant("independent", N, "random", rng=7,
+                       cell_options=RandomCellOptions(feedthrough=0.5, gain_range=(0.1, 10.0)))
+    gain = np.diag(dc_gain(plant)).reshape(N, N)
+    assert np.any(gain < 0) and np.any(np.abs(plant.cell_C[:, 0, -1]) > 0)  # both signs, feedthrough present
+    rng = np.random.default_rng(3)
+    x = plant.reset(R, rng)
+    X, S, A = [x], [plant.output(x)], rng.uniform(-1, 1, (T, R, N, N))
+    for t in range(T):
+        x, s = plant.step(x, A[t])
+        X.append(x), S.append(s)
+    S = np.stack(S, axis=1).reshape(R, T + 1, N, N)
+    ws, wa = normalised_windows(S, A.transpose(1, 0, 2, 3), H, gain=np.broadcast_to(gain, (R, N, N)))
+    per_run = T - 1 - H
+    h = one_step_response(plant.cell_A, plant.cell_B, plant.cell_C).reshape(N, N) / gain
+    h = np.broadcast_to(h, ws.shape[:1] + (N, N))
+    cs, ca = saturated_windows(ws, wa, h, np.random.default_rng(0), share=1.0)
+    assert cs.shape == ws.shape and ca.shape == wa.shape
+    np.testing.assert_array_equal(cs[:, :-1], ws[:, :-1])
+    np.testing.assert_array_equal(ca[:, :-1], wa[:, :-1])
+    assert set(np.unique(ca[:, -1])) == {-1.0, 1.0}
+    for j in range(ws.shape[0]):
+        r, t = divmod(j, per_run)
+        t += 1 + H  # the window's step: it holds s_{t+1} as its last state and a_t as its last action
+        target = (cs[j, -1].astype(np.float64) * gain)[None]
+        np.testing.assert_array_equal(oracle_action(plant, X[t][r:r + 1], target)[0], ca[j, -1])
+        assert np.all(np.abs(oracle_action(plant, X[t][r:r + 1], target, clip=False)) >= 1 - 1e-5)
+    # the same windows asked for their own s_{t+1}: the oracle gives back their own actions (the window is the run)
+    t0 = 1 + H
+    np.testing.assert_allclose(oracle_action(plant, X[t0][:1], (ws[0, -1] * gain)[None], clip=False)[0], wa[0, -1],
+                               atol=1e-5)
+
+
+def test_saturated_training_file_is_the_plain_one_then_its_relabelled_copies(tmp_path):
+    """scripts/random_family.py --saturate: the plain file's runs, bit for bit, then copies of about half of them
+    whose last action is ±1; the file says so; estimator units are refused."""
+    import h5py
+
+    from datagen.generate import GenerateConfig, generate
+
+    rf = _random_family_script()
+    src = tmp_path / "varying.h5"
+    generate(GenerateConfig(out=str(src), seed=0, single_file=True,
+                            **(rf.DATA | {"grid": 4, "runs": 4, "plants": 2, "steps": 12})))
+    rf.write_normalised([src], tmp_path / "plain.h5", "true", 2)
+    rf.write_normalised([src], tmp_path / "sat.h5", "true", 2, saturate=True)
+    with h5py.File(tmp_path / "plain.h5") as p, h5py.File(tmp_path / "sat.h5") as s:
+        n = p["states"].shape[0]
+        assert 0.3 * n < s["states"].shape[0] - n < 0.7 * n
+        for key in ("states", "actions"):
+            assert np.array_equal(s[key][:n], p[key][...])
+        assert set(np.unique(s["actions"][n:, -1])) == {-1.0, 1.0}
+        assert s["windows"].shape[0] == s["states"].shape[0] * (s["states"].shape[1] - 2)
+        assert "saturated_windows" in json.loads(s.attrs["normalised"])["saturated"]
+    with pytest.raises(ValueError, match="norm='true'"):
+        rf.write_normalised([src], tmp_path / "e.h5", "estimator", 2, saturate=True)
+    assert not (tmp_path / "e.h5").exists()
