@@ -20,7 +20,7 @@ from the eq. 4 variables ``(a_{t-1}, s_{t-1}, s_t, sp_{t+1})`` the controller is
   calls apply ``+amplitude`` (the episode-start probe) while the estimator learns. Training windows are
   normalised by the same estimator run on the training runs (``normalised_windows``), so train and test match.
 - ``saturated_windows``: relabelled copies of training windows whose target is beyond one step's reach, labelled
-  with the saturated action (the clipped one-step inverse there), from each cell's ``one_step_response``.
+  with the saturated action (the clipped one-step inverse there), from each cell's one-step response ``C B``.
 - ``RLSController``: a model-free adaptive one-step inverse (the classical self-tuning regulator). Per cell, a
   recursive-least-squares ARX model ``s_{t+1} = th . [s_t, s_{t-1}, a_t, a_{t-1}, 1]`` (forgetting factor
   ``lam``) is updated from each new observation; the action solves that model for ``sp_{t+1}``, clipped to
@@ -41,7 +41,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["ProbeController", "RLSController", "GainEstimator", "exact_estimator", "ESTIMATORS", "make_estimator",
-           "FixedGain", "NormalisedController", "normalised_windows", "one_step_response", "saturated_windows"]
+           "FixedGain", "NormalisedController", "normalised_windows", "saturated_windows"]
 
 def _rls_init(M: int, d: int, p0: float) -> tuple[np.ndarray, np.ndarray]:
     """Per-cell RLS state for ``d`` unknowns: ``theta`` (M, d) zeros and ``P`` (M, d, d) = ``p0 I``."""
@@ -436,13 +436,6 @@ def normalised_windows(states, actions, history: int, estimator=None, gain=None,
     return out_s.reshape((-1,) + out_s.shape[2:]), out_a.reshape((-1,) + out_a.shape[2:])
 
 
-def one_step_response(cell_A, cell_B, cell_C) -> np.ndarray:
-    """(K,) per cell: how much ``s_{t+1}`` moves per unit of ``a_t`` with the past held, ``C B`` of the discrete cell
-    (``C B_d + D`` with feedthrough, whose cells carry the held input as a state: ``datagen.random_cells``).
-    ``cell_A`` is unused; it is taken so that a plant's or a dataset's three cell arrays can be passed as they are."""
-    return np.einsum("kij,kjl->kil", np.asarray(cell_C, np.float64), np.asarray(cell_B, np.float64))[:, 0, 0]
-
-
 def saturated_windows(states, actions, response, rng, share: float = 0.5, span: float = 2.0):
     """Relabelled copies of training windows that teach the model the clipped one-step inverse (issue 18).
 
@@ -457,7 +450,8 @@ def saturated_windows(states, actions, response, rng, share: float = 0.5, span: 
     Parameters
     ----------
     states (R, H+3, N, N), actions (R, H+2, N, N) : short runs of one window each (``normalised_windows``).
-    response (R, N, N) : each window's cell ``one_step_response``, in the window's units (divided by its unit).
+    response (R, N, N) : each window's cell's one-step response ``C B`` (``C B_d + D`` with feedthrough: how much
+        ``s_{t+1}`` moves per unit of ``a_t``), in the window's units (divided by its unit).
     rng : numpy Generator; which windows are copied, the signs and the distances.
     share : expected share of windows copied.
     span : the largest distance beyond the edge, in the window's units (2: a unit-gain cell's reachable width).

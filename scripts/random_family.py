@@ -97,24 +97,22 @@ def bootstrap(per_seed: list[np.ndarray], oracle: list[np.ndarray], n: int = 100
             "per_seed": [float(np.median(b)) for b in per_seed]}
 
 
+def _per_run(f, per_cell) -> np.ndarray:
+    """``per_cell(A, B, C) -> (K,)`` on every plant of an open dataset file (independent grids), as (R, N, N) per
+    run."""
+    g = [per_cell(*(f[f"plants/{p}/cell_{m}"][...] for m in "ABC")) for p in range(len(f["plants"]))]
+    return np.stack(g)[f["run_plant"][...]].reshape(-1, *f["states"].shape[-2:])
+
+
 def cell_gains(f) -> np.ndarray:
     """True DC gain of every cell of every run of an open dataset file (independent grids), (R, N, N)."""
-    gains = []
-    for p in range(len(f["plants"])):
-        g = f[f"plants/{p}"]
-        A, B, C = g["cell_A"][...], g["cell_B"][...], g["cell_C"][...]
-        gains.append(np.einsum("kij,kjl->kil", C, np.linalg.solve(np.eye(A.shape[1]) - A, B))[:, 0, 0])
-    N = f["states"].shape[-1]
-    return np.stack(gains)[f["run_plant"][...]].reshape(-1, N, N)
+    return _per_run(f, lambda A, B, C: (C @ np.linalg.solve(np.eye(A.shape[1]) - A, B)).reshape(-1))
 
 
 def cell_responses(f) -> np.ndarray:
-    """Every cell's one-step response ``C B`` (``eval.adaptive.one_step_response``) for every run of an open
-    dataset file (independent grids), (R, N, N)."""
-    from eval.adaptive import one_step_response
-
-    h = [one_step_response(*(f[f"plants/{p}/cell_{m}"][...] for m in "ABC")) for p in range(len(f["plants"]))]
-    return np.stack(h)[f["run_plant"][...]].reshape(-1, *f["states"].shape[-2:])
+    """Every cell's one-step response ``C B`` (``C B_d + D`` with feedthrough; as ``datagen.policies``' oracle) for
+    every run of an open dataset file (independent grids), (R, N, N)."""
+    return _per_run(f, lambda A, B, C: (C @ B).reshape(-1))
 
 
 def write_normalised(srcs: list[Path], dst: Path, norm: str, history: int, estimator: str = "arx22",

@@ -534,7 +534,7 @@ def test_saturated_windows_ask_beyond_one_step_reach_and_carry_the_clipped_oracl
     from datagen.policies import oracle_action
     from datagen.random_cells import RandomCellOptions
     from datagen.setpoints import dc_gain
-    from eval.adaptive import normalised_windows, one_step_response, saturated_windows
+    from eval.adaptive import normalised_windows, saturated_windows
 
     N, H, T, R = 4, 2, 9, 3
     plant = make_plant("independent", N, "random", rng=7,
@@ -550,7 +550,7 @@ def test_saturated_windows_ask_beyond_one_step_reach_and_carry_the_clipped_oracl
     S = np.stack(S, axis=1).reshape(R, T + 1, N, N)
     ws, wa = normalised_windows(S, A.transpose(1, 0, 2, 3), H, gain=np.broadcast_to(gain, (R, N, N)))
     per_run = T - 1 - H
-    h = one_step_response(plant.cell_A, plant.cell_B, plant.cell_C).reshape(N, N) / gain
+    h = (plant.cell_C @ plant.cell_B).reshape(N, N) / gain  # C B: s_{t+1} per unit of a_t
     h = np.broadcast_to(h, ws.shape[:1] + (N, N))
     cs, ca = saturated_windows(ws, wa, h, np.random.default_rng(0), share=1.0)
     assert cs.shape == ws.shape and ca.shape == wa.shape
