@@ -42,6 +42,7 @@ __all__ = [
     "PROTOCOL_T",
     "Protocol",
     "bootstrap_interval",
+    "paired_ratio",
     "stack_results",
     "summarise_cell",
 ]
@@ -229,6 +230,30 @@ def bootstrap_interval(
         ratio = np.where(ref > 0, boot / ref, np.nan)
     ratio_ci = tuple(float(x) for x in np.nanquantile(ratio, q)) if np.isfinite(ratio).any() else (np.nan, np.nan)
     return ci, ratio_ci
+
+
+def paired_ratio(values, reference, rng: np.random.Generator, *, n_boot: int = 2000,
+                 confidence: float = 0.95) -> dict:
+    """``values``' cell statistic over ``reference``'s on the same plants and episodes, with its paired interval.
+
+    Parameters
+    ----------
+    values, reference : array_like, (S, P, E) or (P, E)
+        Per-episode scores of two controllers on the same P plants and E episodes (e.g. the DDPM's S training
+        seeds and PID's one run).
+    rng : numpy.random.Generator
+    n_boot, confidence : int, float
+
+    Returns
+    -------
+    dict with ``ratio`` (``stat(values) / stat(reference)``, NaN when the reference's is 0) and ``ratio_ci``
+    (the percentile bootstrap interval of that ratio, both resampled with the same plant draws, so the spread
+    between plants that both controllers see cancels).
+    """
+    v, r = _as_spe(values, "values"), _as_spe(reference, "reference")
+    ref = float(_cell_stat(r))
+    _, ci = bootstrap_interval(v, rng, reference=r, n_boot=n_boot, confidence=confidence)
+    return {"ratio": float(_cell_stat(v)) / ref if ref > 0 else float("nan"), "ratio_ci": list(ci)}
 
 
 def stack_results(results: Sequence) -> tuple[np.ndarray, np.ndarray]:

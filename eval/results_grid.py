@@ -12,7 +12,7 @@ one. Nothing here is typed: every number comes from the files named in the table
 
 from __future__ import annotations
 
-from .results_large import NRMSE_TARGET, ratio_target, targets
+from .results_large import NRMSE_TARGET, pid_rule, ratio_target, targets
 from .study_report import require_test
 
 __all__ = ["render_results_grid", "ratio_target"]
@@ -50,7 +50,8 @@ def _row(path: str, doc: dict) -> tuple[str, bool, dict, dict, list[str]]:
     cols += [f"{ratios[sc]:.2f}" if sc in ratios else "–" for sc in SCENARIOS]
     cols += [f"{len(ratios) - len(low)} of {len(ratios)}" + (f" (not {', '.join(low)})" if low else ""),
              f"{len(ratios) - len(miss['nrmse'])} of {len(ratios)}",
-             ("met" if not miss["pid"] else f"not met ({', '.join(miss['pid'])})") if "pid" in miss else "–",
+             (("met" if not miss["pid"] else f"not met ({', '.join(miss['pid'])})")
+              + (" (paired)" if pid_rule(doc) == "paired" else "")) if "pid" in miss else "–",
              "; ".join(f"{len(ratios) - len(miss[r])} of {len(ratios)}" + ("†" if r in unlike else "")
                        for r in regs) or "–",
              f"{max(cpu) / 60:.1f}" if cpu else "–",
@@ -63,7 +64,7 @@ def render_results_grid(docs: dict) -> str:
     head = ("| topology | family | N | trained at N | episodes per plant | DDPM | " + " | ".join(SCENARIOS)
             + " | ratio target met | NRMSE within 1.1× | not below PID | above regression MLP | train CPU-min | file |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    met, unlike, pid_rows, pid_miss = 0, False, 0, []
+    met, unlike, pid_rows, pid_miss, paired = 0, False, 0, [], 0
     low, gap = None, None  # (ratio, where) of the lowest DDPM ratio; (|DDPM - regression|, where) of the largest gap
     for path, doc in docs.items():
         row, ok, ratios, miss, unlike_here = _row(path, doc)
@@ -75,6 +76,7 @@ def render_results_grid(docs: dict) -> str:
         pid = miss.get("pid")
         if pid is not None:
             pid_rows += 1
+            paired += pid_rule(doc) == "paired"
             pid_miss += [where(", ".join(pid))] if pid else []
         for sc, r in ratios.items():
             c = cells[sc]
@@ -89,7 +91,10 @@ def render_results_grid(docs: dict) -> str:
             f"{met} of {len(docs)} rows. Lowest DDPM ratio: {low[0]:.2f} ({low[1]}).")
     if pid_rows:
         read += (f" Not below PID beyond the interval: met in {pid_rows - len(pid_miss)} of {pid_rows} rows"
-                 + (f" (not: {'; '.join(pid_miss)})." if pid_miss else "."))
+                 + (f" (not: {'; '.join(pid_miss)})." if pid_miss else ".")
+                 + (f" \"(paired)\": read on the paired 95% interval of DDPM / PID on the same plants and episodes "
+                    f"({paired} of {pid_rows} rows); the other rows' files have no paired interval, and PID's median "
+                    f"is read against the upper end of the DDPM's own interval." if paired else ""))
     if gap is not None:
         read += (f" Largest gap between the DDPM and the regression MLP on the same files and setpoint lead, either way: {gap[0]:.3f} "
                  f"of the oracle ({gap[1]}).")

@@ -14,17 +14,33 @@ from datagen.errors import InputError
 from .info_limit import BASELINE
 from .study_report import render_results
 
-__all__ = ["render_results_large", "render_results_mimo", "targets", "mimo_targets"]
+__all__ = ["render_results_large", "render_results_mimo", "targets", "pid_rule", "mimo_targets"]
 
 RATIO_TARGET = 0.95
 """Issue 12: band reward >= 0.95x the oracle's (``gain``, ``first-order``; ``second-order``: see ``ratio_target``)."""
 NRMSE_TARGET = 1.1
 """Issue 12: NRMSE within 1.1x the oracle's."""
 
+_PID_RULE = {"paired": "paired DDPM / PID interval",
+             "unpaired": "DDPM's own, unpaired interval"}
+"""What "not below PID beyond the interval" compares, by ``pid_rule``."""
+
 
 def ratio_target(family: str) -> float:
     """Issue 12: >= 0.95x the oracle for ``gain`` and ``first-order``, >= 0.9x for ``second-order``."""
     return 0.9 if family == "second-order" else RATIO_TARGET
+
+
+def pid_rule(doc: dict, name: str | None = None) -> str:
+    """How "not below PID beyond the interval" is read for the ``name`` column.
+
+    ``"paired"`` where every scenario's entry has ``vs_pid`` (studies since it existed): below PID when the
+    paired 95% interval of DDPM / PID on the same plants and episodes lies wholly below 1. ``"unpaired"`` for
+    older files: below PID when PID's median band reward is above the upper end of the DDPM's own interval over
+    plants x seeds, which also holds the spread between plants and so is the more lenient reading.
+    """
+    name = name or doc["config"]["name"]
+    return "paired" if all("vs_pid" in c.get(name, {}) for c in doc["cells"].values()) else "unpaired"
 
 
 def targets(doc: dict, name: str | None = None) -> dict:
@@ -37,8 +53,11 @@ def targets(doc: dict, name: str | None = None) -> dict:
         "ratio": [sc for sc in scen if d[sc]["ratio_to_oracle"] < ratio_target(doc["config"].get("family", ""))],
         "nrmse": [sc for sc in scen if d[sc]["nrmse_ratio"] > NRMSE_TARGET],
     }
-    if all("pid" in cells[sc] for sc in scen):  # below PID beyond the interval: PID above the upper end
-        out["pid"] = [sc for sc in scen if cells[sc]["pid"]["median_band_reward"] > d[sc]["ci"][1]]
+    if all("pid" in cells[sc] for sc in scen):  # below PID beyond the interval (see ``pid_rule``)
+        if pid_rule(doc, name) == "paired":
+            out["pid"] = [sc for sc in scen if d[sc]["vs_pid"]["ratio_ci"][1] < 1.0]
+        else:
+            out["pid"] = [sc for sc in scen if cells[sc]["pid"]["median_band_reward"] > d[sc]["ci"][1]]
     regs = [c for c in cells[scen[0]] if c.startswith("regression")]
     for r in regs:
         out[r] = [sc for sc in scen if d[sc]["median_band_reward"] <= cells[sc][r]["median_band_reward"]]
@@ -66,9 +85,14 @@ def render_results_large(doc: dict) -> str:
     lines.append(f"Issue 12 targets for `{cfg['name']}`: ≥ {ratio_target(cfg.get('family', ''))}× the oracle in every scenario: "
                  f"{say('ratio')}, {n - len(miss['ratio'])} of {n}; NRMSE within {NRMSE_TARGET}× the oracle's: "
                  f"{say('nrmse')}, {n - len(miss['nrmse'])} of {n}"
-                 + (f"; not below PID beyond the interval: {say('pid')}" if "pid" in miss else "")
+                 + (f"; not below PID beyond the {_PID_RULE[pid_rule(doc)]}: {say('pid')}" if "pid" in miss else "")
                  + "".join(f"; above `{r}`: {say(r)}, {n - len(miss[r])} of {n}" for r in miss if r.startswith("regression"))
                  + ".")
+    if "pid" in miss and pid_rule(doc) == "paired":
+        lines.append(f"`{cfg['name']}` / PID on the same plants and episodes (mean over training seeds of the median band "
+                     "reward over PID's, paired 95% interval): " + "; ".join(
+                         f"{sc} {v['ratio']:.3f} [{v['ratio_ci'][0]:.3f}, {v['ratio_ci'][1]:.3f}]"
+                         for sc, v in ((sc, cells[sc][cfg["name"]]["vs_pid"]) for sc in cells)) + ".")
     for student, teacher, r, within in student_gaps(doc):
         lines.append(f"Issue 13 target for `{student}` (one network pass per action) against its teacher `{teacher}`: "
                      f"band reward ratio {min(r):.3f}–{max(r):.3f}, within {STUDENT_GAP:.0%} in {len(within)} of {n} "

@@ -35,7 +35,7 @@ from datagen.provenance import package_versions, source_state
 
 from .info_limit import BASELINE as LIMIT
 from .info_limit import FiveChannelLimit
-from .protocol import Protocol, stack_results, summarise_cell
+from .protocol import Protocol, paired_ratio, stack_results, summarise_cell
 from .study_report import study_markdown
 
 __all__ = ["StudyConfig", "BASELINES", "run_study", "check_heldout"]
@@ -408,13 +408,23 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
 
 
 def _cells(res: dict, proto: Protocol) -> dict:
-    """``{scenario: {controller: summarise_cell(...)}}``, the oracle included (ratio 1)."""
+    """``{scenario: {controller: summarise_cell(...)}}``, the oracle included (ratio 1).
+
+    With a ``pid`` column, every other controller's entry also gets ``vs_pid``: its cell statistic over PID's
+    and the paired bootstrap interval of that ratio (``eval.protocol.paired_ratio``; the same plant draws for
+    both, on the same episodes), which is what "not below PID beyond the interval" reads.
+    """
     out = {}
     for sc, by in res.items():
         ob, oe = stack_results(by["oracle"])
+        pid = stack_results(by["pid"])[0] if "pid" in by else None
         out[sc] = {}
         for name, runs in by.items():
             b, e = stack_results(runs)
             rng = np.random.default_rng([proto.bootstrap_seed, len(out), len(out[sc])])
             out[sc][name] = summarise_cell(b, e, ob, oe, rng, n_boot=proto.n_boot, confidence=proto.confidence)
+            if pid is not None and name not in ("pid", "oracle"):
+                # its own stream, so that the entries above keep the bytes they had before ``vs_pid`` existed
+                rng = np.random.default_rng([proto.bootstrap_seed, len(out), len(out[sc]), 1])
+                out[sc][name]["vs_pid"] = paired_ratio(b, pid, rng, n_boot=proto.n_boot, confidence=proto.confidence)
     return out

@@ -10,8 +10,8 @@ from datagen.setpoints import ALL_SCENARIOS, make_setpoints, reachable_range
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
 from eval.compare import compare
-from eval.protocol import (TEST, TUNING_SEED, VALIDATION, Protocol, bootstrap_interval, stack_results,
-                           summarise_cell)
+from eval.protocol import (TEST, TUNING_SEED, VALIDATION, Protocol, bootstrap_interval, paired_ratio,
+                           stack_results, summarise_cell)
 
 
 def test_splits_are_fixed_distinct_and_not_the_old_tuning_seed():
@@ -72,6 +72,20 @@ def test_bootstrap_interval_narrows_with_more_plants_and_covers_the_truth():
     # a constant score has a zero-width interval
     (lo, hi), _ = bootstrap_interval(np.full((3, 8, 16), 0.4), np.random.default_rng(0))
     assert lo == hi == pytest.approx(0.4)
+
+
+def test_paired_ratio_to_pid_sees_a_2_percent_gap_that_the_spread_between_plants_hides():
+    """The DDPM 2% below PID on every episode of plants that differ by far more: the DDPM's own interval over
+    plants still holds PID's median (the old, unpaired reading: "not below PID"), the paired one lies below 1."""
+    rng = np.random.default_rng(3)
+    pid = np.clip(rng.uniform(0.3, 0.9, size=(1, 8, 1)) + rng.normal(0, 0.01, size=(1, 8, 16)), 0, 1)
+    ddpm = np.repeat(0.98 * pid, 3, axis=0) + rng.normal(0, 0.002, size=(3, 8, 16))
+    (lo, hi), _ = bootstrap_interval(ddpm, np.random.default_rng(0))
+    assert lo < np.median(pid) < hi
+    d = paired_ratio(ddpm, pid, np.random.default_rng(0))
+    assert d["ratio"] == pytest.approx(np.median(ddpm.reshape(3, -1), axis=1).mean() / np.median(pid), rel=1e-12)
+    assert d["ratio_ci"][0] < d["ratio"] < d["ratio_ci"][1] < 1.0 and d["ratio_ci"][0] > 0.97
+    assert paired_ratio(pid, pid, np.random.default_rng(0)) == {"ratio": 1.0, "ratio_ci": [1.0, 1.0]}
 
 
 def test_stack_results_from_closed_loop_runs_gives_the_comparison_numbers():

@@ -220,6 +220,57 @@ def test_results_grid_reads_each_studys_targets():
     assert "†" not in render_results_grid({"l.json": led})
 
 
+def test_not_below_pid_reads_the_paired_interval_where_the_study_kept_one():
+    """``_cells`` gives every column but PID and the oracle a ``vs_pid`` entry (paired DDPM / PID ratio) without
+    changing the other numbers; ``targets`` then reads it, and older files keep the unpaired reading."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from eval.results_grid import render_results_grid
+    from eval.results_large import pid_rule, render_results_large, targets
+    from eval.protocol import stack_results, summarise_cell
+    from eval.study import _cells
+
+    rng = np.random.default_rng(5)
+    plants, eps = 8, 16
+    idx = np.repeat(np.arange(plants), eps)
+    level = rng.uniform(0.3, 0.9, size=plants)[idx]
+
+    def run(scale, noise=0.002):
+        band = np.clip(scale * level + rng.normal(0, noise, size=idx.size), 0, 1)
+        return SimpleNamespace(plant_index=idx, band=band, nrmse=1 - band)
+
+    oracle, pid = run(1.0, 0.0), run(0.995, 0.0)
+    res = {sc: {"oracle": [oracle], "pid": [pid], "ddpm": [run(0.975) for _ in range(3)]} for sc in ("zero", "fast")}
+    proto = Protocol(split="test", n_plants=plants, episodes=eps)
+    cells = _cells(res, proto)
+    for sc in cells:
+        assert "vs_pid" not in cells[sc]["pid"] and "vs_pid" not in cells[sc]["oracle"]
+        v = cells[sc]["ddpm"].pop("vs_pid")
+        assert v["ratio"] == pytest.approx(cells[sc]["ddpm"]["median_band_reward"] / cells[sc]["pid"]["median_band_reward"])
+        assert v["ratio_ci"][1] < 1.0  # 2% below PID on every plant: beyond the paired interval
+        assert cells[sc]["ddpm"]["ci"][1] > cells[sc]["pid"]["median_band_reward"]  # hidden by the unpaired one
+        i = list(cells).index(sc)
+        before = summarise_cell(*stack_results(res[sc]["ddpm"]), *stack_results([oracle]),
+                                np.random.default_rng([proto.bootstrap_seed, i + 1, 2]), n_boot=proto.n_boot)
+        assert cells[sc]["ddpm"] == before  # the other numbers are those of a study before ``vs_pid``
+        cells[sc]["ddpm"]["vs_pid"] = v
+    doc = {"config": StudyConfig(out="p.json", name="ddpm", N=8, topology="independent", family="gain").to_dict(),
+           "protocol": proto.to_dict(), "cells": cells, "models": [{"grid": 8}]}
+    assert pid_rule(doc) == "paired" and targets(doc)["pid"] == ["zero", "fast"]
+    text = render_results_grid({"p.json": doc})
+    assert "not met (zero, fast) (paired)" in text and "(1 of 1 rows)" in text
+    v = cells["fast"]["ddpm"]["vs_pid"]
+    block = render_results_large(doc)
+    assert "beyond the paired DDPM / PID interval: not met (zero, fast)" in block
+    assert f"fast {v['ratio']:.3f} [{v['ratio_ci'][0]:.3f}, {v['ratio_ci'][1]:.3f}]" in block
+    for sc in cells:
+        del cells[sc]["ddpm"]["vs_pid"]
+    assert pid_rule(doc) == "unpaired" and targets(doc)["pid"] == []
+    assert "(paired)" not in render_results_grid({"u.json": doc})
+
+
 def test_study_cache_resumes_a_killed_training_instead_of_using_it(tmp_path, monkeypatch):
     """A cached model folder whose run.json says ``complete: false`` (its training was killed) is trained again,
     resuming its checkpoint, or from scratch when it has none; a complete one is used as it is."""
