@@ -1,0 +1,102 @@
+"""Where in an episode a controller's tracking error lies: the opening steps against the rest (issue 12).
+
+Issue 12's NRMSE target (within 1.1x the one-step oracle's) is missed in the ``zero`` scenario on ``first-order``
+grids, by every plant-blind controller, while the band reward is within a few percent of the oracle's. In
+``zero`` the setpoint is 0 and the plant starts at the steady state of a random action field
+(``Plant.reset``), so the whole error is the initial offset and how fast it is removed: the oracle's error is
+exactly 0 once the offset is gone, and its NRMSE is small, so a small absolute excess is a large ratio.
+
+``error_profile`` splits a closed-loop run's squared error in time: the RMS normalised error
+``(s_{t+1} - sp_{t+1}) / (2 reach)`` per scored step (over episodes and cells, as ``eval.metrics.tracking_nrmse``
+but pooled), its sum over the first ``OPENING`` scored steps and over the rest, and the first action's size and
+saturation. ``render_opening`` compares each controller with the oracle on the same episodes: the share of its
+excess squared error that lies in the opening steps, and its RMS error after them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["OPENING", "error_profile", "render_opening"]
+
+OPENING = 3
+"""Scored steps that count as the opening (``s_2, s_3, s_4``: the first three a controller's actions move)."""
+
+SCORED_FROM = 2
+"""First scored output, as the closed-loop runner scores (``s_2``: ``a_0`` is the runner's shared probe)."""
+
+
+def error_profile(result, plants) -> dict:
+    """Per-step RMS error of a ``run_closed_loop(..., keep_traces=True)`` result on ``plants`` (in its order).
+
+    Returns
+    -------
+    dict with ``per_step`` (RMS normalised error of ``s_2 ... s_T``), ``sse_opening`` and ``sse_rest`` (sums of
+    the squared per-step RMS over the first ``OPENING`` scored steps and the rest), ``pooled_nrmse``
+    (``sqrt`` of their mean over steps), ``median_nrmse`` (the runner's, per-episode), ``first_action_mean_abs``
+    (mean ``|a_1|``) and ``first_action_saturated`` (share of cells with ``|a_1| >= 0.99``).
+    """
+    from datagen.setpoints import reachable_range
+
+    tr = result.traces
+    if tr is None:
+        raise ValueError("error_profile needs a closed-loop result run with keep_traces=True")
+    s, sp, a = (np.asarray(tr[k], dtype=np.float64) for k in ("s", "sp", "a"))
+    E = s.shape[0] // len(plants)
+    reach = np.concatenate([np.broadcast_to(reachable_range(p), (E,) + s.shape[2:]) for p in plants])[:, None]
+    e = (s[:, SCORED_FROM:] - sp[:, SCORED_FROM:]) / (2.0 * reach)
+    per_step = np.sqrt((e ** 2).mean(axis=(0, 2, 3)))
+    sq = per_step ** 2
+    return {
+        "per_step": [float(x) for x in per_step],
+        "sse_opening": float(sq[:OPENING].sum()),
+        "sse_rest": float(sq[OPENING:].sum()),
+        "pooled_nrmse": float(np.sqrt(sq.mean())),
+        "median_nrmse": float(result.median_nrmse),
+        "first_action_mean_abs": float(np.abs(a[:, 1]).mean()),
+        "first_action_saturated": float((np.abs(a[:, 1]) >= 0.99).mean()),
+    }
+
+
+def _excess_opening(c: dict, o: dict) -> float:
+    """Share of ``c``'s squared error beyond the oracle's ``o`` that lies in the opening steps (NaN if none)."""
+    total = (c["sse_opening"] + c["sse_rest"]) - (o["sse_opening"] + o["sse_rest"])
+    return (c["sse_opening"] - o["sse_opening"]) / total if total > 0 else float("nan")
+
+
+def render_opening(doc: dict) -> str:
+    """Markdown of one ``scripts/opening_profile.py`` JSON: a row per controller, the oracle first, and a reading."""
+    rows = doc["rows"]
+    o = rows["oracle"]
+    n = doc["opening_steps"]
+    head = (f"| controller | median NRMSE (× oracle) | RMS error s_2 | s_3 | s_4 | RMS error from s_{2 + n} | "
+            f"excess squared error in s_2–s_{1 + n} | mean abs(a_1) | a_1 saturated |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, c in rows.items():
+        ps = c["per_step"]
+        rest = float(np.sqrt(np.mean(np.square(ps[n:]))))
+        share = _excess_opening(c, o) if name != "oracle" else float("nan")
+        lines.append(f"| `{name}` | {c['median_nrmse']:.4f} ({c['median_nrmse'] / o['median_nrmse']:.2f}) | "
+                     + " | ".join(f"{x:.4f}" for x in ps[:3]) + f" | {rest:.4f} | "
+                     + ("–" if np.isnan(share) else f"{share:.0%}")
+                     + f" | {c['first_action_mean_abs']:.2f} | {c['first_action_saturated']:.0%} |")
+    cfg = doc["config"]
+    lines += ["", f"{cfg['topology']} `{cfg['family']}`, N = {cfg['N']}, `{cfg['scenario']}` scenario, "
+                  f"{doc['split']} split (plant seed {doc['plant_seed']}, episode seed {doc['episode_seed']}), "
+                  f"{cfg['plants']} plants × {cfg['episodes']} episodes, T = {cfg['T']}; "
+                  f"{', '.join(f'`{k}`: {v}' for k, v in doc['models'].items())}. RMS errors are of "
+                  "(s − sp) / (2 · reach) over episodes and cells per scored step; \"excess\" is the squared error "
+                  "beyond the oracle's on the same episodes. A diagnosis on the validation split, not a result."]
+    orest = float(np.sqrt(np.mean(np.square(o["per_step"][n:]))))
+    for name, c in rows.items():
+        if name == "oracle":
+            continue
+        share = _excess_opening(c, o)
+        rest = float(np.sqrt(np.mean(np.square(c["per_step"][n:]))))
+        lines.append(f"- `{name}`: NRMSE {c['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; "
+                     + (f"{share:.0%} of its squared error beyond the oracle's lies in the first {n} scored steps, "
+                        if not np.isnan(share) else "no squared error beyond the oracle's; ")
+                     + f"and from s_{2 + n} on its RMS error is {rest:.4f} against the oracle's {orest:.4f}; "
+                     f"its first action is saturated in {c['first_action_saturated']:.0%} of cells "
+                     f"(the oracle's in {o['first_action_saturated']:.0%}).")
+    return "\n".join(lines) + "\n"

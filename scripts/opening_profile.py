@@ -1,0 +1,79 @@
+"""Where the tracking error lies in time, per controller, on one grid and scenario (``eval.opening``; issue 12).
+
+    python scripts/opening_profile.py --topology diffusion --family first-order --N 8 \\
+        --model runs/cell_work/models/9fa24a0963 --out data/results/opening_diffusion_fo8.json
+    python -m eval render                       # README block ``opening-<key>`` (eval.opening:render_opening)
+
+Runs the one-step oracle, PID (tuned on training plants, ``eval.tables.baseline_controllers``), the zero action
+and the given DDPM model (DDIM-10; one sample, the protocol's default, or the median of ``--samples``) closed loop on the split's held-out plants
+(default the validation split: a diagnosis, not a result) with traces, and writes each one's per-step RMS error,
+the split of its squared error between the opening steps and the rest, and its first action's size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--topology", default="diffusion")
+    p.add_argument("--family", default="first-order")
+    p.add_argument("--N", type=int, default=8)
+    p.add_argument("--model", required=True, help="a trained DDPM run folder")
+    p.add_argument("--name", default="ddpm")
+    p.add_argument("--split", default="validation", choices=("validation", "test"))
+    p.add_argument("--scenario", default="zero")
+    p.add_argument("--plants", type=int, default=8)
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--T", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0, help="the DDPM sampler's seed")
+    p.add_argument("--samples", type=int, nargs="+", default=[1],
+                   help="one DDPM row per count: the median of this many DDIM samples per action (1: one sample)")
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+
+    import torch
+
+    from datagen.outputs import write_json
+    from datagen.provenance import package_versions, source_state
+    from diffusion.regression import load_controller
+    from eval.closedloop import run_closed_loop
+    from eval.opening import OPENING, error_profile, render_opening
+    from eval.protocol import Protocol
+    from eval.tables import baseline_controllers
+
+    torch.set_num_threads(1)
+    t0, c0 = time.perf_counter(), time.process_time()
+    proto = Protocol(split=args.split, n_plants=args.plants, episodes=args.episodes, T=args.T)
+    plants = proto.plants(args.topology, args.N, args.family)
+    every, tunings = baseline_controllers(args.family, args.topology, args.N, seed=0)
+    ctls = {"oracle": every["oracle"], "pid": every["pid"], "zero": every["zero"]}
+    for k in args.samples:
+        ctls[args.name + ("" if k == 1 else f"-k{k}")] = load_controller(args.model, sampler="ddim", steps=10,
+                                                                        samples=k, seed=args.seed)
+    rows = {}
+    for name, ctl in ctls.items():
+        r = run_closed_loop(ctl, plants, args.scenario, args.episodes, args.T, proto.seeds.episode_seed,
+                            keep_traces=True, name=name)
+        rows[name] = error_profile(r, plants)
+        print(f"{name:10s} median NRMSE {rows[name]['median_nrmse']:.4f}", flush=True)
+    doc = {"section": "opening", "config": vars(args), "split": args.split, "plant_seed": proto.seeds.plant_seed,
+           "episode_seed": proto.seeds.episode_seed, "opening_steps": OPENING, "rows": rows,
+           "models": {args.name + ("" if k == 1 else f"-k{k}"): f"{args.model}, median of {k} DDIM-10 sample(s)"
+                      for k in args.samples}, "pid": tunings.get("pid", {}).get("params"),
+           "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
+           "versions": package_versions(), **source_state()}
+    write_json(args.out, doc)
+    print(render_opening(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

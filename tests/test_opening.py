@@ -1,0 +1,32 @@
+"""``eval.opening``: where a controller's tracking error lies in time (issue 12's NRMSE in ``zero``)."""
+
+import numpy as np
+import pytest
+
+from eval.baselines import OracleController, ZeroController
+from eval.closedloop import heldout_plants, run_closed_loop
+from eval.opening import OPENING, error_profile, render_opening
+
+
+def test_profile_pools_the_runners_nrmse_and_puts_the_oracles_zero_error_after_the_opening():
+    plants = heldout_plants("independent", 4, "first-order", n=2, seed=1)
+    rows = {}
+    for name, ctl in (("oracle", OracleController()), ("zero", ZeroController())):
+        r = run_closed_loop(ctl, plants, "zero", 3, 12, 1, keep_traces=True, name=name)
+        rows[name] = d = error_profile(r, plants)
+        assert len(d["per_step"]) == 11  # s_2 ... s_12
+        # every episode scores the same cells and steps, so the pooled RMS is the RMS of the per-episode NRMSEs
+        assert d["pooled_nrmse"] == pytest.approx(np.sqrt(np.mean(r.nrmse ** 2)), rel=1e-5)
+        assert d["sse_opening"] + d["sse_rest"] == pytest.approx(np.sum(np.square(d["per_step"])))
+    assert rows["zero"]["first_action_mean_abs"] == 0.0 and rows["zero"]["first_action_saturated"] == 0.0
+    # the oracle removes the offset and then holds 0; the zero action leaves the free decay
+    assert rows["oracle"]["per_step"][-1] < 1e-6 < rows["zero"]["per_step"][-1]
+    doc = {"rows": rows, "opening_steps": OPENING, "split": "validation", "plant_seed": 1, "episode_seed": 1,
+           "models": {}, "config": {"topology": "independent", "family": "first-order", "N": 4, "scenario": "zero",
+                                    "plants": 2, "episodes": 3, "T": 12}}
+    o, z = rows["oracle"], rows["zero"]
+    share = (z["sse_opening"] - o["sse_opening"]) / (z["sse_opening"] + z["sse_rest"] - o["sse_opening"] - o["sse_rest"])
+    text = render_opening(doc)
+    assert f"- `zero`: NRMSE {z['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; {share:.0%} of its" in text
+    with pytest.raises(ValueError, match="keep_traces"):
+        error_profile(run_closed_loop(ZeroController(), plants, "zero", 1, 4, 1), plants)
