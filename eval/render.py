@@ -60,11 +60,13 @@ CELL_RESULTS = {
     "diffusion-gain32-lead16": "study_diffusion_gain32_cell_lead16",
     # the N = 32 random first-order row again with the protocol's 16 episodes (the 4-episode file stays)
     "random-fo32-6000-16": "study_random_first-order32_cell6000_16",
+    # the N = 32 random gain lead row again with the protocol's 16 episodes (the 4-episode file stays)
+    "random-gain32-lead16": "study_random_gain32_cell_lead16",
 }
 """README section ``results-cell-<key>`` -> the test study ``data/results/<value>.json`` it renders."""
 
 GRID_ROWS = ("gain8-lead", "fo8", "N32-lead16", "fo32-16", "so8", "so32-16", "diffusion-gain8-lead", "diffusion-gain32-lead16",
-             "diffusion-fo8-nbr-lead", "diffusion-fo32-nbr-lead", "random-gain8-lead", "random-gain32-lead", "random-fo8-6000",
+             "diffusion-fo8-nbr-lead", "diffusion-fo32-nbr-lead", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
              "random-fo32-6000-16")
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
