@@ -72,12 +72,13 @@ def render_opening(doc: dict) -> str:
     head = (f"| controller | median NRMSE (× oracle) | RMS error s_2 | s_3 | s_4 | RMS error from s_{2 + n} | "
             f"excess squared error in s_2–s_{1 + n} | mean abs(a_1) | a_1 saturated |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    rest = {k: float(np.sqrt(np.mean(np.square(c["per_step"][n:])))) for k, c in rows.items()}
+    excess = {k: _excess_opening(c, o) for k, c in rows.items() if k != "oracle"}
     for name, c in rows.items():
         ps = c["per_step"]
-        rest = float(np.sqrt(np.mean(np.square(ps[n:]))))
-        share = _excess_opening(c, o) if name != "oracle" else float("nan")
+        share = excess.get(name, float("nan"))
         lines.append(f"| `{name}` | {c['median_nrmse']:.4f} ({c['median_nrmse'] / o['median_nrmse']:.2f}) | "
-                     + " | ".join(f"{x:.4f}" for x in ps[:3]) + f" | {rest:.4f} | "
+                     + " | ".join(f"{x:.4f}" for x in ps[:3]) + f" | {rest[name]:.4f} | "
                      + ("–" if np.isnan(share) else f"{share:.0%}")
                      + f" | {c['first_action_mean_abs']:.2f} | {c['first_action_saturated']:.0%} |")
     cfg = doc["config"]
@@ -87,16 +88,12 @@ def render_opening(doc: dict) -> str:
                   f"{', '.join(f'`{k}`: {v}' for k, v in doc['models'].items())}. RMS errors are of "
                   "(s − sp) / (2 · reach) over episodes and cells per scored step; \"excess\" is the squared error "
                   "beyond the oracle's on the same episodes. A diagnosis on the validation split, not a result."]
-    orest = float(np.sqrt(np.mean(np.square(o["per_step"][n:]))))
-    for name, c in rows.items():
-        if name == "oracle":
-            continue
-        share = _excess_opening(c, o)
-        rest = float(np.sqrt(np.mean(np.square(c["per_step"][n:]))))
+    for name, share in excess.items():
+        c = rows[name]
         lines.append(f"- `{name}`: NRMSE {c['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; "
                      + (f"{share:.0%} of its squared error beyond the oracle's lies in the first {n} scored steps, "
                         if not np.isnan(share) else "no squared error beyond the oracle's; ")
-                     + f"and from s_{2 + n} on its RMS error is {rest:.4f} against the oracle's {orest:.4f}; "
+                     + f"and from s_{2 + n} on its RMS error is {rest[name]:.4f} against the oracle's {rest['oracle']:.4f}; "
                      f"its first action is saturated in {c['first_action_saturated']:.0%} of cells "
                      f"(the oracle's in {o['first_action_saturated']:.0%}).")
     return "\n".join(lines) + "\n"
