@@ -11,19 +11,85 @@ exactly 0 once the offset is gone, and its NRMSE is small, so a small absolute e
 but pooled), its sum over the first ``OPENING`` scored steps and over the rest, and the first action's size and
 saturation. ``render_opening`` compares each controller with the oracle on the same episodes: the share of its
 excess squared error that lies in the opening steps, and its RMS error after them.
+
+``Handover(first, then)`` is a counterfactual controller for that split: its first ``calls`` actions of an
+episode are ``first``'s and every later one is ``then``'s. With ``then`` the oracle it answers "what NRMSE would
+this plant-blind opening leave if the controller knew the plant from its next call on?": the part of the ratio
+that the first action alone costs, since at that call a controller has seen only the free response (the
+runner's ``a_0 = 0``), which shows no cell's input gain.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["OPENING", "error_profile", "render_opening"]
+from .results_large import NRMSE_TARGET
+
+__all__ = ["OPENING", "Handover", "Proportional", "error_profile", "render_opening"]
 
 OPENING = 3
 """Scored steps that count as the opening (``s_2, s_3, s_4``: the first three a controller's actions move)."""
 
+HANDED = "-then-oracle"
+"""Name suffix of the ``Handover(first, oracle)`` rows of ``scripts/opening_profile.py --handover``."""
+
 SCORED_FROM = 2
 """First scored output, as the closed-loop runner scores (``s_2``: ``a_0`` is the runner's shared probe)."""
+
+
+class Handover:
+    """The first ``calls`` actions of each episode from ``first``, every later one from ``then``.
+
+    Both are reset with the episode; each is bound to the plant (``for_plant``) and observes the state
+    (``observe``) where it asks to, so an oracle ``then`` knows the plant from its first own call on. ``first`` is
+    called only on the steps it acts on (its history channels hold the runner's real ``a_{t-1}, s_{t-1}``).
+    """
+
+    def __init__(self, first, then, calls: int = 1, name: str | None = None):
+        if calls < 1:
+            raise ValueError(f"calls must be >= 1, got {calls}")
+        self.first, self.then, self.calls = first, then, int(calls)
+        self.name = name or f"{getattr(first, 'name', 'first')}-then-{getattr(then, 'name', 'then')}"
+        self.needs_state = any(bool(getattr(c, "needs_state", False)) for c in (first, then))
+        self._k = 0
+
+    def _binds(self) -> bool:
+        return any(callable(getattr(c, "for_plant", None)) for c in (self.first, self.then))
+
+    def __getattr__(self, key):
+        if key == "for_plant" and self._binds():
+            def bind(plant):
+                b = lambda c: c.for_plant(plant) if callable(getattr(c, "for_plant", None)) else c  # noqa: E731
+                return Handover(b(self.first), b(self.then), self.calls, self.name)
+            return bind
+        raise AttributeError(key)
+
+    def reset(self, batch: int) -> None:
+        self._k = 0
+        for c in (self.first, self.then):
+            if callable(getattr(c, "reset", None)):
+                c.reset(batch)
+
+    def observe(self, x) -> None:
+        for c in (self.first, self.then):
+            if getattr(c, "needs_state", False):
+                c.observe(x)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        self._k += 1
+        ctl = self.first if self._k <= self.calls else self.then
+        return ctl.act(s_prev, a_prev, s, setpoint)
+
+
+class Proportional:
+    """``a = k (sp_{t+1} - s_t)``: the plant-blind proportional action (a ``Handover`` opening to scan ``k`` over)."""
+
+    def __init__(self, k: float):
+        self.k = float(k)
+        self.name = f"p{self.k:g}"
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        return (self.k * (np.asarray(setpoint, np.float64) - np.asarray(s, np.float64))).astype(np.float32)
 
 
 def error_profile(result, plants) -> dict:
@@ -88,7 +154,10 @@ def render_opening(doc: dict) -> str:
                   f"{', '.join(f'`{k}`: {v}' for k, v in doc['models'].items())}. RMS errors are of "
                   "(s − sp) / (2 · reach) over episodes and cells per scored step; \"excess\" is the squared error "
                   "beyond the oracle's on the same episodes. A diagnosis on the validation split, not a result."]
+    handed = {k: rows[k]["median_nrmse"] / o["median_nrmse"] for k in rows if k.endswith(HANDED)}
     for name, share in excess.items():
+        if name in handed:
+            continue
         c = rows[name]
         lines.append(f"- `{name}`: NRMSE {c['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; "
                      + (f"{share:.0%} of its squared error beyond the oracle's lies in the first {n} scored steps, "
@@ -96,4 +165,13 @@ def render_opening(doc: dict) -> str:
                      + f"and from s_{2 + n} on its RMS error is {rest[name]:.4f} against the oracle's {rest['oracle']:.4f}; "
                      f"its first action is saturated in {c['first_action_saturated']:.0%} of cells "
                      f"(the oracle's in {o['first_action_saturated']:.0%}).")
+    if handed:
+        order = sorted(handed, key=handed.get)
+        lines.append(f"- With the plant known from the second call on (`<x>{HANDED}`: x's first action, then the "
+                     f"oracle's; `p<k>`: the action k (sp − s)), NRMSE "
+                     + ", ".join(f"`{k}` {handed[k]:.2f}×" for k in order)
+                     + f" the oracle's: the lowest, {handed[order[0]]:.2f}×, is what the best of these plant-blind "
+                       "first actions costs with nothing else missing: "
+                     + ("above" if handed[order[0]] > NRMSE_TARGET else "within")
+                     + f" issue 12's {NRMSE_TARGET:g}× NRMSE target.")
     return "\n".join(lines) + "\n"

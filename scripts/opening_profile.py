@@ -4,8 +4,9 @@
         --model runs/cell_work/models/9fa24a0963 --out data/results/opening_diffusion_fo8.json
     python -m eval render                       # README block ``opening-<key>`` (eval.opening:render_opening)
 
-Runs the one-step oracle, PID (tuned on training plants, ``eval.tables.baseline_controllers``), the zero action
-and the given DDPM model (DDIM-10; one sample, the protocol's default, or the median of ``--samples``) closed loop on the split's held-out plants
+Runs the one-step oracle, PID (tuned on training plants, ``eval.tables.baseline_controllers``), the zero action,
+with ``--plant-blind`` the model-free RLS one-step inverse (``eval.adaptive.RLSController``, defaults), with
+``--handover`` each plant-blind controller's first action followed by the oracle (``eval.opening.Handover``), and the given DDPM model (DDIM-10; one sample, the protocol's default, or the median of ``--samples``) closed loop on the split's held-out plants
 (default the validation split: a diagnosis, not a result) with traces, and writes each one's per-step RMS error,
 the split of its squared error between the opening steps and the rest, and its first action's size.
 """
@@ -36,6 +37,18 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="the DDPM sampler's seed")
     p.add_argument("--samples", type=int, nargs="+", default=[1],
                    help="one DDPM row per count: the median of this many DDIM samples per action (1: one sample)")
+    p.add_argument("--plant-blind", action="store_true",
+                   help="add `rls` (eval.adaptive.RLSController): a model-free adaptive one-step inverse that, like "
+                        "the DDPM, reads nothing of the plant; where it too misses the oracle's NRMSE, the opening "
+                        "is what a controller without plant knowledge pays")
+    p.add_argument("--handover", action="store_true",
+                   help="add, for pid, zero and each DDPM row, `<name>-then-oracle` (eval.opening.Handover): its "
+                        "first action, then the oracle's; the NRMSE that plant-blind opening leaves even with "
+                        "the plant known from the next call on")
+    p.add_argument("--first-gains", type=float, nargs="*", default=[],
+                   help="with --handover: also `p<k>-then-oracle` for each k, a first action k (sp - s) "
+                        "(eval.opening.Proportional) then the oracle's: a scan for the best plant-blind "
+                        "proportional opening")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
 
@@ -55,9 +68,21 @@ def main(argv=None) -> int:
     plants = proto.plants(args.topology, args.N, args.family)
     every, tunings = baseline_controllers(args.family, args.topology, args.N, seed=0)
     ctls = {"oracle": every["oracle"], "pid": every["pid"], "zero": every["zero"]}
+    if args.plant_blind:
+        from eval.adaptive import RLSController
+
+        ctls["rls"] = RLSController()
     for k in args.samples:
         ctls[args.name + ("" if k == 1 else f"-k{k}")] = load_controller(args.model, sampler="ddim", steps=10,
                                                                         samples=k, seed=args.seed)
+    if args.handover:
+        from eval.opening import Handover, Proportional
+
+        for name in [k for k in ctls if k not in ("oracle", "rls")]:
+            ctls[f"{name}-then-oracle"] = Handover(ctls[name], every["oracle"], name=f"{name}-then-oracle")
+        for k in args.first_gains:
+            first = Proportional(k)
+            ctls[f"{first.name}-then-oracle"] = Handover(first, every["oracle"], name=f"{first.name}-then-oracle")
     rows = {}
     for name, ctl in ctls.items():
         r = run_closed_loop(ctl, plants, args.scenario, args.episodes, args.T, proto.seeds.episode_seed,

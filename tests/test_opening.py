@@ -5,7 +5,7 @@ import pytest
 
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import heldout_plants, run_closed_loop
-from eval.opening import OPENING, error_profile, render_opening
+from eval.opening import OPENING, Handover, error_profile, render_opening
 
 
 def test_profile_pools_the_runners_nrmse_and_puts_the_oracles_zero_error_after_the_opening():
@@ -30,3 +30,32 @@ def test_profile_pools_the_runners_nrmse_and_puts_the_oracles_zero_error_after_t
     assert f"- `zero`: NRMSE {z['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; {share:.0%} of its" in text
     with pytest.raises(ValueError, match="keep_traces"):
         error_profile(run_closed_loop(ZeroController(), plants, "zero", 1, 4, 1), plants)
+
+
+def test_handover_acts_like_its_first_controller_once_and_like_the_oracle_after():
+    plants = heldout_plants("independent", 4, "first-order", n=2, seed=1)
+    args = ("zero", 3, 12, 1)
+    hand = run_closed_loop(Handover(ZeroController(), OracleController()), plants, *args, keep_traces=True)
+    zero = run_closed_loop(ZeroController(), plants, *args, keep_traces=True)
+    oracle = run_closed_loop(OracleController(), plants, *args, keep_traces=True)
+    a, s = np.asarray(hand.traces["a"]), np.asarray(hand.traces["s"])
+    assert np.all(a[:, 1] == 0.0)  # the zero action's first call
+    np.testing.assert_array_equal(s[:, 2], np.asarray(zero.traces["s"])[:, 2])  # so s_2 is the free response
+    # from its second call on the oracle acts: the offset the zero opening left is gone a step later than the
+    # oracle's own, and the error is then exactly 0, as the oracle's is
+    assert error_profile(hand, plants)["per_step"][-1] < 1e-6
+    assert hand.median_nrmse > oracle.median_nrmse
+    rows = {"oracle": error_profile(oracle, plants), "zero": error_profile(zero, plants),
+            "zero-then-oracle": error_profile(hand, plants)}
+    doc = {"rows": rows, "opening_steps": OPENING, "split": "validation", "plant_seed": 1, "episode_seed": 1,
+           "models": {}, "config": {"topology": "independent", "family": "first-order", "N": 4, "scenario": "zero",
+                                    "plants": 2, "episodes": 3, "T": 12}}
+    text = render_opening(doc)
+    ratio = hand.median_nrmse / oracle.median_nrmse
+    assert f"NRMSE `zero-then-oracle` {ratio:.2f}× the oracle's: the lowest, {ratio:.2f}×" in text
+    assert "- `zero-then-oracle`:" not in text  # summarised in one line, not a bullet of its own
+    # handing over after every call of the episode is the first controller itself
+    every = run_closed_loop(Handover(ZeroController(), OracleController(), calls=11), plants, *args)
+    assert every.median_nrmse == zero.median_nrmse
+    with pytest.raises(ValueError, match="calls"):
+        Handover(ZeroController(), OracleController(), calls=0)
