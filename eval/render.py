@@ -62,11 +62,15 @@ CELL_RESULTS = {
     "random-fo32-6000-16": "study_random_first-order32_cell6000_16",
     # the N = 32 random gain lead row again with the protocol's 16 episodes (the 4-episode file stays)
     "random-gain32-lead16": "study_random_gain32_cell_lead16",
+    # the N = 32 diffusion first-order lead row again with the protocol's 16 episodes (the 4-episode file stays)
+    "diffusion-fo32-nbr-lead16": "study_diffusion_first-order32_cellnbr_lead16",
+    # the N = 8 first-order models with the median of 5 samples, chosen on validation after the one-sample test
+    "fo8-k5": "study_fo8_cell_k5",
 }
 """README section ``results-cell-<key>`` -> the test study ``data/results/<value>.json`` it renders."""
 
-GRID_ROWS = ("gain8-lead", "fo8", "N32-lead16", "fo32-16", "so8", "so32-16", "diffusion-gain8-lead", "diffusion-gain32-lead16",
-             "diffusion-fo8-nbr-lead", "diffusion-fo32-nbr-lead", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
+GRID_ROWS = ("gain8-lead", "fo8-k5", "N32-lead16", "fo32-16", "so8", "so32-16", "diffusion-gain8-lead", "diffusion-gain32-lead16",
+             "diffusion-fo8-nbr-lead", "diffusion-fo32-nbr-lead16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
              "random-fo32-6000-16")
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
@@ -119,7 +123,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "recipe_validation_first_order": (tuple(f"data/results/recipe_validation/first-order8_{v}_validation.json" for v in (
         "epsilon-h2", "v-h0", "v-h2", "v-h2-gov", "v-h2-gov-2000", "v-h4-gov",
         "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5", "v-h2-gov-2000-cell",
-        "v-h2-2000-cell")),
+        "v-h2-2000-cell", "v-h2-2000-cell-k5")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_second_order": (tuple(f"data/results/recipe_validation/second-order8_{v}_validation.json"
                                              for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
