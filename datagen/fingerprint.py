@@ -1,11 +1,20 @@
 """Plant fingerprints: which plants a dataset holds, so evaluation can refuse the plants a model trained on.
 
 A plant's hash is the SHA-256 of its cell matrices and its coupling in the COO layout of DESIGN §3
-(``cell_A, cell_B, cell_C, cell_D, W_row, W_col, W_val``), each as float64 / int64 with its shape. The same
-plant gives the same hash whether it is a ``Plant`` in memory or a ``plants/<p>`` group of a dataset file.
+(``cell_A, cell_B, cell_C, cell_D, W_row, W_col, W_val``), each with its shape: the indices as int64, the values
+rounded to float32 (``sha256f32:``, the default). The same plant gives the same hash whether it is a ``Plant`` in
+memory or a ``plants/<p>`` group of a dataset file.
+
+Why float32: the cell matrices come out of ``scipy`` (``expm`` in ``control.c2d``), whose last bits depend on the
+machine's BLAS kernels. The same seeds drew plants whose float64 bytes differed between two machines of this
+project, so a float64 hash (``sha256:``, what runs and studies recorded before) made on one machine does not match
+the same plant hashed on another, and the held-out guard would miss a training plant. Rounded to float32, values a
+few float64 ulps apart hash alike except where they straddle a float32 rounding point (about one value in 10^8 per
+ulp of difference), while two different draws differ far beyond float32 precision. ``overlap_plants`` compares
+plants with recorded hashes of either kind, so older run.json files are still checked (as exactly as before).
 
     from datagen.fingerprint import plant_hash, dataset_fingerprint
-    plant_hash(plant)                 # 'sha256:9f…'
+    plant_hash(plant)                 # 'sha256f32:9f…'
     dataset_fingerprint("data/x.h5")  # {"seed", "topology", "family", "N", "plant_hashes": [...]}
 """
 
@@ -15,31 +24,49 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["plant_hash", "plant_hash_from_arrays", "dataset_fingerprint", "overlap"]
+__all__ = ["plant_hash", "plant_hash_from_arrays", "dataset_fingerprint", "overlap", "overlap_plants", "overlap_dataset",
+           "hash_kind", "HASH_KINDS"]
 
 _FIELDS = ("cell_A", "cell_B", "cell_C", "cell_D", "W_row", "W_col", "W_val")
 
 
-def plant_hash_from_arrays(arrays: dict) -> str:
-    """Hash of the DESIGN §3 plant arrays (``cell_A`` … ``W_val``)."""
+HASH_KINDS = {"f32": "sha256f32:", "f64": "sha256:"}
+"""Hash kind -> prefix: ``f32`` (values rounded to float32; the default) and ``f64`` (exact float64 bytes: older
+files)."""
+
+
+def hash_kind(h: str) -> str:
+    """The kind (``HASH_KINDS`` key) of a recorded plant hash, from its prefix."""
+    for kind, prefix in sorted(HASH_KINDS.items(), key=lambda kv: -len(kv[1])):
+        if str(h).startswith(prefix):
+            return kind
+    raise ValueError(f"not a plant hash: {h!r}")
+
+
+def plant_hash_from_arrays(arrays: dict, kind: str = "f32") -> str:
+    """Hash of the DESIGN §3 plant arrays (``cell_A`` … ``W_val``), of ``kind`` (``HASH_KINDS``)."""
+    if kind not in HASH_KINDS:
+        raise ValueError(f"unknown plant hash kind {kind!r}; choose from {', '.join(HASH_KINDS)}")
+    real = np.float32 if kind == "f32" else np.float64
     h = hashlib.sha256()
     for name in _FIELDS:
         a = np.asarray(arrays[name])
-        a = np.ascontiguousarray(a, dtype=np.int64 if name in ("W_row", "W_col") else np.float64)
+        a = np.ascontiguousarray(a, dtype=np.int64 if name in ("W_row", "W_col") else real)
         h.update(f"{name}{a.shape}".encode())
         h.update(a.tobytes())
-    return "sha256:" + h.hexdigest()
+    return HASH_KINDS[kind] + h.hexdigest()
 
 
-def plant_hash(plant) -> str:
+def plant_hash(plant, kind: str = "f32") -> str:
     """Hash of a ``datagen.Plant`` (equal to the hash of the group ``write_plant`` stores it as)."""
     W = plant.W.tocoo()
     return plant_hash_from_arrays({"cell_A": plant.cell_A, "cell_B": plant.cell_B, "cell_C": plant.cell_C,
-                                   "cell_D": plant.cell_D, "W_row": W.row, "W_col": W.col, "W_val": W.data})
+                                   "cell_D": plant.cell_D, "W_row": W.row, "W_col": W.col, "W_val": W.data}, kind)
 
 
-def dataset_fingerprint(path) -> dict:
-    """Generation seed, topology, family, grid and the hash of each plant of a dataset file.
+def dataset_fingerprint(path, kinds=("f32",)) -> dict:
+    """Generation seed, topology, family, grid and the hash of each plant of a dataset file (of each of ``kinds``,
+    in that order: all of one kind, then all of the next).
 
     Files without a ``plants/`` group (hand-made test files) give an empty ``plant_hashes``.
     """
@@ -57,8 +84,8 @@ def dataset_fingerprint(path) -> dict:
         }
         if "plants" in f:
             groups = sorted(f["plants"], key=lambda k: int(k) if str(k).isdigit() else str(k))
-            out["plant_hashes"] = [plant_hash_from_arrays({n: f["plants"][g][n][()] for n in _FIELDS})
-                                   for g in groups]
+            arrays = [{n: f["plants"][g][n][()] for n in _FIELDS} for g in groups]
+            out["plant_hashes"] = [plant_hash_from_arrays(a, k) for k in kinds for a in arrays]
     return out
 
 
@@ -66,3 +93,24 @@ def overlap(hashes_a, hashes_b) -> list[int]:
     """Positions in ``hashes_a`` whose hash is also in ``hashes_b``."""
     b = set(hashes_b or ())
     return [i for i, h in enumerate(hashes_a or ()) if h in b]
+
+
+def _kinds(hashes) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(hash_kind(h) for h in hashes or ()))
+
+
+def overlap_plants(plants, hashes) -> list[int]:
+    """Positions of ``plants`` whose hash, of any kind that ``hashes`` (recorded training plants) holds, is in it."""
+    kinds = _kinds(hashes)
+    b = set(hashes or ())
+    return [i for i, p in enumerate(plants) if any(plant_hash(p, k) in b for k in kinds)]
+
+
+def overlap_dataset(path, hashes) -> list[int]:
+    """Positions of the plants of dataset ``path`` whose hash, of any kind ``hashes`` holds, is in ``hashes``."""
+    kinds = _kinds(hashes)
+    if not kinds:
+        return []
+    fp = dataset_fingerprint(path, kinds)["plant_hashes"]
+    n = len(fp) // len(kinds)
+    return sorted({i % n for i in overlap(fp, hashes)}) if n else []

@@ -164,14 +164,14 @@ def training_overlap(data: str, run_config: dict, plants=()) -> list[str]:
     Uses the plant hashes run.json records (``datagen.fingerprint``). A data file without a ``plants/`` group
     counts as the training file when its generation seed, topology, family and grid equal the training file's.
     """
-    from datagen.fingerprint import dataset_fingerprint, overlap, plant_hash
+    from datagen.fingerprint import dataset_fingerprint, overlap_dataset, overlap_plants
 
     trained = run_config.get("data") or {}
     hashes = trained.get("plant_hashes") or []
     fp = dataset_fingerprint(data)
     found = []
     if hashes and fp["plant_hashes"]:
-        hit = overlap(fp["plant_hashes"], hashes)
+        hit = overlap_dataset(data, hashes)
         if hit:
             found.append(f"{data} holds {len(hit)} of its training plants")
     elif trained.get("generation_seed") is not None and not fp["plant_hashes"]:
@@ -180,7 +180,7 @@ def training_overlap(data: str, run_config: dict, plants=()) -> list[str]:
         if same:
             found.append(f"{data} has its training file's seed, topology, family and grid")
     if hashes and plants:
-        hit = overlap([plant_hash(p) for p in plants], hashes)
+        hit = overlap_plants(plants, hashes)
         if hit:
             found.append(f"closed-loop plants {hit} are training plants")
     if trained.get("path") and os.path.exists(trained["path"]) and os.path.samefile(trained["path"], data):

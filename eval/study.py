@@ -195,10 +195,10 @@ def check_heldout(plants, run_json: dict, what: str) -> list[int]:
     Returns the positions of the overlapping plants (empty when none); with no plant hashes in run.json
     (older runs) nothing can be checked and the result is empty.
     """
-    from datagen.fingerprint import overlap, plant_hash
+    from datagen.fingerprint import overlap_plants
 
     trained = (run_json.get("data") or {}).get("plant_hashes") or []
-    return overlap([plant_hash(p) for p in plants], trained) if trained else []
+    return overlap_plants(plants, trained) if trained else []
 
 
 def _read_model_json(run_dir: Path) -> dict:

@@ -1,5 +1,6 @@
 """Held-out guard: run.json names the plants a model trained on, and evaluation refuses them (issue 11)."""
 
+import copy
 import dataclasses
 import json
 import subprocess
@@ -95,3 +96,35 @@ def test_eval_report_setpoint_lead_wraps_only_the_ddpm_and_leaves_constant_setpo
     res = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert res.returncode == 2 and res.stderr.strip().count("\n") == 0 and "setpoint_lead" in res.stderr
     assert not (tmp / "bad").exists()
+
+
+def _nudged(plant, ulps: int):
+    """The same plant with every cell value moved ``ulps`` float64 steps up (another machine's BLAS last bits)."""
+    p = copy.deepcopy(plant)
+    for name in ("cell_A", "cell_B", "cell_C"):
+        a = np.asarray(getattr(p, name), dtype=np.float64).copy()
+        for _ in range(ulps):
+            a = np.nextafter(a, np.inf)
+        setattr(p, name, a)
+    return p
+
+
+def test_the_guard_still_sees_a_training_plant_whose_last_bits_differ_and_reads_older_float64_hashes():
+    from datagen.fingerprint import hash_kind, overlap_plants
+
+    plants = heldout_plants("independent", 8, "first-order", n=3, seed=2)
+    recorded = [plant_hash(p) for p in plants]
+    assert {hash_kind(h) for h in recorded} == {"f32"} and all(h.startswith("sha256f32:") for h in recorded)
+    # a few ulps in every cell value (what two machines' expm gave for the same seeds): the same hash
+    nudged = [_nudged(p, 3) for p in plants]
+    assert [plant_hash(p) for p in nudged] == recorded
+    assert overlap_plants(nudged, recorded[1:2]) == [1]
+    # the exact float64 hash that older run.json files record does not survive that, but still matches itself
+    old = [plant_hash(p, "f64") for p in plants]
+    assert [plant_hash(p, "f64") for p in nudged] != old and all(h.startswith("sha256:") for h in old)
+    assert overlap_plants(plants, old[2:]) == [2] and overlap_plants(plants, [recorded[0], old[2]]) == [0, 2]
+    # a different plant is a different hash
+    other = heldout_plants("independent", 8, "first-order", n=3, seed=1)
+    assert overlap_plants(other, recorded) == []
+    with pytest.raises(ValueError, match="not a plant hash"):
+        hash_kind("md5:00")
