@@ -90,8 +90,9 @@ def render_results_large(doc: dict) -> str:
                  + ".")
     if "pid" in miss and pid_rule(doc) == "paired":
         lines.append(f"`{cfg['name']}` / PID on the same plants and episodes (mean over training seeds of the median band "
-                     "reward over PID's, paired 95% interval): " + "; ".join(
-                         f"{sc} {v['ratio']:.3f} [{v['ratio_ci'][0]:.3f}, {v['ratio_ci'][1]:.3f}]"
+                     "reward over PID's, paired 95% interval; \"below\" where it lies wholly below 1): " + "; ".join(
+                         f"{sc} {v['ratio']:.4f} [{v['ratio_ci'][0]:.4f}, {v['ratio_ci'][1]:.4f}]"
+                         + (" below" if v["ratio_ci"][1] < 1.0 else "")
                          for sc, v in ((sc, cells[sc][cfg["name"]]["vs_pid"]) for sc in cells)) + ".")
     for student, teacher, r, within in student_gaps(doc):
         lines.append(f"Issue 13 target for `{student}` (one network pass per action) against its teacher `{teacher}`: "

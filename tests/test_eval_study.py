@@ -264,7 +264,7 @@ def test_not_below_pid_reads_the_paired_interval_where_the_study_kept_one():
     v = cells["fast"]["ddpm"]["vs_pid"]
     block = render_results_large(doc)
     assert "beyond the paired DDPM / PID interval: not met (zero, fast)" in block
-    assert f"fast {v['ratio']:.3f} [{v['ratio_ci'][0]:.3f}, {v['ratio_ci'][1]:.3f}]" in block
+    assert f"fast {v['ratio']:.4f} [{v['ratio_ci'][0]:.4f}, {v['ratio_ci'][1]:.4f}] below" in block
     for sc in cells:
         del cells[sc]["ddpm"]["vs_pid"]
     assert pid_rule(doc) == "unpaired" and targets(doc)["pid"] == []
