@@ -24,8 +24,8 @@ import hashlib
 
 import numpy as np
 
-__all__ = ["plant_hash", "plant_hash_from_arrays", "dataset_fingerprint", "overlap", "overlap_plants", "overlap_dataset",
-           "hash_kind", "HASH_KINDS"]
+__all__ = ["plant_hash", "plant_hash_from_arrays", "dataset_fingerprint", "overlap", "overlap_plants", "hash_kind",
+           "HASH_KINDS"]
 
 _FIELDS = ("cell_A", "cell_B", "cell_C", "cell_D", "W_row", "W_col", "W_val")
 
@@ -36,8 +36,8 @@ files)."""
 
 
 def hash_kind(h: str) -> str:
-    """The kind (``HASH_KINDS`` key) of a recorded plant hash, from its prefix."""
-    for kind, prefix in sorted(HASH_KINDS.items(), key=lambda kv: -len(kv[1])):
+    """The kind (``HASH_KINDS`` key) of a recorded plant hash, from its prefix (no prefix is another's prefix)."""
+    for kind, prefix in HASH_KINDS.items():
         if str(h).startswith(prefix):
             return kind
     raise ValueError(f"not a plant hash: {h!r}")
@@ -57,17 +57,22 @@ def plant_hash_from_arrays(arrays: dict, kind: str = "f32") -> str:
     return HASH_KINDS[kind] + h.hexdigest()
 
 
+def _plant_arrays(plant) -> dict:
+    W = plant.W.tocoo()
+    return {"cell_A": plant.cell_A, "cell_B": plant.cell_B, "cell_C": plant.cell_C, "cell_D": plant.cell_D,
+            "W_row": W.row, "W_col": W.col, "W_val": W.data}
+
+
 def plant_hash(plant, kind: str = "f32") -> str:
     """Hash of a ``datagen.Plant`` (equal to the hash of the group ``write_plant`` stores it as)."""
-    W = plant.W.tocoo()
-    return plant_hash_from_arrays({"cell_A": plant.cell_A, "cell_B": plant.cell_B, "cell_C": plant.cell_C,
-                                   "cell_D": plant.cell_D, "W_row": W.row, "W_col": W.col, "W_val": W.data}, kind)
+    return plant_hash_from_arrays(_plant_arrays(plant), kind)
 
 
-def dataset_fingerprint(path, kinds=("f32",)) -> dict:
-    """Generation seed, topology, family, grid and the hash of each plant of a dataset file (of each of ``kinds``,
-    in that order: all of one kind, then all of the next).
+def dataset_fingerprint(path, against=None) -> dict:
+    """Generation seed, topology, family, grid and the hash of each plant of a dataset file.
 
+    With ``against`` (recorded training-plant hashes, of either kind) it also gives ``overlap``: the positions of
+    the file's plants that are among them (``overlap_plants``), from the same read of the file.
     Files without a ``plants/`` group (hand-made test files) give an empty ``plant_hashes``.
     """
     import h5py
@@ -82,10 +87,13 @@ def dataset_fingerprint(path, kinds=("f32",)) -> dict:
             "N": int(attrs["N"]) if "N" in attrs else None,
             "plant_hashes": [],
         }
+        arrays = []
         if "plants" in f:
             groups = sorted(f["plants"], key=lambda k: int(k) if str(k).isdigit() else str(k))
             arrays = [{n: f["plants"][g][n][()] for n in _FIELDS} for g in groups]
-            out["plant_hashes"] = [plant_hash_from_arrays(a, k) for k in kinds for a in arrays]
+            out["plant_hashes"] = [plant_hash_from_arrays(a) for a in arrays]
+        if against is not None:
+            out["overlap"] = _overlap_arrays(arrays, against)
     return out
 
 
@@ -95,22 +103,13 @@ def overlap(hashes_a, hashes_b) -> list[int]:
     return [i for i, h in enumerate(hashes_a or ()) if h in b]
 
 
-def _kinds(hashes) -> tuple[str, ...]:
-    return tuple(dict.fromkeys(hash_kind(h) for h in hashes or ()))
+def _overlap_arrays(arrays, hashes) -> list[int]:
+    """Positions in ``arrays`` (plant array dicts) whose hash, of any kind ``hashes`` holds, is in ``hashes``."""
+    b = set(hashes or ())
+    kinds = tuple(dict.fromkeys(hash_kind(h) for h in b))
+    return [i for i, a in enumerate(arrays) if any(plant_hash_from_arrays(a, k) in b for k in kinds)]
 
 
 def overlap_plants(plants, hashes) -> list[int]:
     """Positions of ``plants`` whose hash, of any kind that ``hashes`` (recorded training plants) holds, is in it."""
-    kinds = _kinds(hashes)
-    b = set(hashes or ())
-    return [i for i, p in enumerate(plants) if any(plant_hash(p, k) in b for k in kinds)]
-
-
-def overlap_dataset(path, hashes) -> list[int]:
-    """Positions of the plants of dataset ``path`` whose hash, of any kind ``hashes`` holds, is in ``hashes``."""
-    kinds = _kinds(hashes)
-    if not kinds:
-        return []
-    fp = dataset_fingerprint(path, kinds)["plant_hashes"]
-    n = len(fp) // len(kinds)
-    return sorted({i % n for i in overlap(fp, hashes)}) if n else []
+    return _overlap_arrays([_plant_arrays(p) for p in plants], hashes)

@@ -164,14 +164,14 @@ def training_overlap(data: str, run_config: dict, plants=()) -> list[str]:
     Uses the plant hashes run.json records (``datagen.fingerprint``). A data file without a ``plants/`` group
     counts as the training file when its generation seed, topology, family and grid equal the training file's.
     """
-    from datagen.fingerprint import dataset_fingerprint, overlap_dataset, overlap_plants
+    from datagen.fingerprint import dataset_fingerprint, overlap_plants
 
     trained = run_config.get("data") or {}
     hashes = trained.get("plant_hashes") or []
-    fp = dataset_fingerprint(data)
+    fp = dataset_fingerprint(data, against=hashes)
     found = []
     if hashes and fp["plant_hashes"]:
-        hit = overlap_dataset(data, hashes)
+        hit = fp["overlap"]
         if hit:
             found.append(f"{data} holds {len(hit)} of its training plants")
     elif trained.get("generation_seed") is not None and not fp["plant_hashes"]:

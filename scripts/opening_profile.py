@@ -76,13 +76,12 @@ def main(argv=None) -> int:
         ctls[args.name + ("" if k == 1 else f"-k{k}")] = load_controller(args.model, sampler="ddim", steps=10,
                                                                         samples=k, seed=args.seed)
     if args.handover:
-        from eval.opening import Handover, Proportional
+        from eval.opening import HANDED, Handover, Proportional
 
-        for name in [k for k in ctls if k not in ("oracle", "rls")]:
-            ctls[f"{name}-then-oracle"] = Handover(ctls[name], every["oracle"], name=f"{name}-then-oracle")
-        for k in args.first_gains:
-            first = Proportional(k)
-            ctls[f"{first.name}-then-oracle"] = Handover(first, every["oracle"], name=f"{first.name}-then-oracle")
+        firsts = {k: c for k, c in ctls.items() if k not in ("oracle", "rls")}
+        firsts.update((q.name, q) for q in map(Proportional, args.first_gains))
+        for name, first in firsts.items():
+            ctls[name + HANDED] = Handover(first, every["oracle"], name=name + HANDED)
     rows = {}
     for name, ctl in ctls.items():
         r = run_closed_loop(ctl, plants, args.scenario, args.episodes, args.T, proto.seeds.episode_seed,
