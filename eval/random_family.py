@@ -50,8 +50,15 @@ def render_random_family(data: dict) -> str:
         target = [c for c in ("zero", "constant", "varying") if c in cols]
         ok = len(target) == 3 and prot["split"] == "test" and all(
             scen[c][_DDPM]["ratio"] >= 0.9 and scen[c][_DDPM]["mean"] >= scen[c][pid]["mean"] for c in target)
-        reads.append(f"Issue 18's target (>= 0.9x oracle and >= PID in zero, constant and varying, test split): "
-                     f"{'met' if ok else 'not met'}.")
+        line = (f"Issue 18's target (>= 0.9x oracle and >= PID in zero, constant and varying, test split): "
+                f"{'met' if ok else 'not met'}")
+        paired = [data.get("paired", {}).get(c, {}).get(pid) for c in target]
+        if not ok and len(target) == 3 and prot["split"] == "test" and all(paired):
+            # the grid's rule (issue 12): below PID only where the paired interval of DDPM / PID lies wholly below 1
+            ok_paired = all(scen[c][_DDPM]["ratio"] >= 0.9 and v["ratio_ci95"][1] >= 1 for c, v in zip(target, paired))
+            line += (" by the medians; by the grid's rule (not below PID beyond the paired 95% interval of DDPM / "
+                     f"PID), {'met' if ok_paired else 'not met'}")
+        reads.append(line + ".")
     for c in cols:
         for ref, v in data.get("paired", {}).get(c, {}).items():
             if ref == pid and _DDPM in names and scen[c][_DDPM]["mean"] < scen[c][pid]["mean"]:

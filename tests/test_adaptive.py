@@ -68,7 +68,8 @@ def test_render_random_family_reads_the_committed_json():
 
 def test_render_random_family_says_whether_a_shortfall_to_pid_is_inside_the_intervals():
     """Below PID in a scenario, the reading says in how many the two 95% intervals overlap, and names the
-    controller's estimator; the target stays "not met" (it asks for the mean)."""
+    controller's estimator; the target is "not met" by the medians, and with a paired interval in all three
+    scenarios a second reading applies the grid's rule: below PID only where that interval lies wholly below 1."""
     from eval.random_family import render_random_family
 
     def row(mean, lo, hi):
@@ -92,8 +93,13 @@ def test_render_random_family_says_whether_a_shortfall_to_pid_is_inside_the_inte
     md = render_random_family(data)
     assert "On the same episodes in constant, DDPM / PID = 0.990 [0.970, 1.010] (paired 95% interval), which " \
            "includes 1." in md and "in zero, DDPM / PID" not in md  # only where DDPM is below PID
+    assert "not met by the medians" not in md  # no paired interval in varying: no second reading
+    data["paired"]["varying"] = {"pid (sign, reach given)": {"ratio": 1.02, "ratio_ci95": [1.01, 1.03]}}
+    assert "test split): not met by the medians; by the grid's rule (not below PID beyond the paired 95% " \
+           "interval of DDPM / PID), met." in render_random_family(data)
     data["paired"]["constant"]["pid (sign, reach given)"]["ratio_ci95"] = [0.97, 0.995]
-    assert "(paired 95% interval), entirely below 1." in render_random_family(data)
+    md = render_random_family(data)
+    assert "(paired 95% interval), entirely below 1." in md and "interval of DDPM / PID), not met." in md
 
 
 # -- per-cell normalisation (issue 18: NormalisedController, GainEstimator, normalised_windows) ---------------
