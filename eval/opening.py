@@ -25,13 +25,16 @@ import numpy as np
 
 from .results_large import NRMSE_TARGET
 
-__all__ = ["OPENING", "Handover", "Proportional", "error_profile", "render_opening"]
+__all__ = ["GAIN_BLIND", "OPENING", "GainBlind", "Handover", "Proportional", "error_profile", "render_opening"]
 
 OPENING = 3
 """Scored steps that count as the opening (``s_2, s_3, s_4``: the first three a controller's actions move)."""
 
 HANDED = "-then-oracle"
 """Name suffix of the ``Handover(first, oracle)`` rows of ``scripts/opening_profile.py --handover``."""
+
+GAIN_BLIND = "gain-blind"
+"""Name of the ``GainBlind`` controller; ``GAIN_BLIND + HANDED`` is its opening followed by the oracle."""
 
 SCORED_FROM = 2
 """First scored output, as the closed-loop runner scores (``s_2``: ``a_0`` is the runner's shared probe)."""
@@ -90,6 +93,66 @@ class Proportional:
 
     def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
         return (self.k * (np.asarray(setpoint, np.float64) - np.asarray(s, np.float64))).astype(np.float32)
+
+
+class GainBlind:
+    """The one-step inverse of a controller that knows everything about the plant but its cells' gains.
+
+    On ``first-order`` and ``gain`` cells (one state each, ``s_{t+1} = α x + c b (a + w)`` with ``w = (W y)`` the
+    coupling) the free response that a controller has seen at its first call (the runner's ``a_0 = 0``) shows
+    each cell's pole, its state and its neighbours' outputs, but nothing of its input gain ``c b = g (1 - α)``.
+    With ``g`` unknown and drawn from the family's prior, the action that minimises the expected squared error of
+    ``s_{t+1}`` is the oracle's with ``c b`` replaced by ``κ (1 - α)``, ``κ = E[g²] / E[g]``
+    (``a = (sp - α x) / (κ (1 - α)) - w``, then clipped to [-1, 1], which is still the minimiser of a convex
+    error in one variable). As the opening of ``Handover(GainBlind(), oracle)`` it prices the first action of
+    a controller that lacks only what the free response cannot show: no controller that reads the plant only
+    through its outputs has a smaller expected squared error at ``s_2`` (a bound on that error, not on the
+    per-episode NRMSE statistic the protocol reports).
+
+    Parameters
+    ----------
+    gain_range : (float, float)
+        The prior ``g ~ U(lo, hi)`` of each cell's DC gain (``datagen.cells.GAIN_RANGE`` for the ``first-order``
+        family, whose gains are independent per cell).
+    """
+
+    name = GAIN_BLIND
+    needs_state = True
+
+    def __init__(self, gain_range: tuple[float, float] | None = None, plant=None):
+        from datagen.cells import GAIN_RANGE
+
+        lo, hi = (float(v) for v in (GAIN_RANGE if gain_range is None else gain_range))
+        if not 0 < lo <= hi:
+            raise ValueError(f"gain_range must satisfy 0 < lo <= hi, got {(lo, hi)}")
+        self.gain_range = (lo, hi)
+        # E[g²] / E[g] of U(lo, hi); lo == hi: the gain itself
+        self.kappa = (lo * lo + lo * hi + hi * hi) / 3.0 / ((lo + hi) / 2.0)
+        self.plant, self._x = plant, None
+        if plant is not None:
+            if plant.topology == "mimo" or plant.block != 1 or plant.cell_A.shape[1:] != (1, 1):
+                raise ValueError("GainBlind needs a grid of one-state cells (first-order or gain families, block 1)")
+            self._alpha = plant.cell_A[:, 0, 0]
+            self._c = plant.cell_C[:, 0, 0]
+            self._cb_hat = self.kappa * (1.0 - self._alpha)
+
+    def for_plant(self, plant) -> "GainBlind":
+        return GainBlind(self.gain_range, plant)
+
+    def reset(self, batch: int) -> None:
+        self._x = None
+
+    def observe(self, x) -> None:
+        self._x = np.asarray(x, dtype=np.float64)
+
+    def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
+        if self.plant is None or self._x is None:
+            raise ValueError("GainBlind needs for_plant(plant) and observe(x) before act")
+        x = self._x.reshape(self._x.shape[0], -1)
+        w = np.asarray(self.plant.W @ (self._c * x).T).T           # coupling input from the outputs y = c x
+        sp = np.asarray(setpoint, dtype=np.float64).reshape(x.shape)
+        a = (sp - self._c * self._alpha * x) / self._cb_hat - w
+        return np.clip(a, -1.0, 1.0).reshape(np.shape(s)).astype(np.float32)
 
 
 def error_profile(result, plants) -> dict:
@@ -155,8 +218,9 @@ def render_opening(doc: dict) -> str:
                   "(s − sp) / (2 · reach) over episodes and cells per scored step; \"excess\" is the squared error "
                   "beyond the oracle's on the same episodes. A diagnosis on the validation split, not a result."]
     handed = {k: rows[k]["median_nrmse"] / o["median_nrmse"] for k in rows if k.endswith(HANDED)}
+    blind = handed.pop(GAIN_BLIND + HANDED, None)  # not plant-blind: its own line below
     for name, share in excess.items():
-        if name in handed:
+        if name in handed or name == GAIN_BLIND + HANDED:
             continue
         c = rows[name]
         lines.append(f"- `{name}`: NRMSE {c['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; "
@@ -174,4 +238,13 @@ def render_opening(doc: dict) -> str:
                        "first actions costs with nothing else missing: "
                      + ("above" if handed[order[0]] > NRMSE_TARGET else "within")
                      + f" issue 12's {NRMSE_TARGET:g}× NRMSE target.")
+    if blind is not None:
+        lines.append(f"- `{GAIN_BLIND}{HANDED}` (`eval.opening.GainBlind`: a first action that knows the plant, "
+                     "its state and the coupling, all but each cell's gain, which the free response before it does "
+                     "not show, and minimises the expected squared error of s_2 over the family's gain prior; then "
+                     f"the oracle's): NRMSE {blind:.2f}× the oracle's, "
+                     + ("above" if blind > NRMSE_TARGET else "within")
+                     + f" the {NRMSE_TARGET:g}× target. No controller that reads the plant only through its outputs "
+                       "makes a smaller expected squared error at s_2 (a bound on that error; the NRMSE is a median "
+                       "over episodes of each episode's RMS error, which it bounds only approximately).")
     return "\n".join(lines) + "\n"

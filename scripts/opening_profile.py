@@ -6,7 +6,8 @@
 
 Runs the one-step oracle, PID (tuned on training plants, ``eval.tables.baseline_controllers``), the zero action,
 with ``--plant-blind`` the model-free RLS one-step inverse (``eval.adaptive.RLSController``, defaults), with
-``--handover`` each plant-blind controller's first action followed by the oracle (``eval.opening.Handover``), and the given DDPM model (DDIM-10; one sample, the protocol's default, or the median of ``--samples``) closed loop on the split's held-out plants
+``--handover`` each plant-blind controller's first action followed by the oracle (``eval.opening.Handover``; with
+``--gain-blind`` also the first action of a controller that lacks only the cells' gains, ``eval.opening.GainBlind``), and the given DDPM model (DDIM-10; one sample, the protocol's default, or the median of ``--samples``) closed loop on the split's held-out plants
 (default the validation split: a diagnosis, not a result) with traces, and writes each one's per-step RMS error,
 the split of its squared error between the opening steps and the rest, and its first action's size.
 """
@@ -49,6 +50,10 @@ def main(argv=None) -> int:
                    help="with --handover: also `p<k>-then-oracle` for each k, a first action k (sp - s) "
                         "(eval.opening.Proportional) then the oracle's: a scan for the best plant-blind "
                         "proportional opening")
+    p.add_argument("--gain-blind", action="store_true",
+                   help="with --handover: also `gain-blind-then-oracle`, the first action of a controller that knows "
+                        "all but each cell's gain (eval.opening.GainBlind: the expected-error minimiser over the "
+                        "family's gain prior) then the oracle's; one-state cells only")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
 
@@ -80,6 +85,10 @@ def main(argv=None) -> int:
 
         firsts = {k: c for k, c in ctls.items() if k not in ("oracle", "rls")}
         firsts.update((q.name, q) for q in map(Proportional, args.first_gains))
+        if args.gain_blind:
+            from eval.opening import GainBlind
+
+            firsts[GainBlind.name] = GainBlind()
         for name, first in firsts.items():
             ctls[name + HANDED] = Handover(first, every["oracle"], name=name + HANDED)
     rows = {}

@@ -59,3 +59,44 @@ def test_handover_acts_like_its_first_controller_once_and_like_the_oracle_after(
     assert every.median_nrmse == zero.median_nrmse
     with pytest.raises(ValueError, match="calls"):
         Handover(ZeroController(), OracleController(), calls=0)
+
+
+def test_gain_blind_is_the_oracle_with_the_expected_gain_and_minimises_the_expected_error():
+    """GainBlind: the oracle's action with each cell's input gain c b replaced by κ (1 - α), κ = E[g²] / E[g];
+    that κ minimises the expected squared one-step error over g ~ U(lo, hi); and its handover row gets a line
+    of its own, apart from the plant-blind openings'."""
+    from datagen.policies import oracle_action
+    from eval.opening import GAIN_BLIND, HANDED, GainBlind
+
+    plant = heldout_plants("diffusion", 4, "first-order", n=1, seed=1)[0]
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.2, 0.2, (3, plant.n_x))
+    alpha, c, cb = plant.cell_A[:, 0, 0], plant.cell_C[:, 0, 0], (plant.cell_C @ plant.cell_B)[:, 0, 0]
+    y = c * x
+    w = np.asarray(plant.W @ y.T).T
+    sp = (c * alpha * x + cb * w + rng.uniform(-0.05, 0.05, x.shape)).reshape(3, 4, 4)  # reachable: no clipping
+    ctl = GainBlind().for_plant(plant)
+    ctl.reset(3)
+    ctl.observe(x)
+    a_gb = ctl.act(None, None, np.zeros((3, 4, 4), np.float32), sp).reshape(3, -1).astype(np.float64)
+    a_or = oracle_action(plant, x, sp, clip=False).reshape(3, -1)
+    assert np.abs(a_gb).max() < 1 and np.abs(a_or).max() < 1
+    kappa = GainBlind().kappa
+    np.testing.assert_allclose((a_gb + w) * kappa * (1 - alpha), (a_or + w) * cb, rtol=1e-5, atol=1e-7)
+    # κ minimises E_g[(m + g (1 - α) z)²] over z: a finer or coarser κ has a larger expected error
+    g = np.linspace(0.5, 2.0, 20001)
+    err = lambda k: np.mean((1.0 - g / k) ** 2)  # noqa: E731  (m = 1, z = -m / (k (1 - α)))
+    assert abs(kappa - 1.4) < 1e-12 and err(kappa) < min(err(kappa * 0.99), err(kappa * 1.01))
+    assert GainBlind((1.5, 1.5)).kappa == 1.5
+    with pytest.raises(ValueError, match="one-state"):
+        GainBlind().for_plant(heldout_plants("independent", 4, "second-order", n=1, seed=1)[0])
+    row = {"per_step": [0.1, 0.0], "sse_opening": 0.01, "sse_rest": 0.0, "pooled_nrmse": 0.07, "median_nrmse": 0.02,
+           "first_action_mean_abs": 0.5, "first_action_saturated": 0.0}
+    rows = {"oracle": dict(row, median_nrmse=0.01, sse_opening=0.005), "p1" + HANDED: dict(row, median_nrmse=0.013),
+            GAIN_BLIND + HANDED: dict(row, median_nrmse=0.0115)}
+    doc = {"rows": rows, "opening_steps": 1, "split": "validation", "plant_seed": 1, "episode_seed": 1, "models": {},
+           "config": {"topology": "diffusion", "family": "first-order", "N": 4, "scenario": "zero", "plants": 1,
+                      "episodes": 1, "T": 3}}
+    text = render_opening(doc)
+    assert "NRMSE `p1-then-oracle` 1.30× the oracle's: the lowest, 1.30×" in text
+    assert "`gain-blind-then-oracle` (`eval.opening.GainBlind`" in text and "NRMSE 1.15× the oracle's, above the 1.1× target" in text
