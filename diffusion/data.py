@@ -179,10 +179,13 @@ class WindowDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, source: _Source, runs: np.ndarray, steps: int, history: int, target: str,
-                 mix_choice: np.ndarray | None):
+                 mix_choice: np.ndarray | None, opening: bool = False):
         self.source, self.runs, self.history, self.target = source, np.asarray(runs, np.int64), history, target
-        self.t0 = 1 + history
-        self.per_run = steps - 1 - history
+        # opening: the windows of t = 1 ... history too, their steps before the run's start filled as
+        # DiffusionController.window fills them (the run's s_0 and a zero action)
+        self.opening = bool(opening) and history > 0
+        self.t0 = 1 if self.opening else 1 + history
+        self.per_run = steps - self.t0
         self.mix_choice = mix_choice  # (R, T+1) bool: True = setpoint in channel s_next (target "mix")
         self.channels = channel_names(history)
 
@@ -214,13 +217,22 @@ class WindowDataset(torch.utils.data.Dataset):
                 nxt = np.where(use_sp[:, None, None], arr["setpoints"][r, t + 1], nxt)
             chans = [s[r, t - 1], a[r, t - 1], s[r, t], a[r, t], nxt]
             for k in range(2, self.history + 2):
-                chans += [s[r, t - k], a[r, t - k]]
+                j = t - k
+                if self.opening and j.min() < 0:  # before the start: s_0 and a zero action
+                    before = (j < 0)[:, None, None]
+                    chans += [s[r, np.maximum(j, 0)], np.where(before, 0.0, a[r, np.maximum(j, 0)]).astype(a.dtype)]
+                else:
+                    chans += [s[r, j], a[r, j]]
             return np.stack(chans, axis=1)
         out = []
         for ri, ti, sp in zip(r, t, use_sp):  # one contiguous read per array and window
             lo = ti - 1 - self.history
-            s = arr["states"][ri, lo:ti + 2][::-1]  # s_{t+1}, s_t, s_{t-1}, ..., s_lo
-            a = arr["actions"][ri, lo:ti + 1][::-1]  # a_t, a_{t-1}, ..., a_lo
+            pad = max(0, -lo)  # steps before the run's start (opening windows only)
+            s = arr["states"][ri, lo + pad:ti + 2][::-1]  # s_{t+1}, s_t, s_{t-1}, ..., s_lo
+            a = arr["actions"][ri, lo + pad:ti + 1][::-1]  # a_t, a_{t-1}, ..., a_lo
+            if pad:
+                s = np.concatenate([s, np.repeat(s[-1:], pad, axis=0)])
+                a = np.concatenate([a, np.zeros((pad,) + a.shape[1:], a.dtype)])
             nxt = arr["setpoints"][ri, ti + 1] if sp else s[0]
             chans = [s[2], a[1], s[1], a[0], nxt]
             for k in range(2, self.history + 2):
@@ -312,8 +324,13 @@ def _fit(train: WindowDataset) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def load_data(path: str | os.PathLike, *, history: int = 0, target: str = "auto", val_fraction: float = 0.1,
-              seed: int = 0, in_memory: bool | str = "auto") -> WindowData:
-    """Check ``path`` (``check_file``), split its runs and fit the normalisation; see the module docstring."""
+              seed: int = 0, in_memory: bool | str = "auto", opening: bool = False) -> WindowData:
+    """Check ``path`` (``check_file``), split its runs and fit the normalisation; see the module docstring.
+
+    ``opening``: with ``history`` > 0, also the windows of each run's first ``history`` steps, whose steps
+    before the run's start hold the run's ``s_0`` and a zero action, as the controller fills them at its first
+    calls (without it those calls see windows no training window is like).
+    """
     info = check_file(path)
     target = _resolve_target(target, info)
     if history < 0:
@@ -327,8 +344,8 @@ def load_data(path: str | os.PathLike, *, history: int = 0, target: str = "auto"
     if target == "mix":
         mix = np.random.default_rng([seed, 0x31]).random((info.runs, info.steps + 1)) < 0.5
     train_runs, val_runs = split_runs(info.runs, val_fraction, seed)
-    train = WindowDataset(source, train_runs, info.steps, history, target, mix)
-    val = WindowDataset(source, val_runs, info.steps, history, target, mix) if len(val_runs) else None
+    train = WindowDataset(source, train_runs, info.steps, history, target, mix, opening)
+    val = WindowDataset(source, val_runs, info.steps, history, target, mix, opening) if len(val_runs) else None
     mean, std, p95 = _fit(train)
     return WindowData(str(path), train, val, train.channels, info.grid, mean, std, p95, target, history,
                       train_runs, val_runs, info)

@@ -78,6 +78,9 @@ class TrainConfig:
     """What channel ``s_next`` holds: ``s_next`` | ``setpoint`` | ``mix`` | ``auto`` (setpoint if the file has them)."""
     history: int = 0
     """Extra history steps H: channels s_prev2, a_prev2, ... (windows start at t = 1 + H)."""
+    opening: bool = False
+    """With H > 0, windows start at t = 1: the steps before a run's start hold its s_0 and a zero action, as the
+    controller fills them at an episode's first H calls (``diffusion.data.load_data``)."""
     seed: int = 0
     """Seeds the weights, the split, the data order and the noise."""
     device: str = "auto"

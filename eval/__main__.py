@@ -49,7 +49,8 @@ def _study(args) -> int:
                       family=args.family, data_runs=args.data_runs, data_plants=args.data_plants,
                       data_steps=args.data_steps, policy=args.policy, data_scenario=args.data_scenario,
                       noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
-                      batch_size=args.batch_size, target=args.target, history=args.history, prediction=args.prediction,
+                      batch_size=args.batch_size, target=args.target, history=args.history, opening=args.opening,
+                      prediction=args.prediction,
                       sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
                       governor=args.governor, setpoint_lead=args.setpoint_lead, tiling=args.tiling,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
@@ -95,6 +96,9 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--batch-size", type=int, default=d("batch_size"))
     s.add_argument("--target", default=d("target"))
     s.add_argument("--history", type=int, default=d("history"))
+    s.add_argument("--opening", action="store_true",
+                   help="with --history: train also on each run's first H windows, the steps before its start "
+                        "filled as the controller fills them")
     s.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=d("prediction"),
                    help="what the UNet predicts (default epsilon)")
     s.add_argument("--sampler", default=d("sampler"))

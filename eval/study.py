@@ -87,6 +87,8 @@ class StudyConfig:
     """What channel s_next holds in training (``s_next``: hindsight, ``setpoint``, ``mix``, ``auto``)."""
     history: int = 0
     """Extra history steps."""
+    opening: bool = False
+    """With history: also train on each run's first ``history`` windows (``diffusion.data.load_data``)."""
     prediction: str = "epsilon"
     """What the UNet predicts (``TrainConfig.prediction``): epsilon, sample (x0) or v_prediction."""
     sampler: str = "ddim"
@@ -158,6 +160,8 @@ def _train_recipe(cfg: StudyConfig, seed: int) -> dict:
                   target=cfg.target, history=cfg.history, seed=seed)
     if cfg.prediction != "epsilon":  # only then: the cache keys of epsilon models stay as they were
         recipe["prediction"] = cfg.prediction
+    if cfg.opening:  # likewise: without it a model keeps the cache key it had before the option existed
+        recipe["opening"] = True
     return recipe
 
 

@@ -327,3 +327,29 @@ def test_setpoint_lead_wraps_the_learned_controller_only(toy, tmp_path):
             assert led["cells"][sc][name]["per_seed"] == doc["cells"][sc][name]["per_seed"], (sc, name)
     bad = _study("--split", "test", *TOY, "--model", models, "--setpoint-lead", "3", "--out", str(tmp_path / "b.json"))
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "setpoint_lead" in bad.stderr
+
+
+def test_opening_reaches_the_trainer_and_keys_a_model_folder_of_its_own(tmp_path, monkeypatch):
+    """``--opening`` goes into the training recipe (so into the model's cache folder name) only when set: every
+    model trained before the option existed keeps its folder; with it, the trainer is asked for it."""
+    import dataclasses
+
+    import diffusion.train as dtrain
+    from eval.study import StudyConfig, _data_recipe, _hash, _make_model, _train_recipe
+
+    cfg = StudyConfig(work=str(tmp_path), out=str(tmp_path / "s.json"), history=2)
+    assert "opening" not in _train_recipe(cfg, 0)
+    on = dataclasses.replace(cfg, opening=True)
+    assert _train_recipe(on, 0)["opening"] is True
+    data = tmp_path / "data" / f"{_hash(_data_recipe(on, 0))}.h5"
+    data.parent.mkdir(parents=True)
+    data.write_bytes(b"")
+    calls = []
+
+    class _Res:
+        step, train_loss = cfg.train_steps, 0.5
+
+    monkeypatch.setattr(dtrain, "train", lambda c: calls.append(c) or _Res())
+    out = _make_model(on, 0, log=lambda s: None)
+    assert calls[0].opening is True and calls[0].history == 2
+    assert out.name != _hash(dict(_train_recipe(cfg, 0), data=data.name))

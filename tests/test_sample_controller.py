@@ -244,3 +244,33 @@ def test_sample_command_missing_model_and_grid(tmp_path, data_file):
     run = _save_random_run(tmp_path / "r8")
     res = _cli("--model", run, "--data", other, "--out", tmp_path / "x.h5")
     assert res.returncode == 2 and "grid 4" in res.stderr
+
+
+def test_opening_windows_are_the_windows_the_controller_feeds_its_model(tmp_path, data_file):
+    """``load_data(..., opening=True)``: the windows of a run's first H steps too, each equal, channel for
+    channel, to the window ``DiffusionController.window`` builds at that call of a replay of the run (the
+    steps before the start filled with s_0 and a zero action), read from memory or lazily from HDF5; the
+    later windows are the ones without the option."""
+    from diffusion.data import load_data
+
+    run = _save_random_run(tmp_path / "hist", history=2)
+    ctrl = DiffusionController.from_pretrained(run, steps=2)
+    known = [i for i, c in enumerate(ctrl.channels) if c != "a"]
+    with h5py.File(data_file) as f:
+        states, actions = f["states"][...], f["actions"][...]
+    T = actions.shape[1]
+    for in_memory in (True, False):
+        data = load_data(data_file, history=2, target="s_next", val_fraction=0, opening=True, in_memory=in_memory)
+        plain = load_data(data_file, history=2, target="s_next", val_fraction=0, in_memory=in_memory)
+        assert len(data.train) == len(plain.train) + 2 * len(plain.train.runs)
+        for r in data.train.runs:
+            w, w_plain = data.train.run_windows(int(r)), plain.train.run_windows(int(r))
+            np.testing.assert_array_equal(w[2:], w_plain)
+            s, a = states[r][:, None], actions[r][:, None]
+            ctrl.reset(1)
+            for t in range(1, T):
+                fed = ctrl.window(s[t - 1], a[t - 1], s[t], s[t + 1])  # hindsight: s_next holds s_{t+1}
+                np.testing.assert_array_equal(fed[0, known], w[t - 1, known])
+            assert not w[0, ctrl.channels.index("a_prev3")].any() and not w[1, ctrl.channels.index("a_prev3")].any()
+    with pytest.raises(InputError, match="history"):
+        load_data(data_file, history=-1, opening=True)
