@@ -70,6 +70,8 @@ class RegressionConfig:
     """What channel ``s_next`` holds in training (``diffusion.data.TARGETS``)."""
     history: int = 0
     """Extra history steps as channels, as ``TrainConfig.history``."""
+    opening: bool = False
+    """Also the windows of each run's first ``history`` steps, as ``TrainConfig.opening``."""
     val_fraction: float = 0.1
     """Share of runs held out (their MSE is reported)."""
     seed: int = 0
@@ -129,7 +131,8 @@ def train_regression(cfg: RegressionConfig) -> Path:
     check_output_parent(out)  # missing parents are created when the run is saved (issue 20)
     if cfg.steps < 1 or cfg.batch_size < 1 or not cfg.lr > 0:
         raise InputError("steps and batch size must be >= 1 and lr > 0")
-    data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction, seed=cfg.seed)
+    data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction, seed=cfg.seed,
+                     opening=cfg.opening)
     channels = tuple(data.channels)
     ia = channels.index("a")
     known = [i for i in range(len(channels)) if i != ia]
@@ -181,7 +184,7 @@ def train_regression(cfg: RegressionConfig) -> Path:
         "norm": {"mean": data.mean.tolist(), "std": data.std.tolist()},
         "train_loss": float(np.mean(losses[-50:])), "val_mse": val, "train_seconds": seconds, "train_cpu_seconds": cpu,
         "data": {"path": data.path, "runs": data.info.runs, "train_runs": data.train_runs.tolist(),
-                 **training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
+                 "train_windows": len(data.train), **training_plants(data.path)},  # held-out guard (issue 11), as a DDPM run's run.json
         "config": asdict(cfg), "seed": cfg.seed, "versions": package_versions(), **source_state(),
         "weights_sha256": _sha256(tmp / WEIGHTS),
     }
@@ -285,7 +288,10 @@ def main(argv=None) -> int:
     """``python -m diffusion.regression``: train a regression baseline; exit 2 with one line on bad input."""
     p = argparse.ArgumentParser(prog="python -m diffusion.regression", description=__doc__.split("\n\n")[0])
     for f in RegressionConfig.__dataclass_fields__.values():
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+        if isinstance(f.default, bool):  # a flag: type=bool would read "--opening False" as True
+            p.add_argument("--" + f.name.replace("_", "-"), action="store_true", default=f.default)
+        else:
+            p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
     args = p.parse_args(argv)
     try:
         out = train_regression(RegressionConfig(**vars(args)))

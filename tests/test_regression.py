@@ -67,3 +67,17 @@ def test_cli_bad_input_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "diffusion.regression", "--data", str(tmp_path / "none.h5"),
                         "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and r.stderr.startswith("error:"), r.stderr
+
+
+def test_opening_flag_trains_on_the_opening_windows_too(data, tmp_path):
+    """``--opening`` (a flag, not a value) reaches the trainer: with history 2, two more windows per run."""
+    from diffusion.regression import main
+
+    args = ["--data", str(data), "--network", "mlp", "--hidden", "8", "--steps", "1", "--batch-size", "4",
+            "--history", "2"]
+    assert main(args + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(args + ["--out", str(tmp_path / "open"), "--opening"]) == 0
+    plain, opened = (json.loads((tmp_path / n / "regression.json").read_text()) for n in ("plain", "open"))
+    assert plain["config"]["opening"] is False and opened["config"]["opening"] is True
+    runs = len(opened["data"]["train_runs"])
+    assert opened["data"]["train_windows"] - plain["data"]["train_windows"] == 2 * runs
