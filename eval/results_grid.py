@@ -24,12 +24,19 @@ def _lead(cfg: dict) -> float:
     return float(cfg.get("setpoint_lead", 0.0) or 0.0)
 
 
+def _unlike(doc: dict, reg: str) -> list[str]:
+    """What the regression column ``reg`` was run or trained without (or with) unlike ``doc``'s DDPM column:
+    ``"lead"`` (another ``--setpoint-lead``), ``"opening"`` (another ``--opening``)."""
+    cfg = doc["config"]
+    other = ((doc.get("parts") or {}).get(reg) or {}).get("config", {})
+    return ([k for k, same in (("lead", _lead(other) == _lead(cfg)),
+                               ("opening", bool(other.get("opening")) == bool(cfg.get("opening")))) if not same])
+
+
 def unlike_regressions(doc: dict) -> list[str]:
-    """The regression columns of ``doc`` run with another setpoint lead than its DDPM column (not like for like)."""
-    lead = _lead(doc["config"])
-    parts = doc.get("parts") or {}
-    return [r for r in next(iter(doc["cells"].values())) if r.startswith("regression")
-            and _lead((parts.get(r) or {}).get("config", {})) != lead]
+    """The regression columns of ``doc`` run with another setpoint lead than its DDPM column, or declared with
+    another ``--opening`` (not like for like)."""
+    return [r for r in next(iter(doc["cells"].values())) if r.startswith("regression") and _unlike(doc, r)]
 
 
 def _row(path: str, doc: dict) -> tuple[str, bool, dict, dict, list[str]]:
@@ -99,7 +106,11 @@ def render_results_grid(docs: dict) -> str:
         read += (f" Largest gap between the DDPM and the regression MLP on the same files and setpoint lead, either way: {gap[0]:.3f} "
                  f"of the oracle ({gap[1]}).")
     if unlike:
-        read += (" †: the DDPM column has a setpoint lead (`--setpoint-lead`) that the regression MLP beside it was "
+        kinds = {k for path, doc in docs.items() for r in unlike_regressions(doc) for k in _unlike(doc, r)}
+        what = " or ".join(t for k, t in (("lead", "a setpoint lead (`--setpoint-lead`)"),
+                                          ("opening", "training windows of the episodes' opening (`--opening`)"))
+                           if k in kinds)
+        read += (f" †: the DDPM column has {what} that the regression MLP beside it was "
                  "run without, so that comparison is not like for like.")
     return "\n".join(lines) + "\n\n" + read + (" Episodes per plant below 16 are below the protocol (each N = 32 "
                                                "episode has 1024 cells).")

@@ -218,6 +218,13 @@ def test_results_grid_reads_each_studys_targets():
     assert "| 2 of 2† |" in text and "not like for like" in text
     led["parts"]["regression-mlp"]["config"]["setpoint_lead"] = 0.5
     assert "†" not in render_results_grid({"l.json": led})
+    # likewise a DDPM trained on the opening windows beside a regression column declared without them
+    led["config"]["opening"] = True
+    text = render_results_grid({"l.json": led})
+    assert "| 2 of 2† |" in text and "training windows of the episodes' opening (`--opening`) that the " \
+        "regression MLP beside it was run without" in text and "setpoint lead (`--setpoint-lead`)" not in text
+    led["parts"]["regression-mlp"]["config"]["opening"] = True
+    assert "†" not in render_results_grid({"l.json": led})
 
 
 def test_not_below_pid_reads_the_paired_interval_where_the_study_kept_one():
