@@ -123,11 +123,11 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "recipe_validation_first_order": (tuple(f"data/results/recipe_validation/first-order8_{v}_validation.json" for v in (
         "epsilon-h2", "v-h0", "v-h2", "v-h2-gov", "v-h2-gov-2000", "v-h4-gov",
         "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5", "v-h2-gov-2000-cell",
-        "v-h2-2000-cell", "v-h2-2000-cell-k5")),
+        "v-h2-2000-cell", "v-h2-2000-cell-k5", "v-h2-2000-cell-k5-open")),
         "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_second_order": (tuple(f"data/results/recipe_validation/second-order8_{v}_validation.json"
                                              for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
-                                                       "v-h4-6000-cell")),
+                                                       "v-h4-6000-cell", "v-h4-6000-cell-open")),
                                        "eval.recipe_sweep:render_recipe_sweep"),
     "results-mimo": (("data/results/study_mimo_gain8.json",), "eval.results_large:render_results_mimo"),
     "results-mimo-random": (("data/results/study_mimo_gain8_random.json",), "eval.results_large:render_results_mimo"),
@@ -151,7 +151,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
                                     "eval.recipe_sweep:render_lead_validation"),
     "recipe_validation_lead_diffusion_fo": (tuple(
         f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr{v}_validation.json"
-        for v in ("", "-lead0.25", "-lead0.5", "-lead0.75")), "eval.recipe_sweep:render_recipe_sweep"),
+        for v in ("", "-lead0.25", "-lead0.5", "-lead0.75", "-lead0.5-open")), "eval.recipe_sweep:render_recipe_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
