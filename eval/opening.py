@@ -193,6 +193,11 @@ def _excess_opening(c: dict, o: dict) -> float:
     return (c["sse_opening"] - o["sse_opening"]) / total if total > 0 else float("nan")
 
 
+def _near(x: float) -> str:
+    """``x`` to two places, or to three where two would not show which side of the NRMSE target it lies."""
+    return f"{x:.3f}" if abs(x - NRMSE_TARGET) < 0.005 else f"{x:.2f}"
+
+
 def render_opening(doc: dict) -> str:
     """Markdown of one ``scripts/opening_profile.py`` JSON: a row per controller, the oracle first, and a reading."""
     rows = doc["rows"]
@@ -234,7 +239,7 @@ def render_opening(doc: dict) -> str:
         lines.append(f"- With the plant known from the second call on (`<x>{HANDED}`: x's first action, then the "
                      f"oracle's; `p<k>`: the action k (sp − s)), NRMSE "
                      + ", ".join(f"`{k}` {handed[k]:.2f}×" for k in order)
-                     + f" the oracle's: the lowest, {handed[order[0]]:.2f}×, is what the best of these plant-blind "
+                     + f" the oracle's: the lowest, {_near(handed[order[0]])}×, is what the best of these plant-blind "
                        "first actions costs with nothing else missing: "
                      + ("above" if handed[order[0]] > NRMSE_TARGET else "within")
                      + f" issue 12's {NRMSE_TARGET:g}× NRMSE target.")
@@ -242,7 +247,7 @@ def render_opening(doc: dict) -> str:
         lines.append(f"- `{GAIN_BLIND}{HANDED}` (`eval.opening.GainBlind`: a first action that knows the plant, "
                      "its state and the coupling, all but each cell's gain, which the free response before it does "
                      "not show, and minimises the expected squared error of s_2 over the family's gain prior; then "
-                     f"the oracle's): NRMSE {blind:.2f}× the oracle's, "
+                     f"the oracle's): NRMSE {_near(blind)}× the oracle's, "
                      + ("above" if blind > NRMSE_TARGET else "within")
                      + f" the {NRMSE_TARGET:g}× target. No controller that reads the plant only through its outputs "
                        "makes a smaller expected squared error at s_2 (a bound on that error; the NRMSE is a median "

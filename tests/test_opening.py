@@ -100,3 +100,5 @@ def test_gain_blind_is_the_oracle_with_the_expected_gain_and_minimises_the_expec
     text = render_opening(doc)
     assert "NRMSE `p1-then-oracle` 1.30× the oracle's: the lowest, 1.30×" in text
     assert "`gain-blind-then-oracle` (`eval.opening.GainBlind`" in text and "NRMSE 1.15× the oracle's, above the 1.1× target" in text
+    rows[GAIN_BLIND + HANDED]["median_nrmse"] = 0.01104  # 1.104: two places would read 1.10 and "above"
+    assert "NRMSE 1.104× the oracle's, above the 1.1× target" in render_opening(doc)
