@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .baselines import _out
 from .results_large import NRMSE_TARGET
 
 __all__ = ["GAIN_BLIND", "OPENING", "GainBlind", "Handover", "Proportional", "error_profile", "render_opening"]
@@ -151,8 +152,7 @@ class GainBlind:
         x = self._x.reshape(self._x.shape[0], -1)
         w = np.asarray(self.plant.W @ (self._c * x).T).T           # coupling input from the outputs y = c x
         sp = np.asarray(setpoint, dtype=np.float64).reshape(x.shape)
-        a = (sp - self._c * self._alpha * x) / self._cb_hat - w
-        return np.clip(a, -1.0, 1.0).reshape(np.shape(s)).astype(np.float32)
+        return _out((sp - self._c * self._alpha * x) / self._cb_hat - w, np.shape(s))  # float32, clipped
 
 
 def error_profile(result, plants) -> dict:
