@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
-__all__ = ["render_recipe_sweep", "render_lead_validation", "RECIPE_FIELDS"]
+__all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
@@ -66,8 +66,8 @@ def _train_cpu_s(doc: dict) -> float | None:
     return sum(vals) / len(vals) if vals else None
 
 
-def render_recipe_sweep(docs: dict) -> str:
-    """Markdown: one row per study of ``docs`` (path -> study JSON), in the given order."""
+def _checked(docs: dict) -> list[tuple[str, dict]]:
+    """``docs``' items, refused unless all are VALIDATION studies of the same plants and episodes."""
     items = list(docs.items())
     if not items:
         raise InputError("a recipe sweep needs at least one study JSON")
@@ -82,9 +82,22 @@ def render_recipe_sweep(docs: dict) -> str:
         bad = [k for k in _SAME if p.get(k) != proto0.get(k)]
         if bad:
             raise InputError(f"{path}: {bad[0]} {p.get(bad[0])!r} differs from {base_path}'s {proto0.get(bad[0])!r}")
+    return items
+
+
+def _trained(items: list[tuple[str, dict]]) -> dict:
+    """Run folder -> config of the studies in ``items`` that trained their model."""
+    return {str(d["models"][0]["run_dir"]): d["config"] for _, d in items
+            if not d["config"].get("models") and d.get("models") and d["models"][0].get("run_dir")}
+
+
+def render_recipe_sweep(docs: dict) -> str:
+    """Markdown: one row per study of ``docs`` (path -> study JSON), in the given order."""
+    items = _checked(docs)
+    base_path, base = items[0]
+    proto0 = base["protocol"]
     scenarios = [s for s in proto0["scenarios"] if all(s in d["cells"] for _, d in items)]
-    trained = {str(d["models"][0]["run_dir"]): d["config"] for _, d in items
-               if not d["config"].get("models") and d.get("models") and d["models"][0].get("run_dir")}
+    trained = _trained(items)
     cfg0 = base["config"]
     head = (f"{cfg0['topology']} `{cfg0['family']}`, N = {cfg0['N']}, VALIDATION split (plant seed "
             f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results): ratio of the DDPM's "
@@ -120,6 +133,50 @@ def render_recipe_sweep(docs: dict) -> str:
         lines.append("Baselines on the same episodes (ratio to the oracle): " + "; ".join(
             f"{b} " + ", ".join(f"{s} {base['cells'][s][b]['ratio_to_oracle']:.2f}" for s in scenarios)
             for b in shown) + ".")
+    return "\n".join(lines) + "\n"
+
+
+def render_nrmse_sweep(docs: dict) -> str:
+    """Markdown: a sweep read by both of issue 12's targets, band reward and NRMSE, for a recipe that meets the
+    first and misses the second. Per study of ``docs`` (path -> study JSON, the recipe first) and scenario: the
+    ratio of the DDPM's median band reward to the oracle's, then its NRMSE ratio; the mean band ratio and the
+    largest NRMSE ratio. The rule (declared before such a sweep is run): among the rows whose mean band ratio is
+    at least the first row's (to 4 decimals), the lowest largest NRMSE ratio is chosen."""
+    items = _checked(docs)
+    base = items[0][1]
+    proto0, cfg0 = base["protocol"], base["config"]
+    scenarios = [s for s in proto0["scenarios"] if all(s in d["cells"] for _, d in items)]
+    trained = _trained(items)
+    rows = []
+    for _, doc in items:
+        name = _ddpm_column(doc)
+        cells = [doc["cells"][s].get(name) for s in scenarios]
+        if any(c is None for c in cells):
+            raise InputError(f"{name}: a study of the sweep lacks a scenario of the first")
+        band = [c["ratio_to_oracle"] for c in cells]
+        nrmse = [c["nrmse_ratio"] for c in cells]
+        rows.append((_diff(cfg0, *_effective(doc["config"], trained)), band, nrmse, round(sum(band) / len(band), 4),
+                     _train_cpu_s(doc)))
+    floor = rows[0][3]
+    eligible = [i for i, r in enumerate(rows) if r[3] >= floor]
+    best = min(eligible, key=lambda i: max(rows[i][2]))
+    head = (f"{cfg0['topology']} `{cfg0['family']}`, N = {cfg0['N']}, VALIDATION split (plant seed "
+            f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results), {proto0['n_plants']} "
+            f"plants x {proto0['episodes']} episodes, T = {proto0['T']}, training seeds "
+            f"{', '.join(map(str, proto0['training_seeds']))}: per scenario the DDPM's band-reward ratio to the oracle "
+            f"/ its NRMSE ratio to the oracle's. Chosen: among the rows whose mean band ratio is at least the first "
+            f"row's ({floor:.4f}), the lowest largest NRMSE ratio.")
+    lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios)
+             + " | mean band | largest NRMSE | train CPU-s |", "|---" * (len(scenarios) + 4) + "|"]
+    for i, (what, band, nrmse, mean, cpu) in enumerate(rows):
+        what = f"**{what} (chosen)**" if i == best else what
+        lines.append(f"| {what} | " + " | ".join(f"{b:.4f} / {q:.3f}" for b, q in zip(band, nrmse))
+                     + f" | {mean:.4f} | {max(nrmse):.3f} | " + (f"{cpu:.0f}" if cpu is not None else "n/a") + " |")
+    met = [s for s, q in zip(scenarios, rows[best][2]) if q <= 1.1]
+    missed = [f"{s} {q:.3f}" for s, q in zip(scenarios, rows[best][2]) if q > 1.1]
+    lines.append("")
+    lines.append(f"The chosen row's NRMSE ratio is within issue 12's 1.1x in {len(met)} of {len(scenarios)} scenarios"
+                 + (f"; above it in {', '.join(missed)}." if missed else "."))
     return "\n".join(lines) + "\n"
 
 

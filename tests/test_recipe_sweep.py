@@ -68,3 +68,29 @@ def test_one_setpoint_lead_is_chosen_over_topologies_and_the_per_topology_pick_i
     del docs["diffusion_1.0_validation.json"]
     with pytest.raises(InputError, match="every topology needs a study for every lead"):
         render_lead_validation(docs)
+
+
+def test_the_nrmse_sweep_chooses_the_lowest_largest_nrmse_among_rows_not_below_the_first_in_band():
+    """``render_nrmse_sweep``: a row lower in mean band ratio than the first is never chosen, however low its
+    NRMSE; among the others the lowest largest NRMSE ratio wins, and the chosen row's misses of 1.1x are named."""
+    from eval.recipe_sweep import render_nrmse_sweep
+
+    def with_nrmse(doc, q):
+        name = doc["config"]["name"]
+        for s, v in zip(doc["cells"], q):
+            doc["cells"][s][name]["nrmse_ratio"] = v
+        return doc
+
+    docs = {"base": with_nrmse(_study("b", (0.99, 0.98)), (1.6, 1.0)),
+            "worse-band": with_nrmse(_study("w", (0.99, 0.96), samples=5), (1.05, 1.0)),
+            "k": with_nrmse(_study("k", (0.99, 0.99), init_noise=0.0), (1.3, 1.01)),
+            "h": with_nrmse(_study("h", (0.995, 0.98), history=4), (1.4, 1.0))}
+    text = render_nrmse_sweep(docs)
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert rows[1] == "| base | 0.9900 / 1.600 | 0.9800 / 1.000 | 0.9850 | 1.600 | 70 |"
+    assert rows[2].startswith("| samples 5 |")  # the lowest NRMSE, but below the first row in band
+    assert rows[3].startswith("| **init_noise 0.0 (chosen)** |")
+    assert "within issue 12's 1.1x in 1 of 2 scenarios; above it in zero 1.300." in text
+    del docs["base"]["cells"]["fast"]["b"]
+    with pytest.raises(InputError, match="lacks a scenario"):
+        render_nrmse_sweep(docs)
