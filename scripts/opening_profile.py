@@ -38,6 +38,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="the DDPM sampler's seed")
     p.add_argument("--samples", type=int, nargs="+", default=[1],
                    help="one DDPM row per count: the median of this many DDIM samples per action (1: one sample)")
+    p.add_argument("--init-noise", type=float, nargs="+", default=[1.0],
+                   help="one DDPM row per value and --samples count: the scale of the sampler's starting noise "
+                        "(0: deterministic DDIM from x_T = 0, row suffix -init0)")
+    p.add_argument("--regression", default=None,
+                   help="a regression run folder (python -m diffusion.regression) to profile beside the DDPM, as "
+                        "`regression`: a deterministic learned controller on the same windows")
     p.add_argument("--plant-blind", action="store_true",
                    help="add `rls` (eval.adaptive.RLSController): a model-free adaptive one-step inverse that, like "
                         "the DDPM, reads nothing of the plant; where it too misses the oracle's NRMSE, the opening "
@@ -77,9 +83,11 @@ def main(argv=None) -> int:
         from eval.adaptive import RLSController
 
         ctls["rls"] = RLSController()
-    for k in args.samples:
-        ctls[args.name + ("" if k == 1 else f"-k{k}")] = load_controller(args.model, sampler="ddim", steps=10,
-                                                                        samples=k, seed=args.seed)
+    rows_of = {_row(args.name, k, z): (k, z) for z in args.init_noise for k in args.samples}
+    for name, (k, z) in rows_of.items():
+        ctls[name] = load_controller(args.model, sampler="ddim", steps=10, samples=k, seed=args.seed, init_noise=z)
+    if args.regression:
+        ctls["regression"] = load_controller(args.regression)
     if args.handover:
         from eval.opening import HANDED, Handover, Proportional
 
@@ -99,13 +107,22 @@ def main(argv=None) -> int:
         print(f"{name:10s} median NRMSE {rows[name]['median_nrmse']:.4f}", flush=True)
     doc = {"section": "opening", "config": vars(args), "split": args.split, "plant_seed": proto.seeds.plant_seed,
            "episode_seed": proto.seeds.episode_seed, "opening_steps": OPENING, "rows": rows,
-           "models": {args.name + ("" if k == 1 else f"-k{k}"): f"{args.model}, median of {k} DDIM-10 sample(s)"
-                      for k in args.samples}, "pid": tunings.get("pid", {}).get("params"),
+           "models": {**{name: f"{args.model}, median of {k} DDIM-10 sample(s)"
+                         + (f", starting noise x {z:g}" if z != 1.0 else "") for name, (k, z) in rows_of.items()},
+                      **({"regression": f"{args.regression}, regression (deterministic)"} if args.regression else {})},
+           "pid": tunings.get("pid", {}).get("params"),
            "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0,
            "versions": package_versions(), **source_state()}
     write_json(args.out, doc)
     print(render_opening(doc))
     return 0
+
+
+def _row(name: str, samples: int, init_noise: float) -> str:
+    """A DDPM row's name: ``-k<samples>`` beyond one sample, ``-init0`` or ``-init<z>`` for a starting noise != 1
+    (so the rows of earlier profiles keep their names)."""
+    return (name + ("" if samples == 1 else f"-k{samples}")
+            + ("" if init_noise == 1.0 else "-init0" if init_noise == 0 else f"-init{init_noise:g}"))
 
 
 if __name__ == "__main__":
