@@ -34,7 +34,7 @@ class OneLineParser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message} (see --help)")
 
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
-                 "val_fraction", "target", "history", "opening", "seed", "device", "num_workers", "lr_warmup_steps",
+                 "val_fraction", "target", "history", "opening", "seed", "device", "num_workers", "lr_warmup_steps", "lr_schedule",
                  "num_train_timesteps", "beta_schedule", "prediction", "ema_decay", "grad_clip", "noisy_target_max_ratio",
                  "noisy_target_clean_share",
                  "mixed_precision", "in_memory", "log_every", "threads")
@@ -57,6 +57,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="windows per step and process (default 64)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
     p.add_argument("--lr-warmup-steps", type=int, help="linear warm-up steps (default 0)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"),
+                   help="after the warm-up: constant lr, or half a cosine down to 0 at --steps (default constant)")
     p.add_argument("--checkpoint-every", type=int, help="checkpoint every K steps (default 500)")
     p.add_argument("--val-every", type=int, help="validation loss every K steps (default 100; 0: at the end)")
     p.add_argument("--log-every", type=int, help="metrics line every K steps (default 10)")

@@ -42,7 +42,7 @@ from .data import StepBatchSampler, WindowData, load_data, rank_seed, stack_batc
 from .presets import make_unet
 from .run import clear_run, save_run, training_plants, trim_metrics
 from .stop import StopOnSignal
-from .train_config import TrainConfig, check_config, check_out, resume_config
+from .train_config import TrainConfig, check_config, check_out, lr_factor, resume_config
 
 __all__ = ["TrainConfig", "TrainResult", "TrainState", "NonFiniteLoss", "StepBatchSampler", "diffusion_loss",
            "setup", "train_step", "validate", "save", "train", "resume_config"]
@@ -208,8 +208,8 @@ def setup(cfg: TrainConfig, stack: contextlib.ExitStack) -> TrainState:
     ema_unet = make_unet(cfg.preset, len(data.channels), data.grid).to(device).eval()  # holds EMA weights for val/saving
     ema = EMAModel(unet.parameters(), decay=cfg.ema_decay, foreach=True)
     optimizer = torch.optim.AdamW(unet.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    warm = cfg.lr_warmup_steps
-    lr_sched = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda k: min(1.0, (k + 1) / warm) if warm > 0 else 1.0)
+    lr_sched = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda k: lr_factor(k, cfg.steps, cfg.lr_warmup_steps, cfg.lr_schedule))
     scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule,
                               prediction_type=cfg.prediction)
     unet, optimizer = accelerator.prepare(unet, optimizer)

@@ -22,7 +22,22 @@ from .data import TARGETS
 from .presets import PRESETS
 from .run import BETA_SCHEDULES, PREDICTIONS, read_run_json
 
-__all__ = ["TrainConfig", "RESUMABLE_CHANGES", "resume_config", "check_resumable", "check_config", "check_out"]
+__all__ = ["TrainConfig", "RESUMABLE_CHANGES", "LR_SCHEDULES", "lr_factor", "resume_config", "check_resumable",
+           "check_config", "check_out"]
+
+LR_SCHEDULES = ("constant", "cosine")
+"""``TrainConfig.lr_schedule`` values."""
+
+
+def lr_factor(step: int, steps: int, warmup: int, schedule: str) -> float:
+    """The multiple of ``lr`` at optimiser step ``step`` (0-based) of ``steps``: linear warm-up over ``warmup``
+    steps, then 1 (``constant``) or half a cosine from 1 down to 0 at ``steps`` (``cosine``)."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    if schedule == "cosine":
+        span = max(1, steps - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / span)))
+    return 1.0
 
 
 @dataclass(frozen=True)
@@ -49,6 +64,10 @@ class TrainConfig:
     """AdamW weight decay."""
     lr_warmup_steps: int = 0
     """Linear learning-rate warm-up from 0 over this many steps."""
+    lr_schedule: str = "constant"
+    """After the warm-up: ``constant`` (``lr`` to the end) or ``cosine`` (half a cosine from ``lr`` down to 0 at
+    ``steps``: a function of the step and ``steps``, so a run resumed with the same ``steps`` continues its curve
+    and one resumed with more stretches the rest of it)."""
     grad_clip: float = 1.0
     """Clip the gradient's global norm to this (0: no clipping)."""
     num_train_timesteps: int = 1000
@@ -179,6 +198,8 @@ def check_config(cfg: TrainConfig) -> None:
             raise InputError(f"{name.replace('_', '-')} must be a finite number, got {getattr(cfg, name)}")
     if not 0 < cfg.lr <= 1:
         raise InputError(f"lr must be > 0 and <= 1, got {cfg.lr}")
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise InputError(f"unknown lr schedule {cfg.lr_schedule!r}; schedules are {','.join(LR_SCHEDULES)}")
     if cfg.beta_schedule not in BETA_SCHEDULES:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
     if cfg.prediction not in PREDICTIONS:

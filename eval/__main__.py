@@ -49,6 +49,7 @@ def _study(args) -> int:
                       family=args.family, data_runs=args.data_runs, data_plants=args.data_plants,
                       data_steps=args.data_steps, policy=args.policy, data_scenario=args.data_scenario,
                       noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
+                      lr_schedule=args.lr_schedule,
                       batch_size=args.batch_size, target=args.target, history=args.history, opening=args.opening,
                       prediction=args.prediction,
                       sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
@@ -93,6 +94,8 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--preset", default=d("preset"))
     s.add_argument("--train-steps", type=int, default=d("train_steps"))
     s.add_argument("--lr", type=float, default=d("lr"))
+    s.add_argument("--lr-schedule", choices=("constant", "cosine"), default=d("lr_schedule"),
+                   help="after warm-up: constant lr, or half a cosine down to 0 at --train-steps (default constant)")
     s.add_argument("--batch-size", type=int, default=d("batch_size"))
     s.add_argument("--target", default=d("target"))
     s.add_argument("--history", type=int, default=d("history"))

@@ -17,7 +17,7 @@ from datagen.errors import InputError
 __all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
-                 "lr", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
+                 "lr", "lr_schedule", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
                  "init_noise", "governor", "setpoint_lead")
 """Study config fields that make a recipe (the others name files or sizes)."""
 
@@ -32,7 +32,8 @@ def _ddpm_column(doc: dict) -> str:
 
 
 def _field(cfg: dict, key: str):
-    return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0, "opening": False}.get(key))
+    return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0, "opening": False,
+                          "lr_schedule": "constant"}.get(key))
 
 
 def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:

@@ -81,6 +81,8 @@ class StudyConfig:
     """Optimiser steps per model."""
     lr: float = 1e-3
     """Learning rate."""
+    lr_schedule: str = "constant"
+    """After warm-up: ``constant`` or ``cosine`` (``TrainConfig.lr_schedule``)."""
     batch_size: int = 64
     """Training batch."""
     target: str = "s_next"
@@ -162,6 +164,8 @@ def _train_recipe(cfg: StudyConfig, seed: int) -> dict:
         recipe["prediction"] = cfg.prediction
     if cfg.opening:  # likewise: without it a model keeps the cache key it had before the option existed
         recipe["opening"] = True
+    if cfg.lr_schedule != "constant":  # likewise
+        recipe["lr_schedule"] = cfg.lr_schedule
     return recipe
 
 

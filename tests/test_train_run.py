@@ -69,6 +69,49 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, data, mode):
     assert resume_config(tmp_path / "part", {"known": ("s_prev", "a_prev", "s", "s_next")}).known is None
 
 
+def test_a_cosine_lr_schedule_falls_to_zero_and_resumes_on_its_curve(tmp_path, data, monkeypatch):
+    """``lr_schedule="cosine"``: the logged lr follows the warm-up, then half a cosine to 0 at ``steps``; a 7-step
+    run stopped by SIGINT after step 3 and resumed ends with the uninterrupted run's weights."""
+    import os
+    import signal
+
+    import diffusion.train as tr
+    from datagen.errors import Interrupted
+    from diffusion.train_config import lr_factor
+
+    cfg = dict(FAST, mode="fixed-target", lr_schedule="cosine", lr_warmup_steps=2, checkpoint_every=100, steps=7)
+    whole = train(TrainConfig(data=str(data), out=str(tmp_path / "whole"), **cfg))
+    lines = [json.loads(ln) for ln in (tmp_path / "whole" / "metrics.jsonl").read_text().splitlines()]
+    want = [1e-3 * lr_factor(k, 7, 2, "cosine") for k in range(7)]
+    assert want[:2] == pytest.approx([5e-4, 1e-3]) and want[2] == want[1] and all(x > y for x, y in zip(want[2:], want[3:]))
+    assert want[-1] == pytest.approx(1e-3 * 0.5 * (1 + np.cos(0.8 * np.pi)))  # 0 would be the step after the last
+    # each line logs the optimiser's lr after its step, the one the next step uses; 0 after the last
+    assert [ln["lr"] for ln in lines] == pytest.approx(want[1:] + [0.0], rel=1e-6, abs=1e-12)
+    assert lr_factor(6, 7, 2, "constant") == 1.0 and lr_factor(0, 7, 2, "constant") == 0.5
+
+    step, calls = tr.train_step, []
+
+    def signalled_after_3(state, batch):
+        step(state, batch)
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGINT)  # recorded by the loop's handler; it stops after this step
+
+    monkeypatch.setattr(tr, "train_step", signalled_after_3)
+    with pytest.raises(Interrupted):
+        train(TrainConfig(data=str(data), out=str(tmp_path / "part"), **cfg))
+    monkeypatch.setattr(tr, "train_step", step)
+    resumed = train(resume_config(tmp_path / "part"))
+    assert resumed.start_step == 3 and resumed.step == 7
+    a, b = _weights(tmp_path / "whole"), _weights(tmp_path / "part")
+    for f in a:
+        for k in a[f]:
+            torch.testing.assert_close(a[f][k], b[f][k], rtol=1e-6, atol=1e-7, msg=f"{f}:{k}")
+    assert resumed.val_loss == pytest.approx(whole.val_loss, rel=1e-5)
+    with pytest.raises(InputError, match="unknown lr schedule 'linear'"):
+        train(TrainConfig(data=str(data), out=str(tmp_path / "bad"), **dict(cfg, lr_schedule="linear")))
+
+
 def test_run_directory_round_trips(tmp_path, data):
     res = train(TrainConfig(data=str(data), out=str(tmp_path / "run"), mode="fixed-target", steps=4,
                             checkpoint_every=4, target="mix", history=1, **FAST))
