@@ -173,6 +173,12 @@ def render_nrmse_sweep(docs: dict) -> str:
         what = f"**{what} (chosen)**" if i == best else what
         lines.append(f"| {what} | " + " | ".join(f"{b:.4f} / {q:.3f}" for b, q in zip(band, nrmse))
                      + f" | {mean:.4f} | {max(nrmse):.3f} | " + (f"{cpu:.0f}" if cpu is not None else "n/a") + " |")
+    lower = [rows[i][0] for i in range(1, len(rows)) if max(rows[i][2]) < max(rows[0][2])]
+    kept = [rows[i][0] for i in range(1, len(rows)) if i in eligible]
+    lines.append("")
+    lines.append("Rows below the first in largest NRMSE ratio: " + (", ".join(lower) or "none")
+                 + "; rows at or above its mean band ratio: " + (", ".join(kept) or "none") + ". "
+                 + ("So the first row stays." if best == 0 else f"Chosen: {rows[best][0]}."))
     met = [s for s, q in zip(scenarios, rows[best][2]) if q <= 1.1]
     missed = [f"{s} {q:.3f}" for s, q in zip(scenarios, rows[best][2]) if q > 1.1]
     lines.append("")
