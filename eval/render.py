@@ -72,12 +72,13 @@ CELL_RESULTS = {
     "diffusion-fo32-nbr-lead-open16": "study_diffusion_first-order32_cellnbr_lead_open16",
     # the diffusion first-order --opening models sampled deterministically (--init-noise 0.0), chosen on validation
     "diffusion-fo8-nbr-lead-open-init0": "study_diffusion_first-order8_cellnbr_lead_open_init0",
+    "diffusion-fo32-nbr-lead-open-init0-16": "study_diffusion_first-order32_cellnbr_lead_open_init0_16",
     "fo32-open16": "study_fo32_cell_open16",
 }
 """README section ``results-cell-<key>`` -> the test study ``data/results/<value>.json`` it renders."""
 
 GRID_ROWS = ("gain8-lead", "fo8-k5-open", "N32-lead16", "fo32-open16", "so8", "so32-16", "diffusion-gain8-lead", "diffusion-gain32-lead16",
-             "diffusion-fo8-nbr-lead-open-init0", "diffusion-fo32-nbr-lead-open16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
+             "diffusion-fo8-nbr-lead-open-init0", "diffusion-fo32-nbr-lead-open-init0-16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
              "random-fo32-6000-16")
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
