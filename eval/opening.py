@@ -163,7 +163,11 @@ def error_profile(result, plants) -> dict:
     dict with ``per_step`` (RMS normalised error of ``s_2 ... s_T``), ``sse_opening`` and ``sse_rest`` (sums of
     the squared per-step RMS over the first ``OPENING`` scored steps and the rest), ``pooled_nrmse``
     (``sqrt`` of their mean over steps), ``median_nrmse`` (the runner's, per-episode), ``first_action_mean_abs``
-    (mean ``|a_1|``) and ``first_action_saturated`` (share of cells with ``|a_1| >= 0.99``).
+    (mean ``|a_1|``), ``first_action_saturated`` (share of cells with ``|a_1| >= 0.99``), and of the error after
+    the opening (from ``s_{2 + OPENING}``): ``rest_lag1``, its lag-1 autocorrelation about 0 pooled over episodes
+    and cells (-1: a period-2 oscillation, 0: white, +1: a slow drift or a constant offset; NaN where the error
+    is 0), and ``rest_static_share``, the share of its squared error that is each episode's and cell's time mean
+    (a constant offset that integral action would remove).
     """
     from datagen.setpoints import reachable_range
 
@@ -176,6 +180,10 @@ def error_profile(result, plants) -> dict:
     e = (s[:, SCORED_FROM:] - sp[:, SCORED_FROM:]) / (2.0 * reach)
     per_step = np.sqrt((e ** 2).mean(axis=(0, 2, 3)))
     sq = per_step ** 2
+    late = e[:, OPENING:]
+    x, y = late[:, :-1], late[:, 1:]
+    den = float(np.sqrt((x ** 2).sum() * (y ** 2).sum()))
+    total = float((late ** 2).sum())
     return {
         "per_step": [float(x) for x in per_step],
         "sse_opening": float(sq[:OPENING].sum()),
@@ -184,6 +192,8 @@ def error_profile(result, plants) -> dict:
         "median_nrmse": float(result.median_nrmse),
         "first_action_mean_abs": float(np.abs(a[:, 1]).mean()),
         "first_action_saturated": float((np.abs(a[:, 1]) >= 0.99).mean()),
+        "rest_lag1": float((x * y).sum() / den) if den > 0 else float("nan"),
+        "rest_static_share": float((late.mean(axis=1) ** 2).sum() * late.shape[1] / total) if total > 0 else float("nan"),
     }
 
 
@@ -196,6 +206,17 @@ def _excess_opening(c: dict, o: dict) -> float:
 def _near(x: float) -> str:
     """``x`` to two places, or to three where two would not show which side of the NRMSE target it lies."""
     return f"{x:.3f}" if abs(x - NRMSE_TARGET) < 0.005 else f"{x:.2f}"
+
+
+def _rest_shape(c: dict, n: int) -> str:
+    """A sentence on the shape of a row's error after the opening, for profiles that recorded it."""
+    lag, static = c.get("rest_lag1"), c.get("rest_static_share")
+    if lag is None or static is None or np.isnan(lag):
+        return ""
+    shape = ("alternates in sign from step to step (a period-2 oscillation)" if lag <= -0.3 else
+             "drifts or holds an offset" if lag >= 0.3 else "is close to white")
+    return (f" From s_{2 + n} on its error {shape}: lag-1 autocorrelation {lag:+.2f}, and {static:.0%} of its "
+            "squared error there is a constant offset per episode and cell.")
 
 
 def render_opening(doc: dict) -> str:
@@ -233,7 +254,7 @@ def render_opening(doc: dict) -> str:
                         if not np.isnan(share) else "no squared error beyond the oracle's; ")
                      + f"and from s_{2 + n} on its RMS error is {rest[name]:.4f} against the oracle's {rest['oracle']:.4f}; "
                      f"its first action is saturated in {c['first_action_saturated']:.0%} of cells "
-                     f"(the oracle's in {o['first_action_saturated']:.0%}).")
+                     f"(the oracle's in {o['first_action_saturated']:.0%})." + _rest_shape(c, n))
     if handed:
         order = sorted(handed, key=handed.get)
         lines.append(f"- With the plant known from the second call on (`<x>{HANDED}`: x's first action, then the "

@@ -102,3 +102,29 @@ def test_gain_blind_is_the_oracle_with_the_expected_gain_and_minimises_the_expec
     assert "`gain-blind-then-oracle` (`eval.opening.GainBlind`" in text and "NRMSE 1.15× the oracle's, above the 1.1× target" in text
     rows[GAIN_BLIND + HANDED]["median_nrmse"] = 0.01104  # 1.104: two places would read 1.10 and "above"
     assert "NRMSE 1.104× the oracle's, above the 1.1× target" in render_opening(doc)
+
+
+def test_profile_tells_an_oscillation_after_the_opening_from_an_offset():
+    """``rest_lag1`` / ``rest_static_share``: an error that alternates in sign after the opening reads -1 and 0;
+    a constant offset +1 and 1; the reading names the shape, and the oracle's zero error has none."""
+    from types import SimpleNamespace
+
+    plants = heldout_plants("independent", 4, "first-order", n=2, seed=1)
+    E, T = 2 * 3, 12
+    sp = np.zeros((E, T + 1, 4, 4), np.float32)
+    t = np.arange(T + 1)[None, :, None, None]
+    rows = {}
+    for name, err in (("oracle", 0.0 * t), ("osc", 0.01 * (-1.0) ** t + 0 * sp), ("offset", 0.01 + 0 * sp)):
+        res = SimpleNamespace(traces={"s": sp + err, "sp": sp, "a": np.zeros((E, T, 4, 4), np.float32)},
+                              median_nrmse=0.01 if name != "oracle" else 0.005)
+        rows[name] = error_profile(res, plants)
+    assert rows["osc"]["rest_lag1"] == pytest.approx(-1.0) and rows["osc"]["rest_static_share"] < 0.05
+    assert rows["offset"]["rest_lag1"] == pytest.approx(1.0) and rows["offset"]["rest_static_share"] == pytest.approx(1.0)
+    assert np.isnan(rows["oracle"]["rest_lag1"])
+    doc = {"rows": rows, "opening_steps": OPENING, "split": "validation", "plant_seed": 1, "episode_seed": 1,
+           "models": {}, "config": {"topology": "independent", "family": "first-order", "N": 4, "scenario": "zero",
+                                    "plants": 2, "episodes": 3, "T": T}}
+    text = render_opening(doc)
+    assert f"From s_{2 + OPENING} on its error alternates in sign from step to step (a period-2 oscillation): " \
+           "lag-1 autocorrelation -1.00" in text
+    assert "drifts or holds an offset: lag-1 autocorrelation +1.00, and 100% of its squared error" in text
