@@ -24,7 +24,7 @@ from .run import load_run
 from .conditioning import resolve_conditioning
 from .sample import SamplerConfig, make_scheduler, sample
 
-__all__ = ["DiffusionController"]
+__all__ = ["DiffusionController", "COMBINES", "combine_samples"]
 
 
 def _with_threads(act):
@@ -55,7 +55,12 @@ class DiffusionController:
     conditioning : {"auto", "trained", "replacement"}
         ``auto``: as the model was trained (fixed-target, noisy-target), by replacement for ``full``.
     samples : int
-        k samples per call; the action is their median per cell (the lower middle one for even k).
+        k samples per call, combined per cell by ``combine``.
+    combine : {"median", "cautious"}
+        How k > 1 samples make the action. ``median`` (default): their median (the lower middle one for even k).
+        ``cautious``: their mean weighted by ``1 / (a_i^2 + 1e-6)``, i.e. ``sum a_i^-1 / sum a_i^-2``: the action
+        that minimises the expected squared error of ``b a - d`` when the samples' spread is that of ``d / b`` over
+        an unknown gain ``b`` (``E[b] / E[b^2]`` times ``d``), bolder samples counting less.
     seed : int
         Seeds the controller's ``torch.Generator``; ``reset`` reseeds it, so the same seed and the same
         inputs give the same actions.
@@ -92,6 +97,7 @@ class DiffusionController:
         steps: int | None = None,
         conditioning: str = "auto",
         samples: int = 1,
+        combine: str = "median",
         seed: int = 0,
         governor: bool = False,
         device: str = "cpu",
@@ -130,6 +136,9 @@ class DiffusionController:
         if int(samples) < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
+        if combine not in COMBINES:
+            raise InputError(f"unknown combine {combine!r}; use {' or '.join(COMBINES)}")
+        self.combine = combine
         self.seed = int(seed)
         self.governor = bool(governor)
         self.step_p95 = cfg.get("step_p95")
@@ -241,8 +250,8 @@ class DiffusionController:
     def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
         """The action a_t, (B, N, N) float32 in [-1, 1], for s_{t-1}, a_{t-1}, s_t and the setpoint sp_{t+1}.
 
-        Each argument is a (B, N, N) float array in raw units. With ``samples`` k > 1 the action is the
-        per-cell median of k samples.
+        Each argument is a (B, N, N) float array in raw units. With ``samples`` k > 1 the action combines k
+        samples per cell (``combine``).
         """
         win = self.window(s_prev, a_prev, s, setpoint)
         B, n = win.shape[0], win.shape[-1]
@@ -268,11 +277,24 @@ class DiffusionController:
         )
         Bw, m = win.shape[0], win.shape[-1]
         a = self.run.denormalize(gen)[:, self._a].reshape(self.samples, Bw, m, m)
-        a = a.median(dim=0).values if self.samples > 1 else a[0]
+        a = combine_samples(a, self.combine) if self.samples > 1 else a[0]
         a = a.clamp_(-1.0, 1.0).cpu().numpy().astype(np.float32)
         if tiled:
             a = a.reshape(B, nt, nt, g, g).transpose(0, 1, 3, 2, 4).reshape(B, n, n)
         return a
+
+
+COMBINES = ("median", "cautious")
+"""``DiffusionController(combine=...)`` values."""
+
+
+def combine_samples(a: torch.Tensor, how: str = "median") -> torch.Tensor:
+    """One action per cell from ``a`` (k, ...) samples: their median, or (``cautious``) their mean weighted by
+    ``1 / (a_i^2 + 1e-6)`` (see ``DiffusionController``)."""
+    if how == "median":
+        return a.median(dim=0).values
+    w = 1.0 / (a.double() ** 2 + 1e-6)
+    return ((w * a.double()).sum(dim=0) / w.sum(dim=0)).to(a.dtype)
 
 
 def _run_defaults(config: dict, sampler, steps, samples) -> tuple[str, int | None, int]:

@@ -53,6 +53,7 @@ def _study(args) -> int:
                       batch_size=args.batch_size, target=args.target, history=args.history, opening=args.opening,
                       prediction=args.prediction,
                       sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
+                      combine=args.combine,
                       governor=args.governor, setpoint_lead=args.setpoint_lead, tiling=args.tiling,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
                       allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice,
@@ -107,6 +108,9 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--sampler", default=d("sampler"))
     s.add_argument("--sampler-steps", type=int, default=d("sampler_steps"))
     s.add_argument("--samples", type=int, default=d("samples"))
+    s.add_argument("--combine", choices=("median", "cautious"), default=d("combine"),
+                   help="how --samples > 1 make one action: their median (default), or cautious: their mean "
+                        "weighted by 1 / a_i^2, bolder samples counting less")
     s.add_argument("--init-noise", type=float, default=d("init_noise"),
                    help="scale of the sampler's starting noise (0: deterministic DDIM from the prior's mean)")
     s.add_argument("--governor", action="store_true")

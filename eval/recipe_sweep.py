@@ -18,10 +18,10 @@ __all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_lead_validation"
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "lr_schedule", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
-                 "init_noise", "governor", "setpoint_lead")
+                 "combine", "init_noise", "governor", "setpoint_lead")
 """Study config fields that make a recipe (the others name files or sizes)."""
 
-SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "init_noise", "governor", "setpoint_lead")
+SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "combine", "init_noise", "governor", "setpoint_lead")
 """The recipe fields of the controller; a study of given models (``--model``) has only these of its own."""
 
 _SAME = ("split", "n_plants", "episodes", "T", "plant_seed", "episode_seed")
@@ -33,7 +33,7 @@ def _ddpm_column(doc: dict) -> str:
 
 def _field(cfg: dict, key: str):
     return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0, "opening": False,
-                          "lr_schedule": "constant"}.get(key))
+                          "lr_schedule": "constant", "combine": "median"}.get(key))
 
 
 def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:

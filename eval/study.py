@@ -99,6 +99,8 @@ class StudyConfig:
     """Controller denoising steps."""
     samples: int = 1
     """Controller samples per action (per-cell median)."""
+    combine: str = "median"
+    """How ``samples`` > 1 make one action (``DiffusionController(combine=...)``): median or cautious."""
     init_noise: float = 1.0
     """Scale of the sampler's starting noise (``SamplerConfig.init_noise``; 0: deterministic DDIM from the mean)."""
     governor: bool = False
@@ -405,7 +407,8 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     # a model trained on another grid controls this one fully convolutionally (whole grid) or tiled
     other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
-                          governor=cfg.governor, init_noise=cfg.init_noise, **({"grid": None, "tiling": cfg.tiling} if other else {}))
+                          governor=cfg.governor, init_noise=cfg.init_noise,
+                          **({"combine": cfg.combine} if cfg.combine != "median" else {}), **({"grid": None, "tiling": cfg.tiling} if other else {}))
     if cfg.setpoint_lead:
         from .baselines import SetpointLead
 

@@ -71,7 +71,9 @@ def _sampling_words(cfg: dict) -> str:
     """The recipe line's words for ``init_noise`` and ``setpoint_lead`` (nothing at their defaults)."""
     v = cfg.get("init_noise", 1.0)
     lead = cfg.get("setpoint_lead", 0.0)
-    return ("" if v == 1.0 else (" from the prior's mean (init-noise 0: one deterministic pass)" if v == 0
+    how = cfg.get("combine", "median")
+    return ("" if how == "median" else " combined cautiously (mean weighted by 1 / a_i², not the median)") + (
+        "" if v == 1.0 else (" from the prior's mean (init-noise 0: one deterministic pass)" if v == 0
                                  else f", init-noise {v:g}")) + (
         f", setpoint lead {lead:g} (asked for sp + {lead:g} × the setpoint's last change)" if lead else "")
 

@@ -92,6 +92,29 @@ def test_median_of_samples(run_dir, inputs):
     np.testing.assert_allclose(a, np.median(raw.reshape(5, 3, N, N), axis=0), atol=1e-6)
 
 
+def test_cautious_combination_is_the_error_minimising_action_under_an_unknown_gain(run_dir, inputs):
+    """``combine="cautious"``: samples ``a_i = d / b_i`` (the action that would be exact for gain ``b_i``) give
+    ``d * sum b_i / sum b_i^2``, which minimises the mean of ``(b_i a - d)^2`` over the samples, below the
+    median's and the plain mean's; identical samples give that sample; an unknown rule is refused."""
+    from diffusion.controller import combine_samples
+
+    rng = np.random.default_rng(3)
+    b = torch.from_numpy(rng.uniform(0.4, 2.0, (16, 5, 7)))  # 16 samples of the gain, per cell
+    d = torch.from_numpy(rng.uniform(0.1, 0.5, (5, 7)) * rng.choice([-1.0, 1.0], (5, 7)))  # |a| >> the 1e-3 floor
+    a = (d / b).float()
+    got = combine_samples(a, "cautious").double()
+    want = d * b.sum(0) / (b ** 2).sum(0)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
+    err = lambda x: ((b * x - d) ** 2).mean(0)  # noqa: E731
+    for other in (combine_samples(a, "median").double(), a.double().mean(0)):
+        assert bool((err(got) <= err(other) + 1e-12).all()) and float(err(got).sum()) < float(err(other).sum())
+    same = DiffusionController.from_pretrained(run_dir, steps=3, samples=4, combine="cautious", init_noise=0.0)
+    one = DiffusionController.from_pretrained(run_dir, steps=3, init_noise=0.0)
+    np.testing.assert_allclose(same.act(*inputs), one.act(*inputs), atol=1e-5)
+    with pytest.raises(InputError, match="unknown combine 'mean'"):
+        DiffusionController.from_pretrained(run_dir, samples=4, combine="mean")
+
+
 def test_ddpm_and_replacement_run(tmp_path, inputs):
     run = _save_random_run(tmp_path / "full", mode="full", T=20)
     ctrl = DiffusionController.from_pretrained(run, sampler="ddpm")  # full 20-step schedule
