@@ -64,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default=_D.scenario, metavar="{" + ",".join(ALL_SCENARIOS) + "}",
                    help="setpoint scenario of the setpoint policy")
     p.add_argument("--noise", type=float, default=_D.noise, help="exploration noise std of the setpoint policy")
+    p.add_argument("--noise-low", type=float, default=None,
+                   help="setpoint policy: each run's noise level drawn uniform in [noise-low, noise] (default: all at noise)")
     p.add_argument("--smooth-sigma", type=float, default=_D.smooth_sigma, help="time smoothing (steps), smooth policy")
     p.add_argument("--dt", type=float, default=_D.dt, help="sampling time, seconds")
     p.add_argument("--coupling", type=float, default=None, help="coupling gain (default: per topology)")
@@ -93,7 +95,7 @@ def config_from_args(args: argparse.Namespace) -> GenerateConfig:
         topology=args.topology, grid=args.grid, runs=args.runs, steps=args.steps, plants=args.plants,
         seed=args.seed, out=args.out, family=args.family, max_order=args.max_order,
         gain_range=tuple(args.gain_range), sign=args.sign, feedthrough=args.feedthrough, policy=args.policy, scenario=args.scenario,
-        noise=args.noise, smooth_sigma=args.smooth_sigma, dt=args.dt, coupling=args.coupling,
+        noise=args.noise, noise_low=args.noise_low, smooth_sigma=args.smooth_sigma, dt=args.dt, coupling=args.coupling,
         boundary=args.boundary, rescale_coupling=args.rescale_coupling, subsystem_block=args.subsystem_block,
         input_block=args.input_block, state_block=args.state_block, compression=args.compression,
         shard_runs=args.shard_runs, workers=args.workers, executor=args.executor, scheduler=args.scheduler,

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import errno
 import json
+import math
 import os
 import resource
 import shutil
@@ -96,6 +97,10 @@ class GenerateConfig:
     """Setpoint scenario of the setpoint policy: zero, constant or varying."""
     noise: float = 0.3
     """Standard deviation of the setpoint policy's exploration noise on actions."""
+    noise_low: float | None = None
+    """With the setpoint policy: each run's exploration noise is scaled to a level drawn uniform in
+    [``noise_low``, ``noise``] (from the run's generator, after its other draws), so a file holds both quiet
+    runs and exploring ones. None (default): every run at ``noise``."""
     smooth_sigma: float = 3.0
     """Time smoothing width (steps) of the smooth policy."""
     dt: float = 0.1
@@ -160,6 +165,8 @@ def validate(cfg: GenerateConfig) -> None:
         if cfg.topology == "mimo":
             raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     _check_ranges(cfg)
+    if cfg.noise_low is not None and not (math.isfinite(cfg.noise_low) and 0 <= cfg.noise_low <= cfg.noise):
+        raise InputError(f"noise-low must be in [0, noise = {cfg.noise:g}], got {cfg.noise_low}")
     out = Path(cfg.out)
     if out.is_dir():
         raise InputError(f"output {cfg.out!r} is a folder; give a file name")

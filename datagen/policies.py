@@ -159,6 +159,7 @@ def draw_episode(
     scenario: str = "constant",
     noise: float = 0.3,
     smooth_sigma: float = 3.0,
+    noise_low: float | None = None,
 ) -> dict[str, np.ndarray]:
     """Everything random about one episode's inputs, drawn from one run's generator.
 
@@ -166,7 +167,9 @@ def draw_episode(
     -------
     episode : dict
         ``{"actions": (T, N, N)}`` for open-loop policies; ``{"setpoints": (T+1, N, N), "noise": (T, N, N)}``
-        for ``setpoint`` (noise is Gaussian with standard deviation ``noise`` on the input-block grid).
+        for ``setpoint`` (noise is Gaussian with standard deviation ``noise`` on the input-block grid; with
+        ``noise_low``, scaled by ``level / noise`` for a level drawn uniform in [``noise_low``, ``noise``] after
+        the other draws, so the earlier draws are those of a run without it).
     """
     N = plant.N
     if policy == "random":
@@ -177,7 +180,10 @@ def draw_episode(
         return {"actions": rescale_actions(rng, T, N, input_block)}
     if policy == "setpoint":
         sp = make_setpoints(scenario, plant, 1, T, rng)[0]
-        return {"setpoints": sp, "noise": block_uniform(rng, (T,), N, input_block, scale=noise)}
+        eps = block_uniform(rng, (T,), N, input_block, scale=noise)
+        if noise_low is not None and noise > 0:
+            eps = eps * (rng.uniform(noise_low, noise) / noise)
+        return {"setpoints": sp, "noise": eps}
     raise InputError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
 
 

@@ -105,7 +105,8 @@ def _simulate_shard(cfg: dict, start: int, stop: int) -> dict[str, np.ndarray | 
             rng = np.random.default_rng(run_seed(cfg["seed"], int(r)))
             a0[i] = plant.initial_actions(1, rng, state_block=cfg["state_block"])[0]
             episode = draw_episode(cfg["policy"], plant, T, rng, input_block=cfg["input_block"],
-                                   scenario=cfg["scenario"], noise=cfg["noise"], smooth_sigma=cfg["smooth_sigma"])
+                                   scenario=cfg["scenario"], noise=cfg["noise"], smooth_sigma=cfg["smooth_sigma"],
+                                   noise_low=cfg.get("noise_low"))
             for key, arr in episode.items():
                 if key not in batch:  # actions are stored as float32; setpoints and noise stay float64
                     batch[key] = np.empty((m,) + arr.shape, np.float32 if key == "actions" else np.float64)

@@ -48,7 +48,7 @@ def _study(args) -> int:
     cfg = StudyConfig(out=args.out, work=args.work, name=args.name, topology=args.topology, N=args.N,
                       family=args.family, data_runs=args.data_runs, data_plants=args.data_plants,
                       data_steps=args.data_steps, policy=args.policy, data_scenario=args.data_scenario,
-                      noise=args.noise, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
+                      noise=args.noise, noise_low=args.noise_low, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
                       lr_schedule=args.lr_schedule,
                       batch_size=args.batch_size, target=args.target, history=args.history, opening=args.opening,
                       prediction=args.prediction,
@@ -91,6 +91,8 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--policy", default=d("policy"))
     s.add_argument("--data-scenario", default=d("data_scenario"))
     s.add_argument("--noise", type=float, default=d("noise"))
+    s.add_argument("--noise-low", type=float, default=d("noise_low"),
+                   help="training file: each run's exploration noise drawn uniform in [noise-low, noise] (default: all at noise)")
     s.add_argument("--mode", default=d("mode"))
     s.add_argument("--preset", default=d("preset"))
     s.add_argument("--train-steps", type=int, default=d("train_steps"))

@@ -16,7 +16,7 @@ from datagen.errors import InputError
 
 __all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
-RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "data_runs", "data_plants", "mode", "preset", "train_steps",
+RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "noise_low", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "lr_schedule", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
                  "combine", "init_noise", "governor", "setpoint_lead")
 """Study config fields that make a recipe (the others name files or sizes)."""

@@ -73,6 +73,8 @@ class StudyConfig:
     """Training file: setpoint scenario of the setpoint policy."""
     noise: float = 0.3
     """Training file: exploration noise of the setpoint policy."""
+    noise_low: float | None = None
+    """Training file: each run's exploration noise uniform in [noise_low, noise] (``GenerateConfig.noise_low``)."""
     mode: str = "fixed-target"
     """Training mode."""
     preset: str = "tiny"
@@ -155,8 +157,11 @@ def _hash(d: dict) -> str:
 
 
 def _data_recipe(cfg: StudyConfig, seed: int) -> dict:
-    return dict(topology=cfg.topology, grid=cfg.N, family=cfg.family, runs=cfg.data_runs, plants=cfg.data_plants,
-                steps=cfg.data_steps, policy=cfg.policy, scenario=cfg.data_scenario, noise=cfg.noise, seed=seed)
+    recipe = dict(topology=cfg.topology, grid=cfg.N, family=cfg.family, runs=cfg.data_runs, plants=cfg.data_plants,
+                  steps=cfg.data_steps, policy=cfg.policy, scenario=cfg.data_scenario, noise=cfg.noise, seed=seed)
+    if cfg.noise_low is not None:  # only then: the training files of earlier studies keep their cache keys
+        recipe["noise_low"] = cfg.noise_low
+    return recipe
 
 
 def _train_recipe(cfg: StudyConfig, seed: int) -> dict:

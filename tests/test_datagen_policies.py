@@ -123,6 +123,33 @@ def test_setpoint_policy_episode_and_noise():
         draw_episode("greedy", plant, 5, rng)
 
 
+def test_noise_low_scales_each_runs_noise_to_a_level_between_low_and_noise(tmp_path):
+    """``noise_low``: a run's setpoints and the pattern of its noise are those of a run without it (drawn first),
+    the noise scaled by one factor per run in [low / noise, 1]; a file generated with it holds quiet and loud
+    runs, and a level outside [0, noise] is refused."""
+    from datagen.errors import InputError
+    from datagen.generate import GenerateConfig, generate
+
+    plant = make_plant("diffusion", 8, "first-order", rng=0)
+    base = [draw_episode("setpoint", plant, 30, np.random.default_rng(r), scenario="varying", noise=0.3)
+            for r in range(12)]
+    low = [draw_episode("setpoint", plant, 30, np.random.default_rng(r), scenario="varying", noise=0.3, noise_low=0.0)
+           for r in range(12)]
+    factors = []
+    for b, m in zip(base, low):
+        np.testing.assert_array_equal(b["setpoints"], m["setpoints"])
+        f = m["noise"] / b["noise"]
+        assert np.allclose(f, f.flat[0]) and 0.0 <= f.flat[0] <= 1.0
+        factors.append(f.flat[0])
+    assert min(factors) < 0.3 and max(factors) > 0.7  # quiet runs and loud ones
+    same = draw_episode("setpoint", plant, 30, np.random.default_rng(0), scenario="varying", noise=0.3, noise_low=None)
+    np.testing.assert_array_equal(same["noise"], base[0]["noise"])
+    kw = dict(topology="diffusion", family="first-order", grid=4, runs=4, plants=1, steps=5, policy="setpoint")
+    with pytest.raises(InputError, match=r"noise-low must be in \[0, noise = 0.3\], got 0.5"):
+        generate(GenerateConfig(out=str(tmp_path / "bad.h5"), noise_low=0.5, **kw))
+    assert not (tmp_path / "bad.h5").exists()
+
+
 def test_rescale_actions_are_multiples_of_the_last_action_or_fresh():
     """``rescale``: every step is either ``clip(λ a_{t-1}, -1, 1)`` with one λ in [-2, 2] for the whole grid, or a
     fresh uniform action (at t = 0 and about 30% of steps); input blocks repeat; same seed, same actions."""
