@@ -176,9 +176,10 @@ def render_nrmse_sweep(docs: dict) -> str:
     lower = [rows[i][0] for i in range(1, len(rows)) if max(rows[i][2]) < max(rows[0][2])]
     kept = [rows[i][0] for i in range(1, len(rows)) if i in eligible]
     lines.append("")
-    lines.append("Rows below the first in largest NRMSE ratio: " + (", ".join(lower) or "none")
-                 + "; rows at or above its mean band ratio: " + (", ".join(kept) or "none") + ". "
-                 + ("So the first row stays." if best == 0 else f"Chosen: {rows[best][0]}."))
+    names = lambda xs: "; ".join(f"`{x}`" for x in xs) or "none"  # noqa: E731  (a row's name may hold commas)
+    lines.append("Rows below the first in largest NRMSE ratio: " + names(lower)
+                 + ". Rows at or above its mean band ratio: " + names(kept) + ". "
+                 + ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`."))
     met = [s for s, q in zip(scenarios, rows[best][2]) if q <= 1.1]
     missed = [f"{s} {q:.3f}" for s, q in zip(scenarios, rows[best][2]) if q > 1.1]
     lines.append("")

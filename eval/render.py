@@ -149,6 +149,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "recipe_validation_diffusion_fo_nrmse_noiselow": (tuple(
         f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{k}_validation.json"
         for k in ("", "-noiselow0.0", "-noiselow0.1")), "eval.recipe_sweep:render_nrmse_sweep"),
+    "recipe_validation_diffusion_fo_nrmse_noisewide": (tuple(
+        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{k}_validation.json"
+        for k in ("", "-noise0.5-low0.1", "-noise0.6-low0.0")), "eval.recipe_sweep:render_nrmse_sweep"),
     "recipe_validation_second_order": (tuple(f"data/results/recipe_validation/second-order8_{v}_validation.json"
                                              for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
                                                        "v-h4-6000-cell", "v-h4-6000-cell-open")),

@@ -91,8 +91,8 @@ def test_the_nrmse_sweep_chooses_the_lowest_largest_nrmse_among_rows_not_below_t
     assert rows[2].startswith("| samples 5 |")  # the lowest NRMSE, but below the first row in band
     assert rows[3].startswith("| **init_noise 0.0 (chosen)** |")
     assert "within issue 12's 1.1x in 1 of 2 scenarios; above it in zero 1.300." in text
-    assert ("Rows below the first in largest NRMSE ratio: samples 5, init_noise 0.0, history 4; rows at or above its "
-            "mean band ratio: init_noise 0.0, history 4. Chosen: init_noise 0.0.") in text
+    assert ("Rows below the first in largest NRMSE ratio: `samples 5`; `init_noise 0.0`; `history 4`. Rows at or "
+            "above its mean band ratio: `init_noise 0.0`; `history 4`. Chosen: `init_noise 0.0`.") in text
     del docs["base"]["cells"]["fast"]["b"]
     with pytest.raises(InputError, match="lacks a scenario"):
         render_nrmse_sweep(docs)
