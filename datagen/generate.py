@@ -167,6 +167,8 @@ def validate(cfg: GenerateConfig) -> None:
     _check_ranges(cfg)
     if cfg.noise_low is not None and not (math.isfinite(cfg.noise_low) and 0 <= cfg.noise_low <= cfg.noise):
         raise InputError(f"noise-low must be in [0, noise = {cfg.noise:g}], got {cfg.noise_low}")
+    if cfg.noise_low is not None and cfg.policy != "setpoint":
+        raise InputError(f"noise-low sets the setpoint policy's exploration; the {cfg.policy} policy has none")
     out = Path(cfg.out)
     if out.is_dir():
         raise InputError(f"output {cfg.out!r} is a folder; give a file name")

@@ -291,6 +291,8 @@ COMBINES = ("median", "cautious")
 def combine_samples(a: torch.Tensor, how: str = "median") -> torch.Tensor:
     """One action per cell from ``a`` (k, ...) samples: their median, or (``cautious``) their mean weighted by
     ``1 / (a_i^2 + 1e-6)`` (see ``DiffusionController``)."""
+    if how not in COMBINES:
+        raise InputError(f"unknown combine {how!r}; use {' or '.join(COMBINES)}")
     if how == "median":
         return a.median(dim=0).values
     w = 1.0 / (a.double() ** 2 + 1e-6)

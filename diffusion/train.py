@@ -224,6 +224,12 @@ def setup(cfg: TrainConfig, stack: contextlib.ExitStack) -> TrainState:
         start, seconds0, cpu0 = load_checkpoint(accelerator, out / "checkpoint", unet, ema, optimizer, lr_sched, gen)
         if start >= cfg.steps:
             raise InputError(f"{out} is already at step {start}; resume with --steps larger than {start}")
+        # the checkpoint holds the lr of the curve it was saved under; with a schedule of its own length (cosine)
+        # and more --steps, the resumed step must run on the new curve (no-op when nothing changed)
+        now = [b * lr_factor(start, cfg.steps, cfg.lr_warmup_steps, cfg.lr_schedule) for b in lr_sched.base_lrs]
+        for group, lr in zip(optimizer.param_groups, now):
+            group["lr"] = lr
+        lr_sched._last_lr = now
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -67,7 +67,8 @@ class TrainConfig:
     lr_schedule: str = "constant"
     """After the warm-up: ``constant`` (``lr`` to the end) or ``cosine`` (half a cosine from ``lr`` down to 0 at
     ``steps``: a function of the step and ``steps``, so a run resumed with the same ``steps`` continues its curve
-    and one resumed with more stretches the rest of it)."""
+    exactly; one resumed with more steps goes on from the stretched curve's value at its step, which for a run
+    near its end is a warm restart)."""
     grad_clip: float = 1.0
     """Clip the gradient's global norm to this (0: no clipping)."""
     num_train_timesteps: int = 1000

@@ -146,16 +146,16 @@ def render_nrmse_sweep(docs: dict) -> str:
     items = _checked(docs)
     base = items[0][1]
     proto0, cfg0 = base["protocol"], base["config"]
-    scenarios = [s for s in proto0["scenarios"] if all(s in d["cells"] for _, d in items)]
+    scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
     trained = _trained(items)
     rows = []
     for _, doc in items:
         name = _ddpm_column(doc)
-        cells = [doc["cells"][s].get(name) for s in scenarios]
+        cells = [doc["cells"].get(s, {}).get(name) for s in scenarios]
         if any(c is None for c in cells):
             raise InputError(f"{name}: a study of the sweep lacks a scenario of the first")
         band = [c["ratio_to_oracle"] for c in cells]
-        nrmse = [c["nrmse_ratio"] for c in cells]
+        nrmse = [c["nrmse_ratio"] if c["nrmse_ratio"] == c["nrmse_ratio"] else float("inf") for c in cells]  # NaN: worst
         rows.append((_diff(cfg0, *_effective(doc["config"], trained)), band, nrmse, round(sum(band) / len(band), 4),
                      _train_cpu_s(doc)))
     floor = rows[0][3]

@@ -128,9 +128,18 @@ class StudyConfig:
     """Where the recipe was chosen (free text stored in the JSON), e.g. the validation study it came from."""
 
     def __post_init__(self):
+        from diffusion.controller import COMBINES
+        from diffusion.train_config import LR_SCHEDULES
+
         from .baselines import check_lead
 
         check_lead(self.setpoint_lead)
+        if self.combine not in COMBINES:
+            raise InputError(f"unknown combine {self.combine!r}; use {' or '.join(COMBINES)}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise InputError(f"unknown lr schedule {self.lr_schedule!r}; schedules are {','.join(LR_SCHEDULES)}")
+        if self.noise_low is not None and not 0 <= self.noise_low <= self.noise:
+            raise InputError(f"noise-low must be in [0, noise = {self.noise:g}], got {self.noise_low}")
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")

@@ -71,7 +71,7 @@ def _sampling_words(cfg: dict) -> str:
     """The recipe line's words for ``init_noise`` and ``setpoint_lead`` (nothing at their defaults)."""
     v = cfg.get("init_noise", 1.0)
     lead = cfg.get("setpoint_lead", 0.0)
-    how = cfg.get("combine", "median")
+    how = cfg.get("combine", "median") if cfg.get("samples", 1) > 1 else "median"
     return ("" if how == "median" else " combined cautiously (mean weighted by 1 / a_i², not the median)") + (
         "" if v == 1.0 else (" from the prior's mean (init-noise 0: one deterministic pass)" if v == 0
                                  else f", init-noise {v:g}")) + (
@@ -134,13 +134,17 @@ def render_results(doc: dict) -> str:
                      f"seed); controller {cfg['sampler'].upper()}-{cfg['sampler_steps']}, {cfg['samples']} "
                      f"sample(s){_sampling_words(cfg)}. How they were made and chosen: {doc.get('recipe_choice') or 'not recorded'}.")
     else:
-        how = (f"{cfg['data_scenario']} setpoints, noise {cfg['noise']}, " if cfg["policy"] == "setpoint" else "")
+        how = (f"{cfg['data_scenario']} setpoints, noise {cfg['noise']}"
+               + (f" (each run's level uniform in [{cfg['noise_low']:g}, {cfg['noise']:g}])"
+                  if cfg.get("noise_low") is not None else "") + ", " if cfg["policy"] == "setpoint" else "")
         lines.append(f"Recipe: `{cfg['policy']}` policy data ({how}"
                      f"{cfg['data_runs']} runs × {cfg['data_steps']} steps on {cfg['data_plants']} plants per training "
                      f"seed), `{cfg['mode']}` `{cfg['preset']}`"
                      + (f" predicting {cfg['prediction']}" if cfg.get("prediction", "epsilon") != "epsilon" else "")
                      + f", channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
-                     f"steps at lr {cfg['lr']:g}, batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
+                     f"steps at lr {cfg['lr']:g}"
+                     + (f" ({cfg['lr_schedule']} schedule)" if cfg.get("lr_schedule", "constant") != "constant" else "")
+                     + f", batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
                      f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){_sampling_words(cfg)}{', governor' if cfg['governor'] else ''}. "
                      f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")
     status = "complete" if doc.get("complete") else "INCOMPLETE (a run was cut short)"

@@ -147,6 +147,8 @@ def test_noise_low_scales_each_runs_noise_to_a_level_between_low_and_noise(tmp_p
     kw = dict(topology="diffusion", family="first-order", grid=4, runs=4, plants=1, steps=5, policy="setpoint")
     with pytest.raises(InputError, match=r"noise-low must be in \[0, noise = 0.3\], got 0.5"):
         generate(GenerateConfig(out=str(tmp_path / "bad.h5"), noise_low=0.5, **kw))
+    with pytest.raises(InputError, match="the random policy has none"):
+        generate(GenerateConfig(out=str(tmp_path / "bad.h5"), noise_low=0.1, **dict(kw, policy="random")))
     assert not (tmp_path / "bad.h5").exists()
 
 

@@ -108,6 +108,12 @@ def test_a_cosine_lr_schedule_falls_to_zero_and_resumes_on_its_curve(tmp_path, d
         for k in a[f]:
             torch.testing.assert_close(a[f][k], b[f][k], rtol=1e-6, atol=1e-7, msg=f"{f}:{k}")
     assert resumed.val_loss == pytest.approx(whole.val_loss, rel=1e-5)
+    # resumed with more steps, the first resumed step already runs on the longer curve
+    used = []
+    monkeypatch.setattr(tr, "train_step", lambda state, batch: used.append(state.optimizer.param_groups[0]["lr"])
+                        or step(state, batch))
+    train(resume_config(tmp_path / "whole", {"steps": 10}))
+    assert used == pytest.approx([1e-3 * lr_factor(k, 10, 2, "cosine") for k in range(7, 10)], rel=1e-9)
     with pytest.raises(InputError, match="unknown lr schedule 'linear'"):
         train(TrainConfig(data=str(data), out=str(tmp_path / "bad"), **dict(cfg, lr_schedule="linear")))
 
