@@ -56,7 +56,7 @@ from .setpoints import ALL_SCENARIOS
 from .shards import ShardRunner, build_plant, shard_ranges
 from .topology import BOUNDARIES, TOPOLOGIES
 
-__all__ = ["GenerateConfig", "COMPRESSIONS", "EXECUTORS", "validate", "shard_size", "estimated_bytes", "generate",
+__all__ = ["GenerateConfig", "COMPRESSIONS", "EXECUTORS", "validate", "check_noise_low", "shard_size", "estimated_bytes", "generate",
            "write_plant"]
 
 COMPRESSIONS: tuple[str, ...] = ("none", "lzf", "gzip")
@@ -135,6 +135,12 @@ class GenerateConfig:
     """Write one self-contained file (schema 1) by copying the shards in, instead of a root over shards (schema 2)."""
 
 
+def check_noise_low(noise_low: float | None, noise: float) -> None:
+    """``InputError`` unless ``noise_low`` is None or a number in [0, ``noise``]."""
+    if noise_low is not None and not (math.isfinite(noise_low) and 0 <= noise_low <= noise):
+        raise InputError(f"noise-low must be in [0, noise = {noise:g}], got {noise_low}")
+
+
 def validate(cfg: GenerateConfig) -> None:
     """Raise ``InputError`` naming the first bad field; checks everything that needs no plant."""
     choices = (("topology", TOPOLOGIES), ("family", FAMILIES), ("policy", POLICIES), ("scenario", ALL_SCENARIOS),
@@ -165,8 +171,7 @@ def validate(cfg: GenerateConfig) -> None:
         if cfg.topology == "mimo":
             raise InputError("the random cell family is SISO; use it with the independent, diffusion or random topology")
     _check_ranges(cfg)
-    if cfg.noise_low is not None and not (math.isfinite(cfg.noise_low) and 0 <= cfg.noise_low <= cfg.noise):
-        raise InputError(f"noise-low must be in [0, noise = {cfg.noise:g}], got {cfg.noise_low}")
+    check_noise_low(cfg.noise_low, cfg.noise)
     if cfg.noise_low is not None and cfg.policy != "setpoint":
         raise InputError(f"noise-low sets the setpoint policy's exploration; the {cfg.policy} policy has none")
     out = Path(cfg.out)

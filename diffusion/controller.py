@@ -24,7 +24,7 @@ from .run import load_run
 from .conditioning import resolve_conditioning
 from .sample import SamplerConfig, make_scheduler, sample
 
-__all__ = ["DiffusionController", "COMBINES", "combine_samples"]
+__all__ = ["DiffusionController", "COMBINES", "check_combine", "combine_samples"]
 
 
 def _with_threads(act):
@@ -136,9 +136,7 @@ class DiffusionController:
         if int(samples) < 1:
             raise InputError(f"samples must be >= 1, got {samples}")
         self.samples = int(samples)
-        if combine not in COMBINES:
-            raise InputError(f"unknown combine {combine!r}; use {' or '.join(COMBINES)}")
-        self.combine = combine
+        self.combine = check_combine(combine)
         self.seed = int(seed)
         self.governor = bool(governor)
         self.step_p95 = cfg.get("step_p95")
@@ -288,12 +286,17 @@ COMBINES = ("median", "cautious")
 """``DiffusionController(combine=...)`` values."""
 
 
+def check_combine(how: str) -> str:
+    """``how`` if it is one of ``COMBINES``, else ``InputError``."""
+    if how not in COMBINES:
+        raise InputError(f"unknown combine {how!r}; use {' or '.join(COMBINES)}")
+    return how
+
+
 def combine_samples(a: torch.Tensor, how: str = "median") -> torch.Tensor:
     """One action per cell from ``a`` (k, ...) samples: their median, or (``cautious``) their mean weighted by
     ``1 / (a_i^2 + 1e-6)`` (see ``DiffusionController``)."""
-    if how not in COMBINES:
-        raise InputError(f"unknown combine {how!r}; use {' or '.join(COMBINES)}")
-    if how == "median":
+    if check_combine(how) == "median":
         return a.median(dim=0).values
     w = 1.0 / (a.double() ** 2 + 1e-6)
     return ((w * a.double()).sum(dim=0) / w.sum(dim=0)).to(a.dtype)

@@ -22,11 +22,17 @@ from .data import TARGETS
 from .presets import PRESETS
 from .run import BETA_SCHEDULES, PREDICTIONS, read_run_json
 
-__all__ = ["TrainConfig", "RESUMABLE_CHANGES", "LR_SCHEDULES", "lr_factor", "resume_config", "check_resumable",
+__all__ = ["TrainConfig", "RESUMABLE_CHANGES", "LR_SCHEDULES", "check_lr_schedule", "lr_factor", "resume_config", "check_resumable",
            "check_config", "check_out"]
 
 LR_SCHEDULES = ("constant", "cosine")
 """``TrainConfig.lr_schedule`` values."""
+
+
+def check_lr_schedule(schedule: str) -> None:
+    """``InputError`` unless ``schedule`` is one of ``LR_SCHEDULES``."""
+    if schedule not in LR_SCHEDULES:
+        raise InputError(f"unknown lr schedule {schedule!r}; schedules are {','.join(LR_SCHEDULES)}")
 
 
 def lr_factor(step: int, steps: int, warmup: int, schedule: str) -> float:
@@ -199,8 +205,7 @@ def check_config(cfg: TrainConfig) -> None:
             raise InputError(f"{name.replace('_', '-')} must be a finite number, got {getattr(cfg, name)}")
     if not 0 < cfg.lr <= 1:
         raise InputError(f"lr must be > 0 and <= 1, got {cfg.lr}")
-    if cfg.lr_schedule not in LR_SCHEDULES:
-        raise InputError(f"unknown lr schedule {cfg.lr_schedule!r}; schedules are {','.join(LR_SCHEDULES)}")
+    check_lr_schedule(cfg.lr_schedule)
     if cfg.beta_schedule not in BETA_SCHEDULES:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
     if cfg.prediction not in PREDICTIONS:

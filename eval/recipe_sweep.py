@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
+from .results_large import NRMSE_TARGET
+
 __all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "noise_low", "data_runs", "data_plants", "mode", "preset", "train_steps",
@@ -92,6 +94,18 @@ def _trained(items: list[tuple[str, dict]]) -> dict:
             if not d["config"].get("models") and d.get("models") and d["models"][0].get("run_dir")}
 
 
+def _where(cfg: dict, proto: dict) -> str:
+    """A sweep's heading: the grid and the validation split it was read on."""
+    return (f"{cfg['topology']} `{cfg['family']}`, N = {cfg['N']}, VALIDATION split (plant seed {proto['plant_seed']}, "
+            f"episode seed {proto['episode_seed']}; not test results)")
+
+
+def _size(proto: dict) -> str:
+    """A sweep's episodes and training seeds."""
+    return (f"{proto['n_plants']} plants x {proto['episodes']} episodes, T = {proto['T']}, training seeds "
+            f"{', '.join(map(str, proto['training_seeds']))}")
+
+
 def render_recipe_sweep(docs: dict) -> str:
     """Markdown: one row per study of ``docs`` (path -> study JSON), in the given order."""
     items = _checked(docs)
@@ -100,10 +114,8 @@ def render_recipe_sweep(docs: dict) -> str:
     scenarios = [s for s in proto0["scenarios"] if all(s in d["cells"] for _, d in items)]
     trained = _trained(items)
     cfg0 = base["config"]
-    head = (f"{cfg0['topology']} `{cfg0['family']}`, N = {cfg0['N']}, VALIDATION split (plant seed "
-            f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results): ratio of the DDPM's "
-            f"median band reward to the oracle's [95% interval], {proto0['n_plants']} plants x {proto0['episodes']} "
-            f"episodes, T = {proto0['T']}, training seeds {', '.join(map(str, proto0['training_seeds']))}.")
+    head = (f"{_where(cfg0, proto0)}: ratio of the DDPM's median band reward to the oracle's [95% interval], "
+            f"{_size(proto0)}.")
     lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios) + " | mean | train CPU-s |",
              "|---" * (len(scenarios) + 3) + "|"]
     rows, means = [], []
@@ -161,10 +173,7 @@ def render_nrmse_sweep(docs: dict) -> str:
     floor = rows[0][3]
     eligible = [i for i, r in enumerate(rows) if r[3] >= floor]
     best = min(eligible, key=lambda i: max(rows[i][2]))
-    head = (f"{cfg0['topology']} `{cfg0['family']}`, N = {cfg0['N']}, VALIDATION split (plant seed "
-            f"{proto0['plant_seed']}, episode seed {proto0['episode_seed']}; not test results), {proto0['n_plants']} "
-            f"plants x {proto0['episodes']} episodes, T = {proto0['T']}, training seeds "
-            f"{', '.join(map(str, proto0['training_seeds']))}: per scenario the DDPM's band-reward ratio to the oracle "
+    head = (f"{_where(cfg0, proto0)}, {_size(proto0)}: per scenario the DDPM's band-reward ratio to the oracle "
             f"/ its NRMSE ratio to the oracle's. Chosen: among the rows whose mean band ratio is at least the first "
             f"row's ({floor:.4f}), the lowest largest NRMSE ratio.")
     lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios)
@@ -180,10 +189,10 @@ def render_nrmse_sweep(docs: dict) -> str:
     lines.append("Rows below the first in largest NRMSE ratio: " + names(lower)
                  + ". Rows at or above its mean band ratio: " + names(kept) + ". "
                  + ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`."))
-    met = [s for s, q in zip(scenarios, rows[best][2]) if q <= 1.1]
-    missed = [f"{s} {q:.3f}" for s, q in zip(scenarios, rows[best][2]) if q > 1.1]
+    met = [s for s, q in zip(scenarios, rows[best][2]) if q <= NRMSE_TARGET]
+    missed = [f"{s} {q:.3f}" for s, q in zip(scenarios, rows[best][2]) if q > NRMSE_TARGET]
     lines.append("")
-    lines.append(f"The chosen row's NRMSE ratio is within issue 12's 1.1x in {len(met)} of {len(scenarios)} scenarios"
+    lines.append(f"The chosen row's NRMSE ratio is within issue 12's {NRMSE_TARGET:g}x in {len(met)} of {len(scenarios)} scenarios"
                  + (f"; above it in {', '.join(missed)}." if missed else "."))
     return "\n".join(lines) + "\n"
 

@@ -83,6 +83,18 @@ GRID_ROWS = ("gain8-lead", "fo8-k5-open", "N32-lead16", "fo32-open16", "so8", "s
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
 
+_INIT0 = ("2-6000", "-init0")
+NRMSE_SWEEPS = {
+    "": (("2-6000", ""), ("2-6000", "-k5"), _INIT0, ("4-6000", ""), ("2-12000", "")),
+    "_lr": (_INIT0, ("2-6000", "-init0-cos"), ("2-6000", "-init0-lr3e-4")),
+    "_cautious": (_INIT0, ("2-6000", "-k8"), ("2-6000", "-k8-cautious")),
+    "_noise": (_INIT0, ("2-6000", "-init0-noise0.1"), ("2-6000", "-init0-noise0.03")),
+    "_noiselow": (_INIT0, ("2-6000", "-init0-noiselow0.0"), ("2-6000", "-init0-noiselow0.1")),
+    "_noisewide": (_INIT0, ("2-6000", "-init0-noise0.5-low0.1"), ("2-6000", "-init0-noise0.6-low0.0")),
+}
+"""The declared NRMSE sweeps on the diffusion first-order --opening recipe (README blocks
+``recipe_validation_diffusion_fo_nrmse<key>``): per row (history-steps, suffix) of its validation file, the base first."""
+
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
@@ -133,25 +145,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
         "v-h2-gov-2000-ddim1", "v-h2-gov-2000-ddim2", "v-h2-gov-2000-ddim5", "v-h2-gov-2000-cell",
         "v-h2-2000-cell", "v-h2-2000-cell-k5", "v-h2-2000-cell-k5-open")),
         "eval.recipe_sweep:render_recipe_sweep"),
-    "recipe_validation_diffusion_fo_nrmse": (tuple(
-        f"data/results/recipe_validation/first-order8_diffusion-v-h{v}-cell-nbr-lead0.5-open{k}_validation.json"
-        for v, k in (("2-6000", ""), ("2-6000", "-k5"), ("2-6000", "-init0"), ("4-6000", ""), ("2-12000", ""))),
-        "eval.recipe_sweep:render_nrmse_sweep"),
-    "recipe_validation_diffusion_fo_nrmse_lr": (tuple(
-        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{k}_validation.json"
-        for k in ("", "-cos", "-lr3e-4")), "eval.recipe_sweep:render_nrmse_sweep"),
-    "recipe_validation_diffusion_fo_nrmse_cautious": (tuple(
-        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open{k}_validation.json"
-        for k in ("-init0", "-k8", "-k8-cautious")), "eval.recipe_sweep:render_nrmse_sweep"),
-    "recipe_validation_diffusion_fo_nrmse_noise": (tuple(
-        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{k}_validation.json"
-        for k in ("", "-noise0.1", "-noise0.03")), "eval.recipe_sweep:render_nrmse_sweep"),
-    "recipe_validation_diffusion_fo_nrmse_noiselow": (tuple(
-        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{k}_validation.json"
-        for k in ("", "-noiselow0.0", "-noiselow0.1")), "eval.recipe_sweep:render_nrmse_sweep"),
-    "recipe_validation_diffusion_fo_nrmse_noisewide": (tuple(
-        f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{k}_validation.json"
-        for k in ("", "-noise0.5-low0.1", "-noise0.6-low0.0")), "eval.recipe_sweep:render_nrmse_sweep"),
+    **{f"recipe_validation_diffusion_fo_nrmse{k}": (tuple(
+        f"data/results/recipe_validation/first-order8_diffusion-v-h{h}-cell-nbr-lead0.5-open{v}_validation.json"
+        for h, v in rows), "eval.recipe_sweep:render_nrmse_sweep") for k, rows in NRMSE_SWEEPS.items()},
     "recipe_validation_second_order": (tuple(f"data/results/recipe_validation/second-order8_{v}_validation.json"
                                              for v in ("v-h2-gov-2000", "v-h2-2000-cell", "v-h4-2000-cell",
                                                        "v-h4-6000-cell", "v-h4-6000-cell-open")),

@@ -128,18 +128,16 @@ class StudyConfig:
     """Where the recipe was chosen (free text stored in the JSON), e.g. the validation study it came from."""
 
     def __post_init__(self):
-        from diffusion.controller import COMBINES
-        from diffusion.train_config import LR_SCHEDULES
+        from datagen.generate import check_noise_low
+        from diffusion.controller import check_combine
+        from diffusion.train_config import check_lr_schedule
 
         from .baselines import check_lead
 
         check_lead(self.setpoint_lead)
-        if self.combine not in COMBINES:
-            raise InputError(f"unknown combine {self.combine!r}; use {' or '.join(COMBINES)}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise InputError(f"unknown lr schedule {self.lr_schedule!r}; schedules are {','.join(LR_SCHEDULES)}")
-        if self.noise_low is not None and not 0 <= self.noise_low <= self.noise:
-            raise InputError(f"noise-low must be in [0, noise = {self.noise:g}], got {self.noise_low}")
+        check_combine(self.combine)
+        check_lr_schedule(self.lr_schedule)
+        check_noise_low(self.noise_low, self.noise)
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise InputError(f"unknown baseline {bad[0]!r}; choose from {','.join(BASELINES)}")
@@ -421,8 +419,8 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     # a model trained on another grid controls this one fully convolutionally (whole grid) or tiled
     other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
-                          governor=cfg.governor, init_noise=cfg.init_noise,
-                          **({"combine": cfg.combine} if cfg.combine != "median" else {}), **({"grid": None, "tiling": cfg.tiling} if other else {}))
+                          governor=cfg.governor, init_noise=cfg.init_noise, combine=cfg.combine,
+                          **({"grid": None, "tiling": cfg.tiling} if other else {}))
     if cfg.setpoint_lead:
         from .baselines import SetpointLead
 
