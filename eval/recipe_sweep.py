@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
-from .results_large import NRMSE_TARGET
+from .results_large import NRMSE_TARGET, ratio_target
 
-__all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_lead_validation", "RECIPE_FIELDS"]
+__all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_pid_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "noise_low", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "lr_schedule", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
@@ -194,6 +194,54 @@ def render_nrmse_sweep(docs: dict) -> str:
     lines.append("")
     lines.append(f"The chosen row's NRMSE ratio is within issue 12's {NRMSE_TARGET:g}x in {len(met)} of {len(scenarios)} scenarios"
                  + (f"; above it in {', '.join(missed)}." if missed else "."))
+    return "\n".join(lines) + "\n"
+
+
+def render_pid_sweep(docs: dict) -> str:
+    """Markdown: a sweep read by issue 12's "not below PID" target, for a recipe that meets the ratio and NRMSE
+    targets and is below PID in some scenarios. Per study of ``docs`` (path -> study JSON, the recipe first) and
+    scenario: the DDPM's band-reward ratio to the oracle, then its paired ratio to PID (``vs_pid``). The rule
+    (declared before such a sweep is run): among the rows that meet the ratio and NRMSE targets in every scenario,
+    the most scenarios whose paired DDPM / PID ratio is at least 1 (to 4 decimals); ties go to the higher mean band
+    ratio (to 4 decimals), then to the earlier row."""
+    items = _checked(docs)
+    base = items[0][1]
+    proto0, cfg0 = base["protocol"], base["config"]
+    scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
+    floor = ratio_target(cfg0["family"])
+    trained = _trained(items)
+    rows = []
+    for _, doc in items:
+        name = _ddpm_column(doc)
+        cells = [doc["cells"].get(s, {}).get(name) for s in scenarios]
+        if any(c is None or "vs_pid" not in c for c in cells):
+            raise InputError(f"{name}: a study of the sweep lacks a scenario of the first or its paired ratio to PID")
+        band = [c["ratio_to_oracle"] for c in cells]
+        vs = [round(c["vs_pid"]["ratio"], 4) for c in cells]
+        nrmse = [c["nrmse_ratio"] if c["nrmse_ratio"] == c["nrmse_ratio"] else float("inf") for c in cells]
+        ok = all(b >= floor for b in band) and all(q <= NRMSE_TARGET for q in nrmse)
+        rows.append((_diff(cfg0, *_effective(doc["config"], trained)), band, vs, ok,
+                     sum(v >= 1 for v in vs), round(sum(band) / len(band), 4)))
+    eligible = [i for i, r in enumerate(rows) if r[3]]
+    best = min(eligible, key=lambda i: (-rows[i][4], -rows[i][5], i)) if eligible else None
+    head = (f"{_where(cfg0, proto0)}, {_size(proto0)}: per scenario the DDPM's band-reward ratio to the oracle "
+            f"/ its paired ratio to PID on the same plants and episodes. Chosen: among the rows that meet the ratio "
+            f"(>= {floor:g}) and NRMSE (<= {NRMSE_TARGET:g}x) targets in every scenario, the most scenarios with "
+            f"DDPM / PID >= 1, then the higher mean band ratio, then the earlier row.")
+    lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios)
+             + " | targets met | DDPM / PID >= 1 | mean band |", "|---" * (len(scenarios) + 4) + "|"]
+    for i, (what, band, vs, ok, n, mean) in enumerate(rows):
+        what = f"**{what} (chosen)**" if i == best else what
+        lines.append(f"| {what} | " + " | ".join(f"{b:.4f} / {v:.4f}" for b, v in zip(band, vs))
+                     + f" | {'yes' if ok else 'no'} | {n} of {len(scenarios)} | {mean:.4f} |")
+    lines.append("")
+    if best is None:
+        lines.append("No row meets the ratio and NRMSE targets in every scenario, so none is chosen.")
+    else:
+        below = [s for s, v in zip(scenarios, rows[best][2]) if v < 1]
+        lines.append(("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
+                     + f" Its paired DDPM / PID point estimate is at least 1 in {rows[best][4]} of {len(scenarios)} "
+                     + "scenarios" + (f"; below it in {', '.join(below)}." if below else "."))
     return "\n".join(lines) + "\n"
 
 

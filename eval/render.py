@@ -95,6 +95,10 @@ NRMSE_SWEEPS = {
 """The declared NRMSE sweeps on the diffusion first-order --opening recipe (README blocks
 ``recipe_validation_diffusion_fo_nrmse<key>``): per row (history-steps, suffix) of its validation file, the base first."""
 
+PID_SWEEP = ("0.5", "0.5-init0", "0.625", "0.625-init0", "0.75", "0.75-init0")
+"""The declared sweep of the N = 32 `gain` rows against PID (README blocks ``recipe_validation_gain32_pid_<topology>``;
+the rule: ``eval.recipe_sweep.render_pid_sweep``): setpoint lead and starting noise of each validation file, the base first."""
+
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
@@ -176,6 +180,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "recipe_validation_lead_diffusion_fo": (tuple(
         f"data/results/recipe_validation/first-order8_diffusion-v-h2-6000-cell-nbr{v}_validation.json"
         for v in ("", "-lead0.25", "-lead0.5", "-lead0.75", "-lead0.5-open")), "eval.recipe_sweep:render_recipe_sweep"),
+    **{f"recipe_validation_gain32_pid_{t}": (tuple(
+        f"data/results/recipe_validation/gain32_{p}v-cell-2000-lead{v}_validation.json"
+        for v in PID_SWEEP), "eval.recipe_sweep:render_pid_sweep") for t, p in (("independent", ""), ("diffusion", "diffusion-"))},
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
