@@ -167,8 +167,10 @@ def error_profile(result, plants) -> dict:
     the opening (from ``s_{2 + OPENING}``): ``rest_lag1``, its lag-1 autocorrelation about 0 pooled over episodes
     and cells (-1: a period-2 oscillation, 0: white, +1: a slow drift or a constant offset; NaN where the error
     is 0), and ``rest_static_share``, the share of its squared error that is each episode's and cell's time mean
-    (a constant offset that integral action would remove).
+    (a constant offset that integral action would remove); ``band_out_per_step``, the share of cell-steps outside
+    the band of eq. 8 per scored step (where the band reward scores 0.1, ``eval.metrics.band_reward``).
     """
+    from datagen.metrics import band_tolerance, in_band
     from datagen.setpoints import reachable_range
 
     tr = result.traces
@@ -194,6 +196,8 @@ def error_profile(result, plants) -> dict:
         "first_action_saturated": float((np.abs(a[:, 1]) >= 0.99).mean()),
         "rest_lag1": float((x * y).sum() / den) if den > 0 else float("nan"),
         "rest_static_share": float((late.mean(axis=1) ** 2).sum() * late.shape[1] / total) if total > 0 else float("nan"),
+        "band_out_per_step": [float(x) for x in
+                              (~in_band(s[:, SCORED_FROM:], sp[:, SCORED_FROM:], band_tolerance(reach))).mean(axis=(0, 2, 3))],
     }
 
 
@@ -201,6 +205,30 @@ def _excess_opening(c: dict, o: dict) -> float:
     """Share of ``c``'s squared error beyond the oracle's ``o`` that lies in the opening steps (NaN if none)."""
     total = (c["sse_opening"] + c["sse_rest"]) - (o["sse_opening"] + o["sse_rest"])
     return (c["sse_opening"] - o["sse_opening"]) / total if total > 0 else float("nan")
+
+
+def _band_lines(rows: dict) -> list[str]:
+    """Per row with more cell-steps out of the band than the oracle (profiles that recorded ``band_out_per_step``):
+    how many more, and the share of them at the first scored step, where a controller has seen only the free
+    response."""
+    o = rows["oracle"].get("band_out_per_step")
+    if o is None:
+        return []
+    out = []
+    for name, c in rows.items():
+        b = c.get("band_out_per_step")
+        if name == "oracle" or b is None or name.endswith(HANDED):
+            continue
+        extra = [x - y for x, y in zip(b, o)]
+        total = sum(extra)
+        if total <= 0:
+            out.append(f"- `{name}`: out of the band in no more scored cell-steps than the oracle "
+                       f"({np.mean(b):.4%} against {np.mean(o):.4%}).")
+            continue
+        out.append(f"- `{name}`: out of the band (band reward 0.1) in {np.mean(b):.4%} of scored cell-steps against the "
+                   f"oracle's {np.mean(o):.4%}; {extra[0] / total:.0%} of that excess lies at s_2, the output of its "
+                   "first action.")
+    return out
 
 
 def _near(x: float) -> str:
@@ -255,6 +283,7 @@ def render_opening(doc: dict) -> str:
                      + f"and from s_{2 + n} on its RMS error is {rest[name]:.4f} against the oracle's {rest['oracle']:.4f}; "
                      f"its first action is saturated in {c['first_action_saturated']:.0%} of cells "
                      f"(the oracle's in {o['first_action_saturated']:.0%})." + _rest_shape(c, n))
+    lines += _band_lines(rows)
     if handed:
         order = sorted(handed, key=handed.get)
         lines.append(f"- With the plant known from the second call on (`<x>{HANDED}`: x's first action, then the "

@@ -161,7 +161,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "mimo_fit": (("data/results/mimo_fit.json",), "eval.info_limit:render_mimo_fit"),
     **{f"opening-{k}": ((f"data/results/opening_{k}.json",), "eval.opening:render_opening")
        for k in ("diffusion_fo8", "fo8", "diffusion_fo8_open", "diffusion_fo8_open_init0",
-                 "diffusion_fo8_open_init0_noisewide")},
+                 "diffusion_fo8_open_init0_noisewide", "gain32", "diffusion_gain32")},
     "mimo_validation": (tuple(f"data/results/recipe_validation/mimo_gain8_{v}_validation.json" for v in (
         "cell", "cell_k5", "cell_init0", "tiny", "tiny_k5", "cell_p512", "cell_p512_k5", "cell_random",
         "cell_random_init0", "cell-global_random_init0", "cell-global_p512_init0", "cell-global_smooth_init0",

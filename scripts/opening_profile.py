@@ -71,6 +71,7 @@ def main(argv=None) -> int:
     from eval.closedloop import run_closed_loop
     from eval.opening import OPENING, error_profile, render_opening
     from eval.protocol import Protocol
+    from eval.study import _read_model_json
     from eval.tables import baseline_controllers
 
     torch.set_num_threads(1)
@@ -84,10 +85,15 @@ def main(argv=None) -> int:
 
         ctls["rls"] = RLSController()
     rows_of = {_row(args.name, k, z): (k, z) for z in args.init_noise for k in args.samples}
+    def other(run: str) -> dict:
+        """A model trained on another grid controls this one fully convolutionally (whole grid), as in eval study."""
+        return {"grid": None, "tiling": False} if _read_model_json(Path(run)).get("grid") != args.N else {}
+
     for name, (k, z) in rows_of.items():
-        ctls[name] = load_controller(args.model, sampler="ddim", steps=10, samples=k, seed=args.seed, init_noise=z)
+        ctls[name] = load_controller(args.model, sampler="ddim", steps=10, samples=k, seed=args.seed, init_noise=z,
+                                     **other(args.model))
     if args.regression:
-        ctls["regression"] = load_controller(args.regression)
+        ctls["regression"] = load_controller(args.regression, **other(args.regression))
     if args.handover:
         from eval.opening import HANDED, Handover, Proportional
 
