@@ -176,6 +176,8 @@ def error_profile(result, plants) -> dict:
     tr = result.traces
     if tr is None:
         raise ValueError("error_profile needs a closed-loop result run with keep_traces=True")
+    if getattr(result, "band_after", None) is not None:
+        raise ValueError("error_profile reads one plant's reach; a run with a plant switch has two")
     s, sp, a = (np.asarray(tr[k], dtype=np.float64) for k in ("s", "sp", "a"))
     E = s.shape[0] // len(plants)
     reach = np.concatenate([np.broadcast_to(reachable_range(p), (E,) + s.shape[2:]) for p in plants])[:, None]
@@ -208,9 +210,10 @@ def _excess_opening(c: dict, o: dict) -> float:
 
 
 def _band_lines(rows: dict) -> list[str]:
-    """Per row with more cell-steps out of the band than the oracle (profiles that recorded ``band_out_per_step``):
-    how many more, and the share of them at the first scored step, where a controller has seen only the free
-    response."""
+    """Per controller row, not a handover, of a profile that recorded ``band_out_per_step``: its share of cell-steps
+    out of the band against the oracle's and, where it is out more often, the share of that net excess at the first
+    scored step, where a controller has seen only the free response (above 100% where later steps are out less
+    often than the oracle's)."""
     o = rows["oracle"].get("band_out_per_step")
     if o is None:
         return []
@@ -226,8 +229,8 @@ def _band_lines(rows: dict) -> list[str]:
                        f"({np.mean(b):.4%} against {np.mean(o):.4%}).")
             continue
         out.append(f"- `{name}`: out of the band (band reward 0.1) in {np.mean(b):.4%} of scored cell-steps against the "
-                   f"oracle's {np.mean(o):.4%}; {extra[0] / total:.0%} of that excess lies at s_2, the output of its "
-                   "first action.")
+                   f"oracle's {np.mean(o):.4%}; {extra[0] / total:.0%} of that net excess lies at s_2, the output of "
+                   "its first action.")
     return out
 
 

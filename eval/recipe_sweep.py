@@ -106,6 +106,29 @@ def _size(proto: dict) -> str:
             f"{', '.join(map(str, proto['training_seeds']))}")
 
 
+def _worst_if_nan(x, worst: float) -> float:
+    """``x``, or ``worst`` where it is NaN or missing (a ratio that was not measured reads as the worst)."""
+    return worst if x is None or x != x else float(x)
+
+
+def _sweep_rows(items: list[tuple[str, dict]], scenarios: list[str], need: dict[str, str] | None = None):
+    """Per study of a sweep: its change from the first study, its DDPM cells in ``scenarios`` (refused where one is
+    missing, or lacks a key of ``need``: key -> what it is), their band ratios and their NRMSE ratios (NaN: the
+    worst)."""
+    need = need or {}
+    cfg0, trained = items[0][1]["config"], _trained(items)
+    out = []
+    for _, doc in items:
+        name = _ddpm_column(doc)
+        cells = [doc["cells"].get(s, {}).get(name) for s in scenarios]
+        if any(c is None or any(k not in c for k in need) for c in cells):
+            raise InputError(f"{name}: a study of the sweep lacks a scenario of the first"
+                             + "".join(f" or its {what}" for what in need.values()))
+        out.append((_diff(cfg0, *_effective(doc["config"], trained)), cells, [c["ratio_to_oracle"] for c in cells],
+                    [_worst_if_nan(c["nrmse_ratio"], float("inf")) for c in cells]))
+    return out
+
+
 def render_recipe_sweep(docs: dict) -> str:
     """Markdown: one row per study of ``docs`` (path -> study JSON), in the given order."""
     items = _checked(docs)
@@ -159,17 +182,8 @@ def render_nrmse_sweep(docs: dict) -> str:
     base = items[0][1]
     proto0, cfg0 = base["protocol"], base["config"]
     scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
-    trained = _trained(items)
-    rows = []
-    for _, doc in items:
-        name = _ddpm_column(doc)
-        cells = [doc["cells"].get(s, {}).get(name) for s in scenarios]
-        if any(c is None for c in cells):
-            raise InputError(f"{name}: a study of the sweep lacks a scenario of the first")
-        band = [c["ratio_to_oracle"] for c in cells]
-        nrmse = [c["nrmse_ratio"] if c["nrmse_ratio"] == c["nrmse_ratio"] else float("inf") for c in cells]  # NaN: worst
-        rows.append((_diff(cfg0, *_effective(doc["config"], trained)), band, nrmse, round(sum(band) / len(band), 4),
-                     _train_cpu_s(doc)))
+    rows = [(what, band, nrmse, round(sum(band) / len(band), 4), _train_cpu_s(doc))
+            for (what, _, band, nrmse), (_, doc) in zip(_sweep_rows(items, scenarios), items)]
     floor = rows[0][3]
     eligible = [i for i, r in enumerate(rows) if r[3] >= floor]
     best = min(eligible, key=lambda i: max(rows[i][2]))
@@ -209,25 +223,18 @@ def render_pid_sweep(docs: dict) -> str:
     proto0, cfg0 = base["protocol"], base["config"]
     scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
     floor = ratio_target(cfg0["family"])
-    trained = _trained(items)
     rows = []
-    for _, doc in items:
-        name = _ddpm_column(doc)
-        cells = [doc["cells"].get(s, {}).get(name) for s in scenarios]
-        if any(c is None or "vs_pid" not in c for c in cells):
-            raise InputError(f"{name}: a study of the sweep lacks a scenario of the first or its paired ratio to PID")
-        band = [c["ratio_to_oracle"] for c in cells]
-        vs = [round(c["vs_pid"]["ratio"], 4) for c in cells]
-        nrmse = [c["nrmse_ratio"] if c["nrmse_ratio"] == c["nrmse_ratio"] else float("inf") for c in cells]
+    for what, cells, band, nrmse in _sweep_rows(items, scenarios, need={"vs_pid": "paired ratio to PID (vs_pid)"}):
+        vs = [round(_worst_if_nan(c["vs_pid"].get("ratio"), float("-inf")), 4) for c in cells]
         ok = all(b >= floor for b in band) and all(q <= NRMSE_TARGET for q in nrmse)
-        rows.append((_diff(cfg0, *_effective(doc["config"], trained)), band, vs, ok,
-                     sum(v >= 1 for v in vs), round(sum(band) / len(band), 4)))
+        rows.append((what, band, vs, ok, sum(v >= 1 for v in vs), round(sum(band) / len(band), 4)))
     eligible = [i for i, r in enumerate(rows) if r[3]]
     best = min(eligible, key=lambda i: (-rows[i][4], -rows[i][5], i)) if eligible else None
     head = (f"{_where(cfg0, proto0)}, {_size(proto0)}: per scenario the DDPM's band-reward ratio to the oracle "
             f"/ its paired ratio to PID on the same plants and episodes. Chosen: among the rows that meet the ratio "
             f"(>= {floor:g}) and NRMSE (<= {NRMSE_TARGET:g}x) targets in every scenario, the most scenarios with "
-            f"DDPM / PID >= 1, then the higher mean band ratio, then the earlier row.")
+            f"DDPM / PID >= 1 (to 4 decimals, as shown), then the higher mean band ratio (to 4 decimals), then the "
+            f"first row (the base) and the earlier row.")
     lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios)
              + " | targets met | DDPM / PID >= 1 | mean band |", "|---" * (len(scenarios) + 4) + "|"]
     for i, (what, band, vs, ok, n, mean) in enumerate(rows):

@@ -223,6 +223,13 @@ def check_heldout(plants, run_json: dict, what: str) -> list[int]:
     return overlap_plants(plants, trained) if trained else []
 
 
+def other_grid(run_dir, N: int, tiling: bool = False) -> dict:
+    """``load_controller`` keywords for a model on an N x N grid: none where it was trained on that grid; else
+    ``grid=None`` (a model trained on another grid controls this one fully convolutionally, whole grid) and
+    ``tiling`` (or tiled, in tiles of its trained size)."""
+    return {"grid": None, "tiling": tiling} if _read_model_json(Path(run_dir)).get("grid") != N else {}
+
+
 def _read_model_json(run_dir: Path) -> dict:
     """run.json of a DDPM (or distilled) run, or regression.json of a regression baseline (``diffusion.regression``)."""
     from diffusion.run import read_run_json
@@ -416,11 +423,9 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     cpu0 = time.process_time()
     proto = cfg.protocol
     plants = proto.plants(cfg.topology, cfg.N, cfg.family)
-    # a model trained on another grid controls this one fully convolutionally (whole grid) or tiled
-    other = _read_model_json(Path(run_dir)).get("grid") != cfg.N
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
                           governor=cfg.governor, init_noise=cfg.init_noise, combine=cfg.combine,
-                          **({"grid": None, "tiling": cfg.tiling} if other else {}))
+                          **other_grid(run_dir, cfg.N, cfg.tiling))
     if cfg.setpoint_lead:
         from .baselines import SetpointLead
 

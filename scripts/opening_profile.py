@@ -28,7 +28,8 @@ def main(argv=None) -> int:
     p.add_argument("--topology", default="diffusion")
     p.add_argument("--family", default="first-order")
     p.add_argument("--N", type=int, default=8)
-    p.add_argument("--model", required=True, help="a trained DDPM run folder")
+    p.add_argument("--model", required=True, help="a trained DDPM run folder (trained on another grid than --N: "
+                                                 "it controls the whole grid fully convolutionally)")
     p.add_argument("--name", default="ddpm")
     p.add_argument("--split", default="validation", choices=("validation", "test"))
     p.add_argument("--scenario", default="zero")
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
     from eval.closedloop import run_closed_loop
     from eval.opening import OPENING, error_profile, render_opening
     from eval.protocol import Protocol
-    from eval.study import _read_model_json
+    from eval.study import other_grid
     from eval.tables import baseline_controllers
 
     torch.set_num_threads(1)
@@ -85,15 +86,11 @@ def main(argv=None) -> int:
 
         ctls["rls"] = RLSController()
     rows_of = {_row(args.name, k, z): (k, z) for z in args.init_noise for k in args.samples}
-    def other(run: str) -> dict:
-        """A model trained on another grid controls this one fully convolutionally (whole grid), as in eval study."""
-        return {"grid": None, "tiling": False} if _read_model_json(Path(run)).get("grid") != args.N else {}
-
-    for name, (k, z) in rows_of.items():
+    for name, (k, z) in rows_of.items():  # a model trained on another grid: whole grid, as in eval study
         ctls[name] = load_controller(args.model, sampler="ddim", steps=10, samples=k, seed=args.seed, init_noise=z,
-                                     **other(args.model))
+                                     **other_grid(args.model, args.N))
     if args.regression:
-        ctls["regression"] = load_controller(args.regression, **other(args.regression))
+        ctls["regression"] = load_controller(args.regression, **other_grid(args.regression, args.N))
     if args.handover:
         from eval.opening import HANDED, Handover, Proportional
 

@@ -30,12 +30,11 @@ def test_profile_pools_the_runners_nrmse_and_puts_the_oracles_zero_error_after_t
     assert f"- `zero`: NRMSE {z['median_nrmse'] / o['median_nrmse']:.2f}× the oracle's; {share:.0%} of its" in text
     # the band profile is the band reward's: each episode scores the same cells and steps, so the mean reward
     # over episodes is 1 - 0.9 x the mean share out of the band
-    r = run_closed_loop(ZeroController(), plants, "zero", 3, 12, 1, keep_traces=True)
-    assert 1 - 0.9 * np.mean(z["band_out_per_step"]) == pytest.approx(np.mean(r.band), rel=1e-9)
+    assert 1 - 0.9 * np.mean(z["band_out_per_step"]) == pytest.approx(np.mean(r.band), rel=1e-9)  # r: the zero run
     extra = np.subtract(z["band_out_per_step"], o["band_out_per_step"])
     assert extra.sum() > 0
     assert (f"- `zero`: out of the band (band reward 0.1) in {np.mean(z['band_out_per_step']):.4%} of scored cell-steps "
-            f"against the oracle's {np.mean(o['band_out_per_step']):.4%}; {extra[0] / extra.sum():.0%} of that excess") in text
+            f"against the oracle's {np.mean(o['band_out_per_step']):.4%}; {extra[0] / extra.sum():.0%} of that net excess") in text
     with pytest.raises(ValueError, match="keep_traces"):
         error_profile(run_closed_loop(ZeroController(), plants, "zero", 1, 4, 1), plants)
 

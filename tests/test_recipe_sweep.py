@@ -100,7 +100,8 @@ def test_the_nrmse_sweep_chooses_the_lowest_largest_nrmse_among_rows_not_below_t
 
 def test_the_pid_sweep_counts_scenarios_at_or_above_pid_among_rows_that_meet_both_targets():
     """``render_pid_sweep``: a row that misses the ratio or NRMSE target is never chosen, however often it beats
-    PID; among the others the most scenarios with paired DDPM / PID >= 1 wins, ties to the higher mean band."""
+    PID; among the others the most scenarios with paired DDPM / PID >= 1 (to 4 decimals) wins, whatever the mean
+    band; equal counts go to the higher mean band, then to the earlier row."""
     from eval.recipe_sweep import render_pid_sweep
 
     def with_pid(doc, vs, q=(1.0, 1.0)):
@@ -109,18 +110,30 @@ def test_the_pid_sweep_counts_scenarios_at_or_above_pid_among_rows_that_meet_bot
             doc["cells"][s][name].update(vs_pid={"ratio": v, "ratio_ci": [v - 0.001, v + 0.001]}, nrmse_ratio=n)
         return doc
 
+    def chosen(docs):
+        return [ln for ln in render_pid_sweep(docs).splitlines() if "(chosen)**" in ln]
+
     docs = {"base": with_pid(_study("b", (1.0, 1.07)), (0.9998, 0.994)),
             "bad-nrmse": with_pid(_study("n", (1.0, 1.10), setpoint_lead=1.0), (1.001, 1.01), (1.0, 1.2)),
-            "one": with_pid(_study("i", (1.0, 1.07), init_noise=0.0), (1.0, 0.995)),
-            "two": with_pid(_study("l", (1.0, 1.08), init_noise=0.0, setpoint_lead=0.75), (1.00004, 1.002))}
+            "one": with_pid(_study("i", (1.0, 1.09), init_noise=0.0), (1.0, 0.995)),  # higher mean, one scenario
+            "two": with_pid(_study("l", (1.0, 1.08), init_noise=0.0, setpoint_lead=0.75), (0.99996, 1.002))}
     text = render_pid_sweep(docs)
     rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln]
     assert rows[1] == "| base | 1.0000 / 0.9998 | 1.0700 / 0.9940 | yes | 0 of 2 | 1.0350 |"
     assert rows[2].endswith("| no | 2 of 2 | 1.0500 |")  # beats PID twice, misses the NRMSE target
+    # 0.99996 counts as at least 1 to 4 decimals, so two scenarios beat one despite the lower mean band
     assert rows[4].startswith("| **init_noise 0.0, setpoint_lead 0.75 (chosen)** | 1.0000 / 1.0000 |")
-    assert "at least 1 in 2 of 2 scenarios." in text
-    docs["two"]["cells"]["fast"]["l"]["ratio_to_oracle"] = 0.94  # now below the ratio target
-    assert "Chosen: `init_noise 0.0`. Its paired DDPM / PID point estimate is at least 1 in 1 of 2 scenarios; below it in fast." in render_pid_sweep(docs)
+    assert "at least 1 in 2 of 2 scenarios." in text and "to 4 decimals, as shown" in text
+    docs["two"]["cells"]["zero"]["l"]["vs_pid"]["ratio"] = 0.99994  # now one scenario: a tie, the higher mean wins
+    assert chosen(docs)[0].startswith("| **init_noise 0.0 (chosen)** |")
+    docs["one"]["cells"]["fast"]["i"]["ratio_to_oracle"] = 1.08  # the same count and mean: the earlier row wins
+    assert chosen(docs)[0].startswith("| **init_noise 0.0 (chosen)** |")
+    docs["one"]["cells"]["zero"]["i"]["vs_pid"]["ratio"] = float("nan")  # unmeasured: below PID, named so
+    assert ("Chosen: `init_noise 0.0, setpoint_lead 0.75`. Its paired DDPM / PID point estimate is at least 1 in 1 of "
+            "2 scenarios; below it in zero.") in render_pid_sweep(docs)
+    for key, d in docs.items():  # no row meets the ratio target
+        d["cells"]["fast"][d["config"]["name"]]["ratio_to_oracle"] = 0.94
+    assert not chosen(docs) and "No row meets the ratio and NRMSE targets" in render_pid_sweep(docs)
     del docs["base"]["cells"]["fast"]["b"]["vs_pid"]
     with pytest.raises(InputError, match="paired ratio to PID"):
         render_pid_sweep(docs)
