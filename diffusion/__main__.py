@@ -34,7 +34,7 @@ class OneLineParser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message} (see --help)")
 
 _TRAIN_FIELDS = ("data", "mode", "preset", "steps", "known", "batch_size", "lr", "checkpoint_every", "val_every",
-                 "val_fraction", "target", "history", "opening", "seed", "device", "num_workers", "lr_warmup_steps", "lr_schedule",
+                 "val_fraction", "target", "history", "opening", "first_weight", "seed", "device", "num_workers", "lr_warmup_steps", "lr_schedule",
                  "num_train_timesteps", "beta_schedule", "prediction", "ema_decay", "grad_clip", "noisy_target_max_ratio",
                  "noisy_target_clean_share",
                  "mixed_precision", "in_memory", "log_every", "threads")
@@ -68,6 +68,9 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--opening", action="store_true", default=None,
                    help="with --history: also train on each run's first H windows, the steps before its start "
                         "filled as the controller fills them (s_0, a zero action)")
+    p.add_argument("--first-weight", type=int,
+                   help="each training run's first window (the controller's first call) this many times per epoch "
+                        "(default 1)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="device (default auto)")
     p.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), help="accelerate mixed precision")

@@ -179,25 +179,28 @@ class WindowDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, source: _Source, runs: np.ndarray, steps: int, history: int, target: str,
-                 mix_choice: np.ndarray | None, opening: bool = False):
+                 mix_choice: np.ndarray | None, opening: bool = False, first_weight: int = 1):
         self.source, self.runs, self.history, self.target = source, np.asarray(runs, np.int64), history, target
         # opening: the windows of t = 1 ... history too, their steps before the run's start filled as
         # DiffusionController.window fills them (the run's s_0 and a zero action)
         self.opening = bool(opening) and history > 0
         self.t0 = 1 if self.opening else 1 + history
         self.per_run = steps - self.t0
+        # first_weight: each run's first window (t = t0) is indexed this many times, the others once
+        self.first_weight = int(first_weight)
+        self.block = self.per_run + self.first_weight - 1
         self.mix_choice = mix_choice  # (R, T+1) bool: True = setpoint in channel s_next (target "mix")
         self.channels = channel_names(history)
 
     def __len__(self) -> int:
-        return len(self.runs) * self.per_run
+        return len(self.runs) * self.block
 
     def index(self, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Run and step (r, t) of window indices ``i``."""
         i = np.asarray(i, np.int64)
         if i.size and (i.min() < 0 or i.max() >= len(self)):
             raise IndexError(f"window index out of range 0..{len(self) - 1}")
-        return self.runs[i // self.per_run], self.t0 + i % self.per_run
+        return self.runs[i // self.block], self.t0 + np.maximum(i % self.block - (self.first_weight - 1), 0)
 
     def _use_setpoint(self, r, t):
         if self.target == "setpoint":
@@ -323,14 +326,26 @@ def _fit(train: WindowDataset) -> tuple[np.ndarray, np.ndarray, float]:
     return mean, std, float(np.percentile(steps, 95))
 
 
+def check_first_weight(first_weight) -> int:
+    """``InputError`` unless ``first_weight`` is an integer >= 1."""
+    if isinstance(first_weight, bool) or int(first_weight) != first_weight or first_weight < 1:
+        raise InputError(f"first-weight must be an integer >= 1, got {first_weight}")
+    return int(first_weight)
+
+
 def load_data(path: str | os.PathLike, *, history: int = 0, target: str = "auto", val_fraction: float = 0.1,
-              seed: int = 0, in_memory: bool | str = "auto", opening: bool = False) -> WindowData:
+              seed: int = 0, in_memory: bool | str = "auto", opening: bool = False, first_weight: int = 1) -> WindowData:
     """Check ``path`` (``check_file``), split its runs and fit the normalisation; see the module docstring.
 
     ``opening``: with ``history`` > 0, also the windows of each run's first ``history`` steps, whose steps
     before the run's start hold the run's ``s_0`` and a zero action, as the controller fills them at its first
     calls (without it those calls see windows no training window is like).
+
+    ``first_weight``: each training run's first window (the controller's first call: ``a_prev`` the runner's
+    ``a_0 = 0`` where the file's policy opens so, as the ``setpoint`` policy does) is indexed this many times per
+    epoch, every other window once; the validation windows and the normalisation are unweighted.
     """
+    check_first_weight(first_weight)
     info = check_file(path)
     target = _resolve_target(target, info)
     if history < 0:
@@ -344,7 +359,7 @@ def load_data(path: str | os.PathLike, *, history: int = 0, target: str = "auto"
     if target == "mix":
         mix = np.random.default_rng([seed, 0x31]).random((info.runs, info.steps + 1)) < 0.5
     train_runs, val_runs = split_runs(info.runs, val_fraction, seed)
-    train = WindowDataset(source, train_runs, info.steps, history, target, mix, opening)
+    train = WindowDataset(source, train_runs, info.steps, history, target, mix, opening, first_weight)
     val = WindowDataset(source, val_runs, info.steps, history, target, mix, opening) if len(val_runs) else None
     mean, std, p95 = _fit(train)
     return WindowData(str(path), train, val, train.channels, info.grid, mean, std, p95, target, history,

@@ -192,7 +192,7 @@ def setup(cfg: TrainConfig, stack: contextlib.ExitStack) -> TrainState:
     device = accelerator.device
     data = load_data(cfg.data, history=cfg.history, target=cfg.target, val_fraction=cfg.val_fraction,
                      seed=cfg.seed, in_memory={"auto": "auto", "yes": True, "no": False}[cfg.in_memory],
-                     opening=cfg.opening)
+                     opening=cfg.opening, first_weight=cfg.first_weight)
     threads = None
     if device.type == "cpu":
         threads = resolve_threads(cfg.threads, cfg.batch_size * data.grid * data.grid)

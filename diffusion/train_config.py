@@ -107,6 +107,9 @@ class TrainConfig:
     opening: bool = False
     """With H > 0, windows start at t = 1: the steps before a run's start hold its s_0 and a zero action, as the
     controller fills them at an episode's first H calls (``diffusion.data.load_data``)."""
+    first_weight: int = 1
+    """Each training run's first window (the controller's first call) this many times per epoch, the others once
+    (``diffusion.data.load_data``)."""
     seed: int = 0
     """Seeds the weights, the split, the data order and the noise."""
     device: str = "auto"
@@ -206,6 +209,9 @@ def check_config(cfg: TrainConfig) -> None:
     if not 0 < cfg.lr <= 1:
         raise InputError(f"lr must be > 0 and <= 1, got {cfg.lr}")
     check_lr_schedule(cfg.lr_schedule)
+    from .data import check_first_weight
+
+    check_first_weight(cfg.first_weight)
     if cfg.beta_schedule not in BETA_SCHEDULES:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")
     if cfg.prediction not in PREDICTIONS:

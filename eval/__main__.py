@@ -51,7 +51,7 @@ def _study(args) -> int:
                       noise=args.noise, noise_low=args.noise_low, mode=args.mode, preset=args.preset, train_steps=args.train_steps, lr=args.lr,
                       lr_schedule=args.lr_schedule,
                       batch_size=args.batch_size, target=args.target, history=args.history, opening=args.opening,
-                      prediction=args.prediction,
+                      first_weight=args.first_weight, prediction=args.prediction,
                       sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
                       combine=args.combine,
                       governor=args.governor, setpoint_lead=args.setpoint_lead, tiling=args.tiling,
@@ -105,6 +105,9 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--opening", action="store_true",
                    help="with --history: train also on each run's first H windows, the steps before its start "
                         "filled as the controller fills them")
+    s.add_argument("--first-weight", type=int, default=d("first_weight"),
+                   help="train on each run's first window (the controller's first call) this many times per epoch "
+                        "(default 1)")
     s.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=d("prediction"),
                    help="what the UNet predicts (default epsilon)")
     s.add_argument("--sampler", default=d("sampler"))

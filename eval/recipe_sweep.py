@@ -19,7 +19,7 @@ from .results_large import NRMSE_TARGET, ratio_target
 __all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_pid_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "noise_low", "data_runs", "data_plants", "mode", "preset", "train_steps",
-                 "lr", "lr_schedule", "batch_size", "target", "history", "opening", "prediction", "sampler", "sampler_steps", "samples",
+                 "lr", "lr_schedule", "batch_size", "target", "history", "opening", "first_weight", "prediction", "sampler", "sampler_steps", "samples",
                  "combine", "init_noise", "governor", "setpoint_lead")
 """Study config fields that make a recipe (the others name files or sizes)."""
 
@@ -35,7 +35,7 @@ def _ddpm_column(doc: dict) -> str:
 
 def _field(cfg: dict, key: str):
     return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0, "opening": False,
-                          "lr_schedule": "constant", "combine": "median"}.get(key))
+                          "lr_schedule": "constant", "combine": "median", "first_weight": 1}.get(key))
 
 
 def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:

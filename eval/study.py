@@ -93,6 +93,8 @@ class StudyConfig:
     """Extra history steps."""
     opening: bool = False
     """With history: also train on each run's first ``history`` windows (``diffusion.data.load_data``)."""
+    first_weight: int = 1
+    """Each training run's first window this many times per epoch (``TrainConfig.first_weight``)."""
     prediction: str = "epsilon"
     """What the UNet predicts (``TrainConfig.prediction``): epsilon, sample (x0) or v_prediction."""
     sampler: str = "ddim"
@@ -130,6 +132,7 @@ class StudyConfig:
     def __post_init__(self):
         from datagen.generate import check_noise_low
         from diffusion.controller import check_combine
+        from diffusion.data import check_first_weight
         from diffusion.train_config import check_lr_schedule
 
         from .baselines import check_lead
@@ -137,6 +140,7 @@ class StudyConfig:
         check_lead(self.setpoint_lead)
         check_combine(self.combine)
         check_lr_schedule(self.lr_schedule)
+        check_first_weight(self.first_weight)
         check_noise_low(self.noise_low, self.noise)
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
@@ -180,6 +184,8 @@ def _train_recipe(cfg: StudyConfig, seed: int) -> dict:
         recipe["opening"] = True
     if cfg.lr_schedule != "constant":  # likewise
         recipe["lr_schedule"] = cfg.lr_schedule
+    if cfg.first_weight != 1:  # likewise
+        recipe["first_weight"] = cfg.first_weight
     return recipe
 
 

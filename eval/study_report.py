@@ -144,6 +144,7 @@ def render_results(doc: dict) -> str:
                      + f", channel 5 = `{cfg['target']}`, {cfg['train_steps']} "
                      f"steps at lr {cfg['lr']:g}"
                      + (f" ({cfg['lr_schedule']} schedule)" if cfg.get("lr_schedule", "constant") != "constant" else "")
+                     + (f", each run's first window {cfg['first_weight']}x" if cfg.get("first_weight", 1) != 1 else "")
                      + f", batch {cfg['batch_size']}; controller {cfg['sampler'].upper()}-"
                      f"{cfg['sampler_steps']}, {cfg['samples']} sample(s){_sampling_words(cfg)}{', governor' if cfg['governor'] else ''}. "
                      f"How it was chosen: {doc.get('recipe_choice') or 'not recorded'}.")

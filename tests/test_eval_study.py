@@ -360,11 +360,16 @@ def test_opening_reaches_the_trainer_and_keys_a_model_folder_of_its_own(tmp_path
     out = _make_model(on, 0, log=lambda s: None)
     assert calls[0].opening is True and calls[0].history == 2
     assert out.name != _hash(dict(_train_recipe(cfg, 0), data=data.name))
-    assert "lr_schedule" not in _train_recipe(cfg, 0)  # the same for --lr-schedule
+    assert "lr_schedule" not in _train_recipe(cfg, 0)  # the same for --lr-schedule and --first-weight
+    assert "first_weight" not in _train_recipe(cfg, 0)
+    calls.clear()
+    _make_model(dataclasses.replace(cfg, first_weight=4), 0, log=lambda s: None)
+    assert calls[0].first_weight == 4
     from datagen.errors import InputError
 
     for bad, match in ((dict(combine="mean"), "unknown combine 'mean'"), (dict(lr_schedule="step"), "unknown lr schedule"),
-                       (dict(noise_low=0.5), r"noise-low must be in \[0, noise = 0.3\]")):
+                       (dict(noise_low=0.5), r"noise-low must be in \[0, noise = 0.3\]"),
+                       (dict(first_weight=0), "first-weight must be an integer >= 1")):
         with pytest.raises(InputError, match=match):  # refused up front, before any file is generated
             dataclasses.replace(cfg, **bad)
     cos = dataclasses.replace(on, lr_schedule="cosine")

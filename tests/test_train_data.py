@@ -42,6 +42,26 @@ def test_windows_match_file_and_split_is_by_run(tiny):
     assert d.step_p95 == pytest.approx(np.percentile(step, 95), rel=1e-6)
 
 
+def test_first_weight_repeats_each_training_runs_first_window_and_nothing_else(tiny):
+    """``first_weight`` K: each training run's first window (t = 1) K times per epoch, its other windows once, the
+    same windows as K = 1; validation windows and the normalisation are those of K = 1; a bad K is refused."""
+    one = load_data(tiny, target="s_next", val_fraction=0.2, seed=3)
+    three = load_data(tiny, target="s_next", val_fraction=0.2, seed=3, first_weight=3)
+    assert len(three.train) == 8 * (11 + 2) and len(three.val) == len(one.val)
+    r, t = three.train.index(np.arange(len(three.train)))
+    for run in one.train_runs:
+        steps = t[r == run]
+        assert (steps == 1).sum() == 3 and sorted(set(steps.tolist())) == list(range(1, 12))
+        assert all((steps == k).sum() == 1 for k in range(2, 12))
+    np.testing.assert_array_equal(three.train.__getitems__(np.arange(3)).numpy(),
+                                  np.repeat(one.train.__getitems__(np.arange(1)).numpy(), 3, axis=0))
+    np.testing.assert_array_equal(three.mean, one.mean)
+    np.testing.assert_array_equal(three.std, one.std)
+    for bad in (0, 1.5, True):
+        with pytest.raises(InputError, match="first-weight must be an integer >= 1"):
+            load_data(tiny, first_weight=bad)
+
+
 def test_targets_and_history(tiny):
     S, A, SP, _ = _arrays(tiny)
     auto = load_data(tiny)  # the file has setpoints: auto -> setpoint
