@@ -69,8 +69,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
                    help="with --history: also train on each run's first H windows, the steps before its start "
                         "filled as the controller fills them (s_0, a zero action)")
     p.add_argument("--first-weight", type=int,
-                   help="each training run's first window (the controller's first call) this many times per epoch "
-                        "(default 1)")
+                   help="each training run's first window (the controller's first call when H = 0 or with --opening) "
+                        "this many times per epoch (default 1)")
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="device (default auto)")
     p.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), help="accelerate mixed precision")

@@ -18,6 +18,7 @@ two per window (a fixed coin flip from the seed) for ``target="mix"``. Windows a
 
 from __future__ import annotations
 
+import numbers
 import os
 from dataclasses import dataclass
 
@@ -327,9 +328,9 @@ def _fit(train: WindowDataset) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def check_first_weight(first_weight) -> int:
-    """``InputError`` unless ``first_weight`` is an integer >= 1."""
-    if isinstance(first_weight, bool) or int(first_weight) != first_weight or first_weight < 1:
-        raise InputError(f"first-weight must be an integer >= 1, got {first_weight}")
+    """``InputError`` unless ``first_weight`` is an int >= 1 (not a bool, not a float such as 3.0)."""
+    if isinstance(first_weight, bool) or not isinstance(first_weight, numbers.Integral) or first_weight < 1:
+        raise InputError(f"first-weight must be an integer >= 1, got {first_weight!r}")
     return int(first_weight)
 
 
@@ -341,9 +342,10 @@ def load_data(path: str | os.PathLike, *, history: int = 0, target: str = "auto"
     before the run's start hold the run's ``s_0`` and a zero action, as the controller fills them at its first
     calls (without it those calls see windows no training window is like).
 
-    ``first_weight``: each training run's first window (the controller's first call: ``a_prev`` the runner's
-    ``a_0 = 0`` where the file's policy opens so, as the ``setpoint`` policy does) is indexed this many times per
-    epoch, every other window once; the validation windows and the normalisation are unweighted.
+    ``first_weight``: each training run's first window (t0: the controller's first call when ``history`` is 0 or
+    with ``opening``; its ``a_prev`` is the runner's ``a_0 = 0`` where the file's policy opens so, as the
+    ``setpoint`` policy does) is indexed this many times per epoch, every other window once; the validation
+    windows and the normalisation are unweighted.
     """
     check_first_weight(first_weight)
     info = check_file(path)

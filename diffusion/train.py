@@ -356,7 +356,8 @@ def _meta(state: TrainState, step: int, complete: bool) -> dict:
         "history": cfg.history, "seed": cfg.seed, "step": step, "complete": complete,
         "train_loss": state.train_loss, "val_loss": state.val_loss,
         "data": {"path": data.path, "runs": data.info.runs, "steps": data.info.steps, "grid": data.grid,
-                 "train_windows": len(data.train), "val_runs": data.val_runs.tolist(),
+                 "train_windows": len(data.train_runs) * data.train.per_run,  # distinct windows, whatever first_weight
+                 "val_runs": data.val_runs.tolist(),
                  # generation seed, topology, family and plant hashes: evaluation refuses these plants
                  **training_plants(data.path)},
         "config": asdict(cfg),

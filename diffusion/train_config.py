@@ -108,8 +108,8 @@ class TrainConfig:
     """With H > 0, windows start at t = 1: the steps before a run's start hold its s_0 and a zero action, as the
     controller fills them at an episode's first H calls (``diffusion.data.load_data``)."""
     first_weight: int = 1
-    """Each training run's first window (the controller's first call) this many times per epoch, the others once
-    (``diffusion.data.load_data``)."""
+    """Each training run's first window (the controller's first call when H = 0 or with ``opening``) this many
+    times per epoch, the others once; validation and normalisation unweighted (``diffusion.data.load_data``)."""
     seed: int = 0
     """Seeds the weights, the split, the data order and the noise."""
     device: str = "auto"

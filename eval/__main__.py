@@ -106,8 +106,8 @@ def _add_study_arguments(s) -> None:
                    help="with --history: train also on each run's first H windows, the steps before its start "
                         "filled as the controller fills them")
     s.add_argument("--first-weight", type=int, default=d("first_weight"),
-                   help="train on each run's first window (the controller's first call) this many times per epoch "
-                        "(default 1)")
+                   help="train on each run's first window (the controller's first call when H = 0 or with --opening) "
+                        "this many times per epoch (default 1)")
     s.add_argument("--prediction", choices=("epsilon", "sample", "v_prediction"), default=d("prediction"),
                    help="what the UNet predicts (default epsilon)")
     s.add_argument("--sampler", default=d("sampler"))

@@ -57,7 +57,7 @@ def test_first_weight_repeats_each_training_runs_first_window_and_nothing_else(t
                                   np.repeat(one.train.__getitems__(np.arange(1)).numpy(), 3, axis=0))
     np.testing.assert_array_equal(three.mean, one.mean)
     np.testing.assert_array_equal(three.std, one.std)
-    for bad in (0, 1.5, True):
+    for bad in (0, 1.5, 3.0, True, None):
         with pytest.raises(InputError, match="first-weight must be an integer >= 1"):
             load_data(tiny, first_weight=bad)
 
