@@ -188,7 +188,8 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
         f"data/results/recipe_validation/gain32_{p}v-cell-2000-lead{v}_validation.json"
         for v in PID_SWEEP), "eval.recipe_sweep:render_pid_sweep") for t, p in (("independent", ""), ("diffusion", "diffusion-"))},
     "recipe_validation_gain32_pid_first": (tuple(f"data/results/recipe_validation/gain32_v-cell-2000-{v}_validation.json"
-                                                 for v in ("lead0.75-init0", "steps10-lead0.75-init0", "first10-lead0.75-init0")),
+                                                 for v in ("lead0.75-init0", "steps10-lead0.75-init0", "first10-lead0.75-init0",
+                                                           "h1-open-lead0.75-init0")),
                                            "eval.recipe_sweep:render_pid_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
