@@ -23,6 +23,7 @@ from .data import TARGETS
 from .presets import PRESETS
 from .run import PREDICTIONS
 from .conditioning import MODES
+from .train_config import LR_SCHEDULES
 
 __all__ = ["main", "build_parser", "add_train_parser", "OneLineParser"]
 
@@ -57,7 +58,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, help="windows per step and process (default 64)")
     p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
     p.add_argument("--lr-warmup-steps", type=int, help="linear warm-up steps (default 0)")
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"),
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES,
                    help="after the warm-up: constant lr, or half a cosine down to 0 at --steps (default constant)")
     p.add_argument("--checkpoint-every", type=int, help="checkpoint every K steps (default 500)")
     p.add_argument("--val-every", type=int, help="validation loss every K steps (default 100; 0: at the end)")

@@ -18,7 +18,7 @@ from datagen.errors import InputError
 from datagen.outputs import check_output_parent
 
 from .conditioning import MODES
-from .data import TARGETS
+from .data import TARGETS, check_first_weight
 from .presets import PRESETS
 from .run import BETA_SCHEDULES, PREDICTIONS, read_run_json
 
@@ -209,8 +209,6 @@ def check_config(cfg: TrainConfig) -> None:
     if not 0 < cfg.lr <= 1:
         raise InputError(f"lr must be > 0 and <= 1, got {cfg.lr}")
     check_lr_schedule(cfg.lr_schedule)
-    from .data import check_first_weight
-
     check_first_weight(cfg.first_weight)
     if cfg.beta_schedule not in BETA_SCHEDULES:
         raise InputError(f"unknown beta schedule {cfg.beta_schedule!r}; schedules are {','.join(BETA_SCHEDULES)}")

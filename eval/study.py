@@ -102,7 +102,7 @@ class StudyConfig:
     sampler_steps: int = 10
     """Controller denoising steps."""
     samples: int = 1
-    """Controller samples per action (per-cell median)."""
+    """Controller samples per action (per cell, combined by ``combine``)."""
     combine: str = "median"
     """How ``samples`` > 1 make one action (``DiffusionController(combine=...)``): median or cautious."""
     init_noise: float = 1.0

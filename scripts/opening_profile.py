@@ -86,9 +86,10 @@ def main(argv=None) -> int:
 
         ctls["rls"] = RLSController()
     rows_of = {_row(args.name, k, z): (k, z) for z in args.init_noise for k in args.samples}
-    for name, (k, z) in rows_of.items():  # a model trained on another grid: whole grid, as in eval study
+    grid = other_grid(args.model, args.N)  # a model trained on another grid: whole grid, as in eval study
+    for name, (k, z) in rows_of.items():
         ctls[name] = load_controller(args.model, sampler="ddim", steps=10, samples=k, seed=args.seed, init_noise=z,
-                                     **other_grid(args.model, args.N))
+                                     **grid)
     if args.regression:
         ctls["regression"] = load_controller(args.regression, **other_grid(args.regression, args.N))
     if args.handover:
