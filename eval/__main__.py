@@ -54,7 +54,9 @@ def _study(args) -> int:
                       first_weight=args.first_weight, prediction=args.prediction,
                       sampler=args.sampler, sampler_steps=args.sampler_steps, samples=args.samples, init_noise=args.init_noise,
                       combine=args.combine,
-                      governor=args.governor, setpoint_lead=args.setpoint_lead, tiling=args.tiling,
+                      governor=args.governor, setpoint_lead=args.setpoint_lead, still_approach=args.still_approach,
+                      first_approach=args.first_approach,
+                      tiling=args.tiling,
                       models=split(args.model), baselines=split(args.baselines), protocol=proto,
                       allow_train_data=args.allow_train_data, recipe_choice=args.recipe_choice,
                       workers=args.workers)
@@ -69,8 +71,9 @@ def _add_study_arguments(s) -> None:
 
     D = StudyConfig.__dataclass_fields__
     d = lambda k: D[k].default  # noqa: E731
-    s.add_argument("--split", required=True, choices=("validation", "test"),
-                   help="validation: choose recipes (out file must say 'validation'); test: report")
+    s.add_argument("--split", required=True, choices=("validation", "validation2", "test"),
+                   help="validation (plant and episode seed 1) or validation2 (seed 3, a fresh one): choose "
+                        "recipes (out file must say 'validation'); test (seed 2): report")
     s.add_argument("--out", required=True, help="results JSON")
     s.add_argument("--work", default=d("work"), help="cache of training files and runs")
     s.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds (protocol: >= 3)")
@@ -121,6 +124,12 @@ def _add_study_arguments(s) -> None:
     s.add_argument("--governor", action="store_true")
     s.add_argument("--setpoint-lead", type=float, default=d("setpoint_lead"),
                    help="ask the learned controller for sp + lead (sp - previous sp), lead in [0, 2] (default 0: none)")
+    s.add_argument("--still-approach", type=float, default=d("still_approach"),
+                   help="where a cell's setpoint is still (and at the first call) ask the learned controller for "
+                        "s + k (sp - s), k in (0, 1] (default 1: the setpoint)")
+    s.add_argument("--first-approach", type=float, default=d("first_approach"),
+                   help="at an episode's first call ask the learned controller for s + k (sp - s), k in (0, 2] "
+                        "(default 1: --still-approach applies there)")
     s.add_argument("--tiling", action="store_true",
                    help="a --model trained on a smaller grid controls --N tiled with its trained size (else whole grid)")
     s.add_argument("--workers", type=int, default=1, help="worker processes (train per seed, then one job per seed and scenario)")

@@ -40,6 +40,8 @@ __all__ = [
     "OracleController",
     "LQRController",
     "SetpointLead",
+    "check_approach",
+    "check_lead",
     "BASELINES",
 ]
 
@@ -356,6 +358,13 @@ def check_lead(lead: float) -> float:
     return float(lead)
 
 
+def check_approach(approach: float, what: str = "still_approach", top: float = 1.0) -> float:
+    """``approach`` as a float when ``SetpointLead`` accepts it ((0, top]), else ``InputError`` naming ``what``."""
+    if not 0.0 < float(approach) <= top:
+        raise InputError(f"{what} must be in (0, {top:g}], got {approach}")
+    return float(approach)
+
+
 class SetpointLead:
     """Setpoint extrapolation around any controller: the inner one is asked for ``sp_{t+1} + lead (sp_{t+1} - sp_t)``.
 
@@ -372,11 +381,22 @@ class SetpointLead:
         Anything with the controller interface.
     lead : float
         Extrapolation factor in [0, 2]; 0 is the inner controller itself.
+    approach : float
+        In (0, 1]. Where a cell's setpoint has not moved since the last call, and at the first call (no motion
+        seen), the inner controller is asked for ``s_t + approach (sp_{t+1} - s_t)`` instead of ``sp_{t+1}``: a
+        fraction of the remaining error per step, which damps a controller that over-corrects about a still
+        setpoint. Cells whose setpoint moves get the lead target. 1 (default) is the plain target.
+    first_approach : float
+        In (0, 2]. At an episode's first call only, the inner controller is asked for ``s_t + first_approach
+        (sp_{t+1} - s_t)`` (in place of ``approach`` there): above 1 a bolder first action, where the window has
+        not yet shown how the plant responds to an action. 1 (default): ``approach`` applies.
     """
 
-    def __init__(self, controller, lead: float):
+    def __init__(self, controller, lead: float, approach: float = 1.0, first_approach: float = 1.0):
         self.inner = controller
         self.lead = check_lead(lead)
+        self.approach = check_approach(approach)
+        self.first_approach = check_approach(first_approach, "first_approach", 2.0)
         self.name = getattr(controller, "name", type(controller).__name__)
         self._sp = None
 
@@ -386,7 +406,7 @@ class SetpointLead:
             raise AttributeError(key)
         if key == "for_plant":
             bind = getattr(self.inner, "for_plant")
-            return lambda plant: SetpointLead(bind(plant), self.lead)
+            return lambda plant: SetpointLead(bind(plant), self.lead, self.approach, self.first_approach)
         return getattr(self.inner, key)
 
     def reset(self, batch: int) -> None:
@@ -396,10 +416,16 @@ class SetpointLead:
 
     def act(self, s_prev, a_prev, s, setpoint) -> np.ndarray:
         sp = np.asarray(setpoint, dtype=np.float64)
-        if self._sp is None or self._sp.shape != sp.shape or self.lead == 0.0:
+        first = self._sp is None or self._sp.shape != sp.shape
+        if first or self.lead == 0.0:
             target = sp
         else:
             target = sp + self.lead * (sp - self._sp)
+        k = self.first_approach if first and self.first_approach != 1.0 else self.approach
+        if k != 1.0:
+            still = np.ones(sp.shape, dtype=bool) if first else sp == self._sp
+            s_now = np.asarray(s, dtype=np.float64)
+            target = np.where(still, s_now + k * (sp - s_now), target)
         self._sp = sp
         return self.inner.act(s_prev, a_prev, s, target.astype(np.asarray(setpoint).dtype, copy=False))
 

@@ -33,6 +33,7 @@ from .metrics import median_band_reward
 __all__ = [
     "Split",
     "VALIDATION",
+    "VALIDATION2",
     "TEST",
     "SPLITS",
     "TUNING_SEED",
@@ -53,7 +54,7 @@ class Split:
     """Which held-out plants and episodes a split uses."""
 
     name: str
-    """``"validation"`` or ``"test"``."""
+    """``"validation"``, ``"validation2"`` or ``"test"``."""
     plant_seed: int
     """``seed`` of ``eval.closedloop.heldout_plants``."""
     episode_seed: int
@@ -62,9 +63,11 @@ class Split:
 
 VALIDATION = Split("validation", plant_seed=1, episode_seed=1)
 """Where recipes and hyperparameters are chosen."""
+VALIDATION2 = Split("validation2", plant_seed=3, episode_seed=3)
+"""A second, fresh validation split, for choices made after many rounds on ``VALIDATION``'s episodes."""
 TEST = Split("test", plant_seed=2, episode_seed=2)
 """What is reported; no choice looks at it."""
-SPLITS: dict[str, Split] = {s.name: s for s in (VALIDATION, TEST)}
+SPLITS: dict[str, Split] = {s.name: s for s in (VALIDATION, VALIDATION2, TEST)}
 TUNING_SEED = 0
 """Plant and episode seed used for tuning before the protocol; neither a validation nor a test split."""
 
@@ -79,7 +82,7 @@ class Protocol:
     """A declared evaluation protocol: split, sizes, training seeds, bootstrap. Stored in results JSON."""
 
     split: str = "test"
-    """``"validation"`` (choose recipes) or ``"test"`` (report)."""
+    """``"validation"`` or ``"validation2"`` (choose recipes), or ``"test"`` (report)."""
     n_plants: int = MIN_PLANTS
     """Held-out plants per cell (protocol: >= 8)."""
     episodes: int = MIN_EPISODES

@@ -16,14 +16,15 @@ from datagen.errors import InputError
 
 from .results_large import NRMSE_TARGET, ratio_target
 
-__all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_pid_sweep", "render_lead_validation", "RECIPE_FIELDS"]
+__all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_pid_sweep", "render_target_sweep", "render_lead_validation", "RECIPE_FIELDS"]
 
 RECIPE_FIELDS = ("family", "topology", "N", "policy", "data_scenario", "noise", "noise_low", "data_runs", "data_plants", "mode", "preset", "train_steps",
                  "lr", "lr_schedule", "batch_size", "target", "history", "opening", "first_weight", "prediction", "sampler", "sampler_steps", "samples",
-                 "combine", "init_noise", "governor", "setpoint_lead")
+                 "combine", "init_noise", "governor", "setpoint_lead", "still_approach", "first_approach")
 """Study config fields that make a recipe (the others name files or sizes)."""
 
-SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "combine", "init_noise", "governor", "setpoint_lead")
+SAMPLING_FIELDS = ("sampler", "sampler_steps", "samples", "combine", "init_noise", "governor", "setpoint_lead",
+                   "still_approach", "first_approach")
 """The recipe fields of the controller; a study of given models (``--model``) has only these of its own."""
 
 _SAME = ("split", "n_plants", "episodes", "T", "plant_seed", "episode_seed")
@@ -35,7 +36,8 @@ def _ddpm_column(doc: dict) -> str:
 
 def _field(cfg: dict, key: str):
     return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0, "opening": False,
-                          "lr_schedule": "constant", "combine": "median", "first_weight": 1}.get(key))
+                          "lr_schedule": "constant", "combine": "median", "first_weight": 1,
+                          "still_approach": 1.0, "first_approach": 1.0}.get(key))
 
 
 def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:
@@ -80,7 +82,7 @@ def _checked(docs: dict) -> list[tuple[str, dict]]:
         if doc.get("kind") != "study":
             raise InputError(f"{path}: not an eval study JSON")
         p = doc["protocol"]
-        if p.get("split") != "validation":
+        if not str(p.get("split")).startswith("validation"):
             raise InputError(f"{path}: a recipe sweep reads VALIDATION studies only, this one is {p.get('split')!r}")
         bad = [k for k in _SAME if p.get(k) != proto0.get(k)]
         if bad:
@@ -249,6 +251,44 @@ def render_pid_sweep(docs: dict) -> str:
         lines.append(("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
                      + f" Its paired DDPM / PID point estimate is at least 1 in {rows[best][4]} of {len(scenarios)} "
                      + "scenarios" + (f"; below it in {', '.join(below)}." if below else "."))
+    return "\n".join(lines) + "\n"
+
+
+def render_target_sweep(docs: dict) -> str:
+    """Markdown: a sweep read by all three of issue 12's targets at once. Per study of ``docs`` (path -> study JSON,
+    the recipe first) and scenario: the DDPM's band-reward ratio to the oracle, its NRMSE ratio and its paired
+    ratio to PID (``vs_pid``). A scenario is met where the band ratio reaches the family's floor, the NRMSE ratio
+    (to 3 decimals) is at most 1.1 and the paired DDPM / PID 95% interval is not wholly below 1. The rule (declared
+    before such a sweep is run): the most scenarios met; ties go to the higher mean band ratio (to 4 decimals),
+    then to the earlier row (the first is the base)."""
+    items = _checked(docs)
+    base = items[0][1]
+    proto0, cfg0 = base["protocol"], base["config"]
+    scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
+    floor = ratio_target(cfg0["family"])
+    rows = []
+    for what, cells, band, nrmse in _sweep_rows(items, scenarios, need={"vs_pid": "paired ratio to PID (vs_pid)"}):
+        hi = [_worst_if_nan((c["vs_pid"].get("ratio_ci") or [None, None])[1], float("-inf")) for c in cells]
+        met = [b >= floor and round(q, 3) <= NRMSE_TARGET and h >= 1 for b, q, h in zip(band, nrmse, hi)]
+        vs = [_worst_if_nan(c["vs_pid"].get("ratio"), float("nan")) for c in cells]
+        rows.append((what, band, nrmse, vs, met, round(sum(band) / len(band), 4)))
+    best = min(range(len(rows)), key=lambda i: (-sum(rows[i][4]), -rows[i][5], i))
+    head = (f"{_where(cfg0, proto0)}, {_size(proto0)}: per scenario the DDPM's band-reward ratio to the oracle / its "
+            f"NRMSE ratio to the oracle's / its paired ratio to PID on the same plants and episodes (* where the "
+            f"scenario misses a target: band < {floor:g}, NRMSE > {NRMSE_TARGET:g}x to 3 decimals, or the paired "
+            f"95% interval wholly below 1). Chosen: the most scenarios meeting all three, then the higher mean band "
+            f"ratio (to 4 decimals), then the first row (the base) and the earlier row.")
+    lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios)
+             + " | scenarios met | mean band |", "|---" * (len(scenarios) + 3) + "|"]
+    for i, (what, band, nrmse, vs, met, mean) in enumerate(rows):
+        what = f"**{what} (chosen)**" if i == best else what
+        lines.append(f"| {what} | " + " | ".join(f"{b:.4f} / {q:.3f} / {v:.4f}{'' if m else ' *'}"
+                                                  for b, q, v, m in zip(band, nrmse, vs, met))
+                     + f" | {sum(met)} of {len(scenarios)} | {mean:.4f} |")
+    missed = [s for s, m in zip(scenarios, rows[best][4]) if not m]
+    lines += ["", ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
+              + f" It meets all three targets in {sum(rows[best][4])} of {len(scenarios)} scenarios"
+              + (f"; not in {', '.join(missed)}." if missed else ".")]
     return "\n".join(lines) + "\n"
 
 

@@ -103,6 +103,12 @@ PID_SWEEP = ("0.5", "0.5-init0", "0.625", "0.625-init0", "0.75", "0.75-init0")
 """The declared sweep of the N = 32 `gain` rows against PID (README blocks ``recipe_validation_gain32_pid_<topology>``;
 the rule: ``eval.recipe_sweep.render_pid_sweep``): setpoint lead and starting noise of each validation file, the base first."""
 
+TARGET_SWEEP_V2 = ("", "-noise0.6-low0.0", "-still0.85", "-still0.7", "-noise0.6-low0.0-still0.85",
+                   "-noise0.6-low0.0-still0.7")
+"""The declared sweep on the fresh ``validation2`` split for the diffusion first-order rows (README block
+``recipe_validation2_diffusion_fo``; the rule: ``eval.recipe_sweep.render_target_sweep``): each file's suffix, the
+base first."""
+
 REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-student": (("data/results/study_gain8_student.json",), "eval.study_report:render_results"),
     "results-student-N32": (("data/results/study_gain32_student.json",), "eval.results_large:render_results_large"),
@@ -191,6 +197,9 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
                                                  for v in ("lead0.75-init0", "steps10-lead0.75-init0", "first10-lead0.75-init0",
                                                            "h1-open-lead0.75-init0")),
                                            "eval.recipe_sweep:render_pid_sweep"),
+    "recipe_validation2_diffusion_fo": (tuple(
+        f"data/results/recipe_validation2/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{v}_validation2.json"
+        for v in TARGET_SWEEP_V2), "eval.recipe_sweep:render_target_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),

@@ -26,15 +26,27 @@ def _lead(cfg: dict) -> float:
 
 def _unlike(doc: dict, reg: str) -> list[str]:
     """What the regression column ``reg`` was run or trained without (or with) unlike ``doc``'s DDPM column:
-    ``"lead"`` (another ``--setpoint-lead``), ``"opening"`` (another ``--opening``)."""
+    ``"lead"`` (another ``--setpoint-lead``), ``"approach"`` (another ``--still-approach`` or ``--first-approach``),
+    ``"opening"`` (another ``--opening``), ``"noise"`` (training files of another action noise, ``--noise`` /
+    ``--noise-low``)."""
     cfg = doc["config"]
     other = ((doc.get("parts") or {}).get(reg) or {}).get("config", {})
+
+    def approach(c):
+        return float(c.get("still_approach", 1.0)), float(c.get("first_approach", 1.0))
+
+    def noise(c):
+        return float(c.get("noise", 0.3)), c.get("noise_low")
+
     return ([k for k, same in (("lead", _lead(other) == _lead(cfg)),
-                               ("opening", bool(other.get("opening")) == bool(cfg.get("opening")))) if not same])
+                               ("approach", approach(other) == approach(cfg)),
+                               ("opening", bool(other.get("opening")) == bool(cfg.get("opening"))),
+                               ("noise", noise(other) == noise(cfg))) if not same])
 
 
 def unlike_regressions(doc: dict) -> list[str]:
-    """The regression columns of ``doc`` run with another setpoint lead than its DDPM column, or declared with
+    """The regression columns of ``doc`` run with another setpoint lead or approach than its DDPM column, trained on
+    files of another action noise, or declared with
     another ``--opening`` (not like for like)."""
     return [r for r in next(iter(doc["cells"].values())) if r.startswith("regression") and _unlike(doc, r)]
 
@@ -108,7 +120,9 @@ def render_results_grid(docs: dict) -> str:
     if unlike:
         kinds = {k for path, doc in docs.items() for r in unlike_regressions(doc) for k in _unlike(doc, r)}
         what = " or ".join(t for k, t in (("lead", "a setpoint lead (`--setpoint-lead`)"),
-                                          ("opening", "training windows of the episodes' opening (`--opening`)"))
+                                          ("approach", "an approach factor (`--still-approach`, `--first-approach`)"),
+                                          ("opening", "training windows of the episodes' opening (`--opening`)"),
+                                          ("noise", "training files drawn with other action noise (`--noise`, `--noise-low`)"))
                            if k in kinds)
         read += (f" †: the DDPM column has {what} that the regression MLP beside it was "
                  "run without, so that comparison is not like for like.")

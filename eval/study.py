@@ -112,6 +112,12 @@ class StudyConfig:
     setpoint_lead: float = 0.0
     """Setpoint extrapolation of the learned controller (``eval.baselines.SetpointLead``): it is asked for
     ``sp_{t+1} + lead (sp_{t+1} - sp_t)``; 0 = none. The baselines and the oracle are never wrapped."""
+    still_approach: float = 1.0
+    """Where a cell's setpoint is still (and at the first call) the learned controller is asked for
+    ``s + still_approach (sp - s)`` (``eval.baselines.SetpointLead(approach=...)``); 1 = the setpoint itself."""
+    first_approach: float = 1.0
+    """At an episode's first call the learned controller is asked for ``s + first_approach (sp - s)`` (in (0, 2];
+    ``SetpointLead(first_approach=...)``); 1 = ``still_approach`` applies there too."""
     tiling: bool = False
     """Controller on a grid larger than its model's: tile the grid with the trained size (else the whole grid)."""
     models: tuple[str, ...] = ()
@@ -135,9 +141,11 @@ class StudyConfig:
         from diffusion.data import check_first_weight
         from diffusion.train_config import check_lr_schedule
 
-        from .baselines import check_lead
+        from .baselines import check_approach, check_lead
 
         check_lead(self.setpoint_lead)
+        check_approach(self.still_approach)
+        check_approach(self.first_approach, "first_approach", 2.0)
         check_combine(self.combine)
         check_lr_schedule(self.lr_schedule)
         check_first_weight(self.first_weight)
@@ -151,7 +159,7 @@ class StudyConfig:
         if self.models and len(self.models) != len(self.protocol.training_seeds):
             raise InputError(f"{len(self.models)} models for {len(self.protocol.training_seeds)} training seeds; "
                              f"give one model per seed")
-        if self.protocol.split == "validation" and "validation" not in Path(self.out).name:
+        if self.protocol.split != "test" and "validation" not in Path(self.out).name:
             raise InputError(f"a validation study must be written to a file named *validation*, not "
                              f"{Path(self.out).name!r}, so it is never reported as a test result")
 
@@ -432,10 +440,10 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
                           governor=cfg.governor, init_noise=cfg.init_noise, combine=cfg.combine,
                           **other_grid(run_dir, cfg.N, cfg.tiling))
-    if cfg.setpoint_lead:
+    if cfg.setpoint_lead or cfg.still_approach != 1.0 or cfg.first_approach != 1.0:
         from .baselines import SetpointLead
 
-        ctl = SetpointLead(ctl, cfg.setpoint_lead)
+        ctl = SetpointLead(ctl, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach)
     ccfg = proto.closed_loop_config()
     r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
     return r, time.process_time() - cpu0

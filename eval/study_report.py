@@ -75,7 +75,11 @@ def _sampling_words(cfg: dict) -> str:
     return ("" if how == "median" else " combined cautiously (mean weighted by 1 / a_i², not the median)") + (
         "" if v == 1.0 else (" from the prior's mean (init-noise 0: one deterministic pass)" if v == 0
                                  else f", init-noise {v:g}")) + (
-        f", setpoint lead {lead:g} (asked for sp + {lead:g} × the setpoint's last change)" if lead else "")
+        f", setpoint lead {lead:g} (asked for sp + {lead:g} × the setpoint's last change)" if lead else "") + (
+        f", still approach {k:g} (asked for s + {k:g} (sp − s) where the setpoint is still)"
+        if (k := cfg.get("still_approach", 1.0)) != 1.0 else "") + (
+        f", first approach {f:g} (asked for s + {f:g} (sp − s) at the first call)"
+        if (f := cfg.get("first_approach", 1.0)) != 1.0 else "")
 
 
 def render_results(doc: dict) -> str:

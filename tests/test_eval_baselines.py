@@ -112,6 +112,47 @@ def test_setpoint_lead_by_hand_and_passes_constant_setpoints_through():
         SetpointLead(Echo(), 2.5)
 
 
+def test_still_approach_asks_for_a_share_of_the_error_where_the_setpoint_is_still():
+    """With ``approach`` k, a cell whose setpoint has not moved (and every cell at the first call) asks for
+    s + k (sp - s); a moving cell gets the lead target; k outside (0, 1] is refused."""
+    seen = []
+
+    class Echo:
+        def act(self, s_prev, a_prev, s, setpoint):
+            seen.append(np.array(setpoint, dtype=np.float64))
+            return np.zeros_like(s)
+
+    ctl = SetpointLead(Echo(), 0.5, approach=0.8)
+    s = np.array([[[0.0, 1.0]]], dtype=np.float32)
+    ctl.act(s, s, s, np.array([[[1.0, 1.0]]], dtype=np.float32))  # first call: both still
+    ctl.act(s, s, s, np.array([[[1.0, 2.0]]], dtype=np.float32))  # cell 0 still, cell 1 moves by 1
+    assert_allclose(seen[0][0, 0], [0.8, 1.0], atol=1e-7)
+    assert_allclose(seen[1][0, 0], [0.8, 2.5], atol=1e-7)
+    for bad in (0.0, 1.5):
+        with pytest.raises(InputError, match="still_approach"):
+            SetpointLead(Echo(), 0.5, approach=bad)
+
+
+def test_still_approach_damps_a_controller_that_over_corrects():
+    """A one-step inverse that believes the gain is 0.6 of the true one over-corrects: its error about a still
+    setpoint flips sign each step and shrinks only by 2/3. Asked for 0.6 of the error it lands on the setpoint."""
+
+    class Inverse:  # s' = s + b u with b = 1, believed 0.6
+        def act(self, s_prev, a_prev, s, setpoint):
+            return np.clip((np.asarray(setpoint) - s) / 0.6, -1, 1).astype(np.float32)
+
+    def errors(ctl):
+        s, out = _grid(0.3, 1), []
+        for _ in range(4):
+            s = s + ctl.act(s, s, s, _grid(0.0, 1))
+            out.append(float(s[0, 0, 0]))
+        return out
+
+    plain = errors(SetpointLead(Inverse(), 0.0))
+    assert_allclose(plain, [-0.2, 0.2 * 2 / 3, -0.2 * 4 / 9, 0.2 * 8 / 27], atol=1e-6)
+    assert_allclose(errors(SetpointLead(Inverse(), 0.0, approach=0.6)), 0.0, atol=1e-6)
+
+
 def test_setpoint_lead_keeps_the_oracle_ahead_of_fast_setpoints(gain_plants):
     """Around the one-step oracle (bound per plant, told the state through the wrapper), lead 0 is the oracle
     itself, a constant setpoint changes nothing, and in ``fast`` (setpoints that move every step beyond what one

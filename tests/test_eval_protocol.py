@@ -10,7 +10,7 @@ from datagen.setpoints import ALL_SCENARIOS, make_setpoints, reachable_range
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
 from eval.compare import compare
-from eval.protocol import (TEST, TUNING_SEED, VALIDATION, Protocol, bootstrap_interval, paired_ratio,
+from eval.protocol import (TEST, TUNING_SEED, VALIDATION, VALIDATION2, Protocol, bootstrap_interval, paired_ratio,
                            stack_results, summarise_cell)
 
 
@@ -26,6 +26,21 @@ def test_splits_are_fixed_distinct_and_not_the_old_tuning_seed():
     plants = Protocol(split="test", n_plants=2).plants("independent", 4, "gain")
     ref = heldout_plants("independent", 4, "gain", n=2, seed=2)
     assert_allclose(plants[1].Abar.toarray(), ref[1].Abar.toarray())
+
+
+def test_the_second_validation_split_draws_plants_and_episodes_of_its_own():
+    """``validation2`` (seed 3): a fresh split for choices made after many rounds on ``validation``; its plants
+    are neither validation's nor test's, and its episodes start elsewhere."""
+    assert (VALIDATION2.plant_seed, VALIDATION2.episode_seed) == (3, 3)
+    seeds = {VALIDATION.plant_seed, TEST.plant_seed, TUNING_SEED}
+    assert VALIDATION2.plant_seed not in seeds and VALIDATION2.episode_seed not in seeds
+    p = Protocol(split="validation2", n_plants=2)
+    assert p.closed_loop_config().seed == 3 and not p.publishable
+    assert p.to_dict()["plant_seed"] == 3
+    mine = [q.Bbar.toarray() for q in p.plants("independent", 4, "gain")]
+    for other in ("validation", "test"):
+        theirs = [q.Bbar.toarray() for q in Protocol(split=other, n_plants=2).plants("independent", 4, "gain")]
+        assert all(np.abs(m - t).max() > 1e-3 for m in mine for t in theirs)
 
 
 def test_protocol_declares_its_shortfalls():

@@ -225,6 +225,14 @@ def test_results_grid_reads_each_studys_targets():
         "regression MLP beside it was run without" in text and "setpoint lead (`--setpoint-lead`)" not in text
     led["parts"]["regression-mlp"]["config"]["opening"] = True
     assert "†" not in render_results_grid({"l.json": led})
+    # an approach factor, or training files of other action noise, are not like for like either
+    for key, value, words in (("still_approach", 0.85, "an approach factor (`--still-approach`"),
+                              ("noise_low", 0.0, "training files drawn with other action noise")):
+        led["config"][key] = value
+        text = render_results_grid({"l.json": led})
+        assert "| 2 of 2† |" in text and words in text and "opening (`--opening`)" not in text
+        led["parts"]["regression-mlp"]["config"][key] = value
+        assert "†" not in render_results_grid({"l.json": led})
 
 
 def test_not_below_pid_reads_the_paired_interval_where_the_study_kept_one():
@@ -334,6 +342,30 @@ def test_setpoint_lead_wraps_the_learned_controller_only(toy, tmp_path):
             assert led["cells"][sc][name]["per_seed"] == doc["cells"][sc][name]["per_seed"], (sc, name)
     bad = _study("--split", "test", *TOY, "--model", models, "--setpoint-lead", "3", "--out", str(tmp_path / "b.json"))
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "setpoint_lead" in bad.stderr
+
+
+def test_still_approach_changes_the_learned_column_only_and_validation2_is_a_split_of_its_own(toy, tmp_path):
+    """``--still-approach k`` (still setpoints: asked for s + k (sp - s)) changes only the DDPM column, and is
+    recorded in the JSON and the recipe line; ``--split validation2`` runs on its own plants and episodes (seed
+    3), and its file must say validation; k outside (0, 1] exits 2 with one line."""
+    tmp, _, doc = toy
+    models = ",".join(m["run_dir"] for m in doc["models"])
+    out = tmp_path / "still.json"
+    res = _study("--split", "test", *TOY, "--model", models, "--still-approach", "0.5", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    st = load_study(out)
+    assert st["config"]["still_approach"] == 0.5 and "still approach 0.5 (asked for s + 0.5" in render_results(st)
+    for name in ("zero", "bang-bang", "oracle"):
+        assert st["cells"]["constant"][name]["per_seed"] == doc["cells"]["constant"][name]["per_seed"], name
+    assert st["cells"]["constant"]["ddpm"]["per_seed"] != doc["cells"]["constant"]["ddpm"]["per_seed"]
+    bad = _study("--split", "test", *TOY, "--model", models, "--still-approach", "0", "--out", str(tmp_path / "b.json"))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "still_approach" in bad.stderr
+    named = _study("--split", "validation2", *TOY, "--model", models, "--out", str(tmp_path / "v2.json"))
+    assert named.returncode == 2 and "validation" in named.stderr
+    v2 = tmp_path / "v2_validation2.json"
+    assert _study("--split", "validation2", *TOY, "--model", models, "--out", str(v2)).returncode == 0
+    p = load_study(v2)["protocol"]
+    assert (p["split"], p["plant_seed"], p["episode_seed"]) == ("validation2", 3, 3)
 
 
 def test_opening_reaches_the_trainer_and_keys_a_model_folder_of_its_own(tmp_path, monkeypatch):

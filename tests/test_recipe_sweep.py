@@ -137,3 +137,40 @@ def test_the_pid_sweep_counts_scenarios_at_or_above_pid_among_rows_that_meet_bot
     del docs["base"]["cells"]["fast"]["b"]["vs_pid"]
     with pytest.raises(InputError, match="paired ratio to PID"):
         render_pid_sweep(docs)
+
+
+def test_the_target_sweep_counts_scenarios_meeting_all_three_targets():
+    """``render_target_sweep``: a scenario counts where the band ratio reaches the floor, the NRMSE ratio (to 3
+    decimals) is at most 1.1 and the paired DDPM / PID interval is not wholly below 1; the most such scenarios
+    wins, then the higher mean band ratio, then the earlier row."""
+    from eval.recipe_sweep import render_target_sweep
+
+    def with_pid(doc, q, hi=(1.01, 1.01)):
+        name = doc["config"]["name"]
+        for s, n, h in zip(doc["cells"], q, hi):
+            doc["cells"][s][name].update(vs_pid={"ratio": h - 0.01, "ratio_ci": [h - 0.02, h]}, nrmse_ratio=n)
+        return doc
+
+    def chosen(docs):
+        return [ln for ln in render_target_sweep(docs).splitlines() if "(chosen)**" in ln]
+
+    docs = {"base": with_pid(_study("b", (1.0, 1.0)), (1.3, 1.0)),          # NRMSE misses zero: 1 of 2
+            "pid": with_pid(_study("p", (1.0, 1.0), init_noise=0.0), (1.0, 1.0), (0.999, 1.01)),  # below PID: 1
+            "both": with_pid(_study("a", (0.99, 0.98), still_approach=0.7), (1.1004, 1.05))}      # 2 of 2
+    text = render_target_sweep(docs)
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert rows[1] == "| base | 1.0000 / 1.300 / 1.0000 * | 1.0000 / 1.000 / 1.0000 | 1 of 2 | 1.0000 |"
+    assert rows[2].startswith("| init_noise 0.0 | 1.0000 / 1.000 / 0.9890 * |")
+    # 1.1004 is 1.1 to 3 decimals; two scenarios beat one despite the lower mean band
+    assert rows[3].startswith("| **still_approach 0.7 (chosen)** |") and rows[3].endswith("| 2 of 2 | 0.9850 |")
+    assert "Chosen: `still_approach 0.7`. It meets all three targets in 2 of 2 scenarios." in text
+    docs["both"]["cells"]["fast"]["a"]["ratio_to_oracle"] = 0.94  # under the floor: 1 of 2, a three-way tie
+    assert chosen(docs)[0].startswith("| **base (chosen)** |") and "So the first row stays." in render_target_sweep(docs)
+    docs["pid"]["cells"]["zero"]["p"]["ratio_to_oracle"] = 1.01  # the same count, a higher mean band
+    assert chosen(docs)[0].startswith("| **init_noise 0.0 (chosen)** |")
+    docs["base"]["cells"]["zero"]["b"]["vs_pid"]["ratio_ci"] = [float("nan")] * 2  # unmeasured: below PID
+    docs["base"]["cells"]["zero"]["b"]["nrmse_ratio"] = 1.0
+    assert chosen(docs)[0].startswith("| **init_noise 0.0 (chosen)** |")
+    del docs["base"]["cells"]["fast"]["b"]["vs_pid"]
+    with pytest.raises(InputError, match="paired ratio to PID"):
+        render_target_sweep(docs)
