@@ -74,6 +74,8 @@ CELL_RESULTS = {
     "diffusion-fo8-nbr-lead-open-init0": "study_diffusion_first-order8_cellnbr_lead_open_init0",
     "diffusion-fo32-nbr-lead-open-init0-16": "study_diffusion_first-order32_cellnbr_lead_open_init0_16",
     "fo32-open16": "study_fo32_cell_open16",
+    # the diffusion first-order recipe with quiet training runs and --still-approach 0.85, chosen on validation2
+    "diffusion-fo8-nbr-lead-open-init0-noisewide-still": "study_diffusion_first-order8_cellnbr_lead_open_init0_noisewide_still",
     # the N = 32 gain rows with a setpoint lead and deterministic DDIM chosen at N = 32 on validation
     "N32-lead0.75-init0-16": "study_gain32_cell_lead0.75-init0_16",
     "diffusion-gain32-lead0.625-init0-16": "study_diffusion_gain32_cell_lead0.625-init0_16",
@@ -82,7 +84,7 @@ CELL_RESULTS = {
 
 GRID_ROWS = ("gain8-lead", "fo8-k5-open", "N32-lead0.75-init0-16", "fo32-open16", "so8", "so32-16", "diffusion-gain8-lead",
              "diffusion-gain32-lead0.625-init0-16",
-             "diffusion-fo8-nbr-lead-open-init0", "diffusion-fo32-nbr-lead-open-init0-16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
+             "diffusion-fo8-nbr-lead-open-init0-noisewide-still", "diffusion-fo32-nbr-lead-open-init0-16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
              "random-fo32-6000-16")
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
@@ -200,6 +202,10 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "recipe_validation2_diffusion_fo": (tuple(
         f"data/results/recipe_validation2/first-order8_diffusion-v-h2-6000-cell-nbr-lead0.5-open-init0{v}_validation2.json"
         for v in TARGET_SWEEP_V2), "eval.recipe_sweep:render_target_sweep"),
+    **{f"recipe_validation2_gain32_{t}": (tuple(
+        f"data/results/recipe_validation2/gain32_{p}v-cell-2000-lead{lead}-init0{v}_validation2.json"
+        for v in ("", "-first1.25", "-first1.5", "-first2.0")), "eval.recipe_sweep:render_target_sweep")
+       for t, p, lead in (("independent", "", "0.75"), ("diffusion", "diffusion-", "0.625"))},
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
