@@ -67,11 +67,12 @@ def _study(args) -> int:
 def _add_study_arguments(s) -> None:
     from datagen.setpoints import ALL_SCENARIOS
 
+    from .protocol import SPLITS
     from .study import StudyConfig
 
     D = StudyConfig.__dataclass_fields__
     d = lambda k: D[k].default  # noqa: E731
-    s.add_argument("--split", required=True, choices=("validation", "validation2", "test"),
+    s.add_argument("--split", required=True, choices=tuple(SPLITS),
                    help="validation (plant and episode seed 1) or validation2 (seed 3, a fresh one): choose "
                         "recipes (out file must say 'validation'); test (seed 2): report")
     s.add_argument("--out", required=True, help="results JSON")
@@ -129,7 +130,7 @@ def _add_study_arguments(s) -> None:
                         "s + k (sp - s), k in (0, 1] (default 1: the setpoint)")
     s.add_argument("--first-approach", type=float, default=d("first_approach"),
                    help="at an episode's first call ask the learned controller for s + k (sp - s), k in (0, 2] "
-                        "(default 1: --still-approach applies there)")
+                        "(default: --still-approach applies there too)")
     s.add_argument("--tiling", action="store_true",
                    help="a --model trained on a smaller grid controls --N tiled with its trained size (else whole grid)")
     s.add_argument("--workers", type=int, default=1, help="worker processes (train per seed, then one job per seed and scenario)")

@@ -370,10 +370,10 @@ class SetpointLead:
 
     The one-step oracle puts s_{t+1} on sp_{t+1} when it can; with bounded actions and a setpoint that moves
     every step (``fast``) it saturates and falls behind, and a target a little ahead of the setpoint's motion
-    keeps it closer to the band on the next steps. A constant setpoint is passed through unchanged; the first
-    step of an episode (no earlier setpoint seen) is too. Plant-blind: it uses only the setpoints the
-    controller was given. ``for_plant``, ``needs_state``, ``observe`` and ``plant_changed`` are the inner
-    controller's.
+    keeps it closer to the band on the next steps. With the default approach factors a constant setpoint is
+    passed through unchanged, and so is the first step of an episode (no earlier setpoint seen). Plant-blind: it
+    uses only the setpoints the controller was given and the state it observes. ``for_plant``, ``needs_state``,
+    ``observe`` and ``plant_changed`` are the inner controller's.
 
     Parameters
     ----------
@@ -382,21 +382,23 @@ class SetpointLead:
     lead : float
         Extrapolation factor in [0, 2]; 0 is the inner controller itself.
     approach : float
-        In (0, 1]. Where a cell's setpoint has not moved since the last call, and at the first call (no motion
+        In (0, 1]. Where a cell's setpoint equals the one of the last call, and at the first call (no motion
         seen), the inner controller is asked for ``s_t + approach (sp_{t+1} - s_t)`` instead of ``sp_{t+1}``: a
-        fraction of the remaining error per step, which damps a controller that over-corrects about a still
+        share of the remaining error per step, which damps a controller that over-corrects about a still
         setpoint. Cells whose setpoint moves get the lead target. 1 (default) is the plain target.
-    first_approach : float
+    first_approach : float or None
         In (0, 2]. At an episode's first call only, the inner controller is asked for ``s_t + first_approach
-        (sp_{t+1} - s_t)`` (in place of ``approach`` there): above 1 a bolder first action, where the window has
-        not yet shown how the plant responds to an action. 1 (default): ``approach`` applies.
+        (sp_{t+1} - s_t)`` in place of ``approach``'s target: above 1 a bolder first action (a target beyond the
+        setpoint, not clipped to what the plant can reach), where the window has not yet shown how the plant
+        responds to an action; 1 the plain target. None (default): ``approach`` applies at the first call too.
     """
 
-    def __init__(self, controller, lead: float, approach: float = 1.0, first_approach: float = 1.0):
+    def __init__(self, controller, lead: float, approach: float = 1.0, first_approach: float | None = None):
         self.inner = controller
         self.lead = check_lead(lead)
         self.approach = check_approach(approach)
-        self.first_approach = check_approach(first_approach, "first_approach", 2.0)
+        self.first_approach = (None if first_approach is None
+                               else check_approach(first_approach, "first_approach", 2.0))
         self.name = getattr(controller, "name", type(controller).__name__)
         self._sp = None
 
@@ -421,7 +423,7 @@ class SetpointLead:
             target = sp
         else:
             target = sp + self.lead * (sp - self._sp)
-        k = self.first_approach if first and self.first_approach != 1.0 else self.approach
+        k = self.first_approach if first and self.first_approach is not None else self.approach
         if k != 1.0:
             still = np.ones(sp.shape, dtype=bool) if first else sp == self._sp
             s_now = np.asarray(s, dtype=np.float64)

@@ -34,6 +34,7 @@ __all__ = [
     "Split",
     "VALIDATION",
     "VALIDATION2",
+    "is_validation",
     "TEST",
     "SPLITS",
     "TUNING_SEED",
@@ -75,6 +76,11 @@ MIN_PLANTS = 8
 MIN_EPISODES = 16
 MIN_TRAINING_SEEDS = 3
 PROTOCOL_T = 50
+
+
+def is_validation(split: str) -> bool:
+    """Whether ``split`` names one of the validation splits (where choices are made), not the test split."""
+    return split in SPLITS and split != TEST.name
 
 
 @dataclass(frozen=True)
@@ -164,6 +170,7 @@ class Protocol:
         d["plant_seed"] = self.seeds.plant_seed
         d["episode_seed"] = self.seeds.episode_seed
         d["validation"] = asdict(VALIDATION)
+        d["validation2"] = asdict(VALIDATION2)
         d["test"] = asdict(TEST)
         d["shortfalls"] = self.shortfalls
         d["publishable"] = self.publishable

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from datagen.errors import InputError
 
+from .protocol import is_validation
 from .results_large import NRMSE_TARGET, ratio_target
 
 __all__ = ["render_recipe_sweep", "render_nrmse_sweep", "render_pid_sweep", "render_target_sweep", "render_lead_validation", "RECIPE_FIELDS"]
@@ -37,7 +38,7 @@ def _ddpm_column(doc: dict) -> str:
 def _field(cfg: dict, key: str):
     return cfg.get(key, {"prediction": "epsilon", "init_noise": 1.0, "setpoint_lead": 0.0, "opening": False,
                           "lr_schedule": "constant", "combine": "median", "first_weight": 1,
-                          "still_approach": 1.0, "first_approach": 1.0}.get(key))
+                          "still_approach": 1.0, "first_approach": None}.get(key))
 
 
 def _effective(cfg: dict, trained: dict) -> tuple[dict, bool]:
@@ -82,7 +83,7 @@ def _checked(docs: dict) -> list[tuple[str, dict]]:
         if doc.get("kind") != "study":
             raise InputError(f"{path}: not an eval study JSON")
         p = doc["protocol"]
-        if not str(p.get("split")).startswith("validation"):
+        if not is_validation(p.get("split")):
             raise InputError(f"{path}: a recipe sweep reads VALIDATION studies only, this one is {p.get('split')!r}")
         bad = [k for k in _SAME if p.get(k) != proto0.get(k)]
         if bad:
@@ -267,11 +268,17 @@ def render_target_sweep(docs: dict) -> str:
     scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
     floor = ratio_target(cfg0["family"])
     rows = []
+    margins = []
     for what, cells, band, nrmse in _sweep_rows(items, scenarios, need={"vs_pid": "paired ratio to PID (vs_pid)"}):
+        band = [_worst_if_nan(b, float("-inf")) for b in band]
         hi = [_worst_if_nan((c["vs_pid"].get("ratio_ci") or [None, None])[1], float("-inf")) for c in cells]
         met = [b >= floor and round(q, 3) <= NRMSE_TARGET and h >= 1 for b, q, h in zip(band, nrmse, hi)]
         vs = [_worst_if_nan(c["vs_pid"].get("ratio"), float("nan")) for c in cells]
         rows.append((what, band, nrmse, vs, met, round(sum(band) / len(band), 4)))
+        margins.append([(m, s, k, v, t) for s, b, q, h, ok in zip(scenarios, band, nrmse, hi, met) if ok
+                        for k, v, t, m in (("band ratio", b, floor, b - floor),
+                                           ("NRMSE ratio", q, NRMSE_TARGET, NRMSE_TARGET - round(q, 3)),
+                                           ("upper end of DDPM / PID", h, 1.0, h - 1.0))])
     best = min(range(len(rows)), key=lambda i: (-sum(rows[i][4]), -rows[i][5], i))
     head = (f"{_where(cfg0, proto0)}, {_size(proto0)}: per scenario the DDPM's band-reward ratio to the oracle / its "
             f"NRMSE ratio to the oracle's / its paired ratio to PID on the same plants and episodes (* where the "
@@ -289,6 +296,9 @@ def render_target_sweep(docs: dict) -> str:
     lines += ["", ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
               + f" It meets all three targets in {sum(rows[best][4])} of {len(scenarios)} scenarios"
               + (f"; not in {', '.join(missed)}." if missed else ".")]
+    if margins[best]:
+        m, s, k, v, t = min(margins[best])
+        lines[-1] += f" Its narrowest pass: {s}, {k} {v:.6f} against {t:g} (a margin of {m:.1e})."
     return "\n".join(lines) + "\n"
 
 
@@ -307,7 +317,7 @@ def render_lead_validation(docs: dict) -> str:
     """
     by: dict[str, dict[float, dict]] = {}
     for path, doc in docs.items():
-        if doc.get("protocol", {}).get("split") != "validation":
+        if not is_validation(doc.get("protocol", {}).get("split")):
             raise InputError(f"{path}: a lead sweep reads VALIDATION studies only")
         cfg = doc["config"]
         by.setdefault(cfg["topology"], {})[float(cfg.get("setpoint_lead", 0.0) or 0.0)] = doc

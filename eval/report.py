@@ -163,7 +163,8 @@ def split_sentence(metrics: Mapping[str, Any]) -> str:
         return ""
     split = next((s.name for s in SPLITS.values() if s.plant_seed == seed and s.episode_seed == seed), None)
     where = (f"the {split} split of the results protocol (held-out plant seed {seed}, episode seed {seed})" if split
-             else f"seed {seed}, which is neither the protocol's validation split (1) nor its test split (2)")
+             else f"seed {seed}, which is none of the protocol's splits ("
+                  + ", ".join(f"{s.name} {s.plant_seed}" for s in SPLITS.values()) + ")")
     cfg = _config(metrics)
     plants, episodes = cfg.get("plants"), cfg.get("episodes")
     size = (f"{plants} plant(s) × {episodes} episodes per scenario, each model one training seed"

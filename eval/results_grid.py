@@ -12,6 +12,9 @@ one. Nothing here is typed: every number comes from the files named in the table
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 from .results_large import NRMSE_TARGET, pid_rule, ratio_target, targets
 from .study_report import require_test
 
@@ -27,21 +30,31 @@ def _lead(cfg: dict) -> float:
 def _unlike(doc: dict, reg: str) -> list[str]:
     """What the regression column ``reg`` was run or trained without (or with) unlike ``doc``'s DDPM column:
     ``"lead"`` (another ``--setpoint-lead``), ``"approach"`` (another ``--still-approach`` or ``--first-approach``),
-    ``"opening"`` (another ``--opening``), ``"noise"`` (training files of another action noise, ``--noise`` /
-    ``--noise-low``)."""
+    ``"opening"`` (another ``--opening``), ``"data"`` (other training files than the DDPM's, e.g. of another
+    ``--noise`` / ``--noise-low``: the recipe hashes of the files the models record, or where either side's files
+    are not so named its config's noise)."""
     cfg = doc["config"]
     other = ((doc.get("parts") or {}).get(reg) or {}).get("config", {})
 
     def approach(c):
-        return float(c.get("still_approach", 1.0)), float(c.get("first_approach", 1.0))
+        first = c.get("first_approach")
+        return float(c.get("still_approach", 1.0)), None if first is None else float(first)
 
-    def noise(c):
-        return float(c.get("noise", 0.3)), c.get("noise_low")
+    def files(models):
+        """The recipe hashes of the training files the models record (``eval study`` names each file by the hash of
+        its data recipe; a ``--model`` study's config holds only CLI defaults), or None where a file is not so
+        named (made elsewhere)."""
+        names = [Path(str((m.get("data") or {}).get("path") or "")).name for m in models]
+        return sorted(set(names)) if names and all(re.fullmatch(r"[0-9a-f]{10}\.h5", n) for n in names) else None
 
+    mine, theirs = files(doc.get("models") or []), files(((doc.get("parts") or {}).get(reg) or {}).get("models") or [])
+    same_files = (mine == theirs if mine and theirs else
+                  (float(other.get("noise", 0.3)), other.get("noise_low")) == (float(cfg.get("noise", 0.3)),
+                                                                               cfg.get("noise_low")))
     return ([k for k, same in (("lead", _lead(other) == _lead(cfg)),
                                ("approach", approach(other) == approach(cfg)),
                                ("opening", bool(other.get("opening")) == bool(cfg.get("opening"))),
-                               ("noise", noise(other) == noise(cfg))) if not same])
+                               ("data", same_files)) if not same])
 
 
 def unlike_regressions(doc: dict) -> list[str]:
@@ -115,16 +128,16 @@ def render_results_grid(docs: dict) -> str:
                     f"({paired} of {pid_rows} rows); the other rows' files have no paired interval, and PID's median "
                     f"is read against the upper end of the DDPM's own interval." if paired else ""))
     if gap is not None:
-        read += (f" Largest gap between the DDPM and the regression MLP on the same files and setpoint lead, either way: {gap[0]:.3f} "
+        read += (f" Largest gap between the DDPM and a regression MLP compared like for like, either way: {gap[0]:.3f} "
                  f"of the oracle ({gap[1]}).")
     if unlike:
         kinds = {k for path, doc in docs.items() for r in unlike_regressions(doc) for k in _unlike(doc, r)}
-        what = " or ".join(t for k, t in (("lead", "a setpoint lead (`--setpoint-lead`)"),
-                                          ("approach", "an approach factor (`--still-approach`, `--first-approach`)"),
-                                          ("opening", "training windows of the episodes' opening (`--opening`)"),
-                                          ("noise", "training files drawn with other action noise (`--noise`, `--noise-low`)"))
+        what = " or ".join(t for k, t in (("lead", "the setpoint lead (`--setpoint-lead`)"),
+                                          ("approach", "the approach factors (`--still-approach`, `--first-approach`)"),
+                                          ("opening", "the training windows of the episodes' opening (`--opening`)"),
+                                          ("data", "their training files (e.g. another `--noise`, `--noise-low`)"))
                            if k in kinds)
-        read += (f" †: the DDPM column has {what} that the regression MLP beside it was "
-                 "run without, so that comparison is not like for like.")
+        read += (f" †: the DDPM column and the regression MLP beside it differ in {what}, so that comparison is not "
+                 "like for like.")
     return "\n".join(lines) + "\n\n" + read + (" Episodes per plant below 16 are below the protocol (each N = 32 "
                                                "episode has 1024 cells).")

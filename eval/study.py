@@ -115,9 +115,9 @@ class StudyConfig:
     still_approach: float = 1.0
     """Where a cell's setpoint is still (and at the first call) the learned controller is asked for
     ``s + still_approach (sp - s)`` (``eval.baselines.SetpointLead(approach=...)``); 1 = the setpoint itself."""
-    first_approach: float = 1.0
+    first_approach: float | None = None
     """At an episode's first call the learned controller is asked for ``s + first_approach (sp - s)`` (in (0, 2];
-    ``SetpointLead(first_approach=...)``); 1 = ``still_approach`` applies there too."""
+    ``SetpointLead(first_approach=...)``); None: ``still_approach`` applies there too."""
     tiling: bool = False
     """Controller on a grid larger than its model's: tile the grid with the trained size (else the whole grid)."""
     models: tuple[str, ...] = ()
@@ -145,7 +145,8 @@ class StudyConfig:
 
         check_lead(self.setpoint_lead)
         check_approach(self.still_approach)
-        check_approach(self.first_approach, "first_approach", 2.0)
+        if self.first_approach is not None:
+            check_approach(self.first_approach, "first_approach", 2.0)
         check_combine(self.combine)
         check_lr_schedule(self.lr_schedule)
         check_first_weight(self.first_weight)
@@ -440,7 +441,7 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
                           governor=cfg.governor, init_noise=cfg.init_noise, combine=cfg.combine,
                           **other_grid(run_dir, cfg.N, cfg.tiling))
-    if cfg.setpoint_lead or cfg.still_approach != 1.0 or cfg.first_approach != 1.0:
+    if cfg.setpoint_lead or cfg.still_approach != 1.0 or cfg.first_approach not in (None, 1.0):
         from .baselines import SetpointLead
 
         ctl = SetpointLead(ctl, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach)

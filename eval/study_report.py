@@ -23,7 +23,9 @@ def study_markdown(doc: dict) -> str:
     scen = list(cells)
     ctls = list(next(iter(cells.values())))
     split = proto["split"]
-    label = "TEST split" if split == "test" else "VALIDATION split (not a test result)"
+    label = ("TEST split" if split == "test" else
+             f"VALIDATION split ({split}: plant seed {proto.get('plant_seed')}, episode seed "
+             f"{proto.get('episode_seed')}; not a test result)")
     head = (f"{doc['config']['topology']} `{doc['config']['family']}`, N = {doc['config']['N']}, {label}: "
             f"mean over {len(proto['training_seeds'])} training seeds of the median band reward (ratio to the "
             f"oracle) [95% interval of the ratio], {proto['n_plants']} held-out plants x {proto['episodes']} "
@@ -31,6 +33,9 @@ def study_markdown(doc: dict) -> str:
     lead = doc["config"].get("setpoint_lead", 0.0)
     if lead:
         head += f"; `{doc['config']['name']}` with setpoint lead {lead:g}"
+    for key, words in (("still_approach", "still approach"), ("first_approach", "first approach")):
+        if doc["config"].get(key) not in (None, 1.0):
+            head += f", {words} {doc['config'][key]:g}"
     lines = [head, "", "| scenario | " + " | ".join(ctls) + " |", "|---" * (len(ctls) + 1) + "|"]
     for sc in scen:
         row = []
@@ -79,7 +84,7 @@ def _sampling_words(cfg: dict) -> str:
         f", still approach {k:g} (asked for s + {k:g} (sp − s) where the setpoint is still)"
         if (k := cfg.get("still_approach", 1.0)) != 1.0 else "") + (
         f", first approach {f:g} (asked for s + {f:g} (sp − s) at the first call)"
-        if (f := cfg.get("first_approach", 1.0)) != 1.0 else "")
+        if (f := cfg.get("first_approach")) is not None else "")
 
 
 def render_results(doc: dict) -> str:

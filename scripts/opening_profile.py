@@ -24,6 +24,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def main(argv=None) -> int:
+    from eval.protocol import SPLITS
+
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--topology", default="diffusion")
     p.add_argument("--family", default="first-order")
@@ -31,7 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--model", required=True, help="a trained DDPM run folder (trained on another grid than --N: "
                                                  "it controls the whole grid fully convolutionally)")
     p.add_argument("--name", default="ddpm")
-    p.add_argument("--split", default="validation", choices=("validation", "test"))
+    p.add_argument("--split", default="validation", choices=tuple(SPLITS))
     p.add_argument("--scenario", default="zero")
     p.add_argument("--plants", type=int, default=8)
     p.add_argument("--episodes", type=int, default=16)

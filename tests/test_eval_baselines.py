@@ -133,6 +133,36 @@ def test_still_approach_asks_for_a_share_of_the_error_where_the_setpoint_is_stil
             SetpointLead(Echo(), 0.5, approach=bad)
 
 
+def test_first_approach_sets_the_first_calls_target_alone_and_survives_binding_to_a_plant():
+    """``first_approach`` k1 replaces ``approach`` at an episode's first call only (after ``reset`` too); 1 is the
+    plain target there even with ``approach`` < 1; None leaves ``approach`` at the first call; ``for_plant`` keeps
+    both factors; k1 outside (0, 2] is refused."""
+    seen = []
+
+    class Echo:
+        def act(self, s_prev, a_prev, s, setpoint):
+            seen.append(float(np.asarray(setpoint)[0, 0, 0]))
+            return np.zeros_like(s)
+
+        def for_plant(self, plant):
+            return self
+
+    s, sp = _grid(0.2, 1), _grid(1.0, 1)
+    for first, want in ((1.5, 1.4), (1.0, 1.0), (None, 0.84)):  # s + k (sp - s) with k = 1.5, 1, approach 0.8
+        ctl = SetpointLead(Echo(), 0.5, approach=0.8, first_approach=first)
+        seen.clear()
+        ctl.act(s, s, s, sp)
+        ctl.act(s, s, s, sp)  # second call, setpoint still: approach 0.8
+        ctl.reset(1)
+        ctl.act(s, s, s, sp)  # a new episode: the first call again
+        assert_allclose(seen, [want, 0.84, want], atol=1e-6)
+    bound = SetpointLead(Echo(), 0.5, approach=0.8, first_approach=1.5).for_plant(None)
+    assert (bound.lead, bound.approach, bound.first_approach) == (0.5, 0.8, 1.5)
+    for bad in (0.0, 2.5):
+        with pytest.raises(InputError, match="first_approach"):
+            SetpointLead(Echo(), 0.5, first_approach=bad)
+
+
 def test_still_approach_damps_a_controller_that_over_corrects():
     """A one-step inverse that believes the gain is 0.6 of the true one over-corrects: its error about a still
     setpoint flips sign each step and shrinks only by 2/3. Asked for 0.6 of the error it lands on the setpoint."""

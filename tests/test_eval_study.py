@@ -221,18 +221,28 @@ def test_results_grid_reads_each_studys_targets():
     # likewise a DDPM trained on the opening windows beside a regression column declared without them
     led["config"]["opening"] = True
     text = render_results_grid({"l.json": led})
-    assert "| 2 of 2† |" in text and "training windows of the episodes' opening (`--opening`) that the " \
-        "regression MLP beside it was run without" in text and "setpoint lead (`--setpoint-lead`)" not in text
+    assert "| 2 of 2† |" in text and "differ in the training windows of the episodes' opening (`--opening`), so " \
+        "that comparison is not like for like" in text and "setpoint lead (`--setpoint-lead`)" not in text
     led["parts"]["regression-mlp"]["config"]["opening"] = True
     assert "†" not in render_results_grid({"l.json": led})
-    # an approach factor, or training files of other action noise, are not like for like either
-    for key, value, words in (("still_approach", 0.85, "an approach factor (`--still-approach`"),
-                              ("noise_low", 0.0, "training files drawn with other action noise")):
+    # approach factors, or training files of other action noise, are not like for like either
+    for key, value, words in (("still_approach", 0.85, "the approach factors (`--still-approach`"),
+                              ("first_approach", 1.5, "the approach factors (`--still-approach`"),
+                              ("noise_low", 0.0, "their training files")):
         led["config"][key] = value
         text = render_results_grid({"l.json": led})
-        assert "| 2 of 2† |" in text and words in text and "opening (`--opening`)" not in text
+        assert "| 2 of 2† |" in text and words in text and "opening (`--opening`)" not in text, key
         led["parts"]["regression-mlp"]["config"][key] = value
         assert "†" not in render_results_grid({"l.json": led})
+    # where both record their models' training files, those decide, not the config (a --model study's is defaults)
+    led["models"] = [{"grid": 8, "data": {"path": "runs/w/data/5280897268.h5"}}]
+    led["parts"]["regression-mlp"]["models"] = [{"data": {"path": "runs/w/data/557b4d0382.h5"}}]
+    assert "| 2 of 2† |" in render_results_grid({"l.json": led})
+    led["parts"]["regression-mlp"]["models"] = [{"data": {"path": "elsewhere/data/5280897268.h5"}}]
+    led["parts"]["regression-mlp"]["config"]["noise_low"] = None  # the config differs, the recipe hash does not
+    assert "†" not in render_results_grid({"l.json": led})
+    led["parts"]["regression-mlp"]["models"] = [{"data": {"path": "runs/pred/data_seed0.h5"}}]  # not hash-named:
+    assert "| 2 of 2† |" in render_results_grid({"l.json": led})                               # the configs decide
 
 
 def test_not_below_pid_reads_the_paired_interval_where_the_study_kept_one():
@@ -347,7 +357,7 @@ def test_setpoint_lead_wraps_the_learned_controller_only(toy, tmp_path):
 def test_still_approach_changes_the_learned_column_only_and_validation2_is_a_split_of_its_own(toy, tmp_path):
     """``--still-approach k`` (still setpoints: asked for s + k (sp - s)) changes only the DDPM column, and is
     recorded in the JSON and the recipe line; ``--split validation2`` runs on its own plants and episodes (seed
-    3), and its file must say validation; k outside (0, 1] exits 2 with one line."""
+    3), and its file must say validation; k outside (0, 1] (``--first-approach``: (0, 2]) exits 2 with one line."""
     tmp, _, doc = toy
     models = ",".join(m["run_dir"] for m in doc["models"])
     out = tmp_path / "still.json"
@@ -358,8 +368,9 @@ def test_still_approach_changes_the_learned_column_only_and_validation2_is_a_spl
     for name in ("zero", "bang-bang", "oracle"):
         assert st["cells"]["constant"][name]["per_seed"] == doc["cells"]["constant"][name]["per_seed"], name
     assert st["cells"]["constant"]["ddpm"]["per_seed"] != doc["cells"]["constant"]["ddpm"]["per_seed"]
-    bad = _study("--split", "test", *TOY, "--model", models, "--still-approach", "0", "--out", str(tmp_path / "b.json"))
-    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "still_approach" in bad.stderr
+    for flag, value, field in (("--still-approach", "0", "still_approach"), ("--first-approach", "3", "first_approach")):
+        bad = _study("--split", "test", *TOY, "--model", models, flag, value, "--out", str(tmp_path / "b.json"))
+        assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and field in bad.stderr
     named = _study("--split", "validation2", *TOY, "--model", models, "--out", str(tmp_path / "v2.json"))
     assert named.returncode == 2 and "validation" in named.stderr
     v2 = tmp_path / "v2_validation2.json"

@@ -174,3 +174,36 @@ def test_the_target_sweep_counts_scenarios_meeting_all_three_targets():
     del docs["base"]["cells"]["fast"]["b"]["vs_pid"]
     with pytest.raises(InputError, match="paired ratio to PID"):
         render_target_sweep(docs)
+
+
+def test_the_target_sweep_counts_its_boundaries_as_met_rounds_the_mean_and_names_the_narrowest_pass():
+    """An upper end of exactly 1 and a band ratio exactly at the floor count as met; the mean band ratio is read
+    to 4 decimals (a lead in the fifth decimal loses to the earlier row); a NaN band ratio is a miss that never
+    wins a tie; the chosen row's narrowest pass is named; a validation2 study is read and any other split refused."""
+    from eval.recipe_sweep import render_target_sweep
+
+    def sweep_doc(name, ratio, hi, **cfg):
+        doc = _study(name, ratio, **cfg)
+        doc["protocol"].update(split="validation2", plant_seed=3, episode_seed=3)
+        for s, h in zip(doc["cells"], hi):
+            doc["cells"][s][name].update(vs_pid={"ratio": h, "ratio_ci": [h - 0.01, h]}, nrmse_ratio=1.0)
+        return doc
+
+    def chosen(docs):
+        return [ln.split(" |")[0] for ln in render_target_sweep(docs).splitlines() if "(chosen)**" in ln]
+
+    docs = {"base": sweep_doc("b", (1.0, 0.94), (1.0, 1.0)),                       # fast under the floor: 1 of 2
+            "edge": sweep_doc("e", (0.95, 0.95), (1.0, 1.0), init_noise=0.0)}      # both exactly at a boundary: 2
+    text = render_target_sweep(docs)
+    assert chosen(docs) == ["| **init_noise 0.0 (chosen)**"] and "in 2 of 2 scenarios" in text
+    assert "Its narrowest pass: fast, band ratio 0.950000 against 0.95 (a margin of 0.0e+00)." in text
+    docs["edge"]["cells"]["zero"]["e"]["ratio_to_oracle"] = float("nan")  # a miss: 1 of 2 each, NaN never wins
+    assert chosen(docs) == ["| **base (chosen)**"]
+    docs["edge"]["cells"]["zero"]["e"]["ratio_to_oracle"] = 1.05
+    docs["edge"]["cells"]["fast"]["e"]["ratio_to_oracle"] = 0.94
+    docs["base"]["cells"]["zero"]["b"]["ratio_to_oracle"] = 1.10004  # means 1.02002 and 0.99500: 1 of 2 each
+    docs["edge"]["cells"]["zero"]["e"]["ratio_to_oracle"] = 1.10006  # means 1.02003 against 1.02002
+    assert chosen(docs) == ["| **base (chosen)**"]  # equal to 4 decimals: the earlier row
+    docs["edge"]["protocol"]["split"] = docs["base"]["protocol"]["split"] = "validation3"
+    with pytest.raises(InputError, match="VALIDATION studies only"):
+        render_target_sweep(docs)
