@@ -76,6 +76,8 @@ CELL_RESULTS = {
     "fo32-open16": "study_fo32_cell_open16",
     # the diffusion first-order recipe with quiet training runs and --still-approach 0.85, chosen on validation2
     "diffusion-fo8-nbr-lead-open-init0-noisewide-still": "study_diffusion_first-order8_cellnbr_lead_open_init0_noisewide_still",
+    "diffusion-fo32-nbr-lead-open-init0-noisewide-still-16":
+        "study_diffusion_first-order32_cellnbr_lead_open_init0_noisewide_still_16",
     # the N = 32 gain rows with a setpoint lead and deterministic DDIM chosen at N = 32 on validation
     "N32-lead0.75-init0-16": "study_gain32_cell_lead0.75-init0_16",
     "diffusion-gain32-lead0.625-init0-16": "study_diffusion_gain32_cell_lead0.625-init0_16",
@@ -86,7 +88,8 @@ CELL_RESULTS = {
 
 GRID_ROWS = ("gain8-lead", "fo8-k5-open", "N32-lead0.75-init0-16", "fo32-open16", "so8", "so32-16", "diffusion-gain8-lead",
              "diffusion-gain32-lead0.625-init0-first1.5-16",
-             "diffusion-fo8-nbr-lead-open-init0-noisewide-still", "diffusion-fo32-nbr-lead-open-init0-16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
+             "diffusion-fo8-nbr-lead-open-init0-noisewide-still",
+             "diffusion-fo32-nbr-lead-open-init0-noisewide-still-16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
              "random-fo32-6000-16")
 """The ``CELL_RESULTS`` studies of the README's issue-12 grid, one row each: per row the recipe chosen last."""
 
