@@ -206,5 +206,7 @@ def test_split_sentence_names_the_protocol_split():
 
     assert "test split" in split_sentence({"provenance": {"seed": 2, "config": '{"plants": 8, "episodes": 16}'}})
     assert "validation split" in split_sentence({"provenance": {"seed": 1}})
-    assert "neither" in split_sentence({"provenance": {"seed": 0}})
+    assert "validation2 split" in split_sentence({"provenance": {"seed": 3}})
+    assert "none of the protocol's splits (validation 1, validation2 3, test 2)" in split_sentence(
+        {"provenance": {"seed": 0}})
     assert split_sentence({}) == ""
