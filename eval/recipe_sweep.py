@@ -114,6 +114,13 @@ def _worst_if_nan(x, worst: float) -> float:
     return worst if x is None or x != x else float(x)
 
 
+def _sweep_base(docs: dict) -> tuple[list[tuple[str, dict]], dict, dict, list[str]]:
+    """``docs``' checked items (``_checked``), the first study's protocol and config, and its scenarios."""
+    items = _checked(docs)
+    base = items[0][1]
+    return items, base["protocol"], base["config"], [s for s in base["protocol"]["scenarios"] if s in base["cells"]]
+
+
 def _sweep_rows(items: list[tuple[str, dict]], scenarios: list[str], need: dict[str, str] | None = None):
     """Per study of a sweep: its change from the first study, its DDPM cells in ``scenarios`` (refused where one is
     missing, or lacks a key of ``need``: key -> what it is), their band ratios and their NRMSE ratios (NaN: the
@@ -181,10 +188,7 @@ def render_nrmse_sweep(docs: dict) -> str:
     ratio of the DDPM's median band reward to the oracle's, then its NRMSE ratio; the mean band ratio and the
     largest NRMSE ratio. The rule (declared before such a sweep is run): among the rows whose mean band ratio is
     at least the first row's (to 4 decimals), the lowest largest NRMSE ratio is chosen."""
-    items = _checked(docs)
-    base = items[0][1]
-    proto0, cfg0 = base["protocol"], base["config"]
-    scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
+    items, proto0, cfg0, scenarios = _sweep_base(docs)
     rows = [(what, band, nrmse, round(sum(band) / len(band), 4), _train_cpu_s(doc))
             for (what, _, band, nrmse), (_, doc) in zip(_sweep_rows(items, scenarios), items)]
     floor = rows[0][3]
@@ -221,10 +225,7 @@ def render_pid_sweep(docs: dict) -> str:
     (declared before such a sweep is run): among the rows that meet the ratio and NRMSE targets in every scenario,
     the most scenarios whose paired DDPM / PID ratio is at least 1 (to 4 decimals); ties go to the higher mean band
     ratio (to 4 decimals), then to the earlier row."""
-    items = _checked(docs)
-    base = items[0][1]
-    proto0, cfg0 = base["protocol"], base["config"]
-    scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
+    items, proto0, cfg0, scenarios = _sweep_base(docs)
     floor = ratio_target(cfg0["family"])
     rows = []
     for what, cells, band, nrmse in _sweep_rows(items, scenarios, need={"vs_pid": "paired ratio to PID (vs_pid)"}):
@@ -262,23 +263,15 @@ def render_target_sweep(docs: dict) -> str:
     (to 3 decimals) is at most 1.1 and the paired DDPM / PID 95% interval is not wholly below 1. The rule (declared
     before such a sweep is run): the most scenarios met; ties go to the higher mean band ratio (to 4 decimals),
     then to the earlier row (the first is the base)."""
-    items = _checked(docs)
-    base = items[0][1]
-    proto0, cfg0 = base["protocol"], base["config"]
-    scenarios = [s for s in proto0["scenarios"] if s in base["cells"]]
+    items, proto0, cfg0, scenarios = _sweep_base(docs)
     floor = ratio_target(cfg0["family"])
     rows = []
-    margins = []
     for what, cells, band, nrmse in _sweep_rows(items, scenarios, need={"vs_pid": "paired ratio to PID (vs_pid)"}):
         band = [_worst_if_nan(b, float("-inf")) for b in band]
         hi = [_worst_if_nan((c["vs_pid"].get("ratio_ci") or [None, None])[1], float("-inf")) for c in cells]
         met = [b >= floor and round(q, 3) <= NRMSE_TARGET and h >= 1 for b, q, h in zip(band, nrmse, hi)]
         vs = [_worst_if_nan(c["vs_pid"].get("ratio"), float("nan")) for c in cells]
-        rows.append((what, band, nrmse, vs, met, round(sum(band) / len(band), 4)))
-        margins.append([(m, s, k, v, t) for s, b, q, h, ok in zip(scenarios, band, nrmse, hi, met) if ok
-                        for k, v, t, m in (("band ratio", b, floor, b - floor),
-                                           ("NRMSE ratio", q, NRMSE_TARGET, NRMSE_TARGET - round(q, 3)),
-                                           ("upper end of DDPM / PID", h, 1.0, h - 1.0))])
+        rows.append((what, band, nrmse, vs, met, round(sum(band) / len(band), 4), hi))
     best = min(range(len(rows)), key=lambda i: (-sum(rows[i][4]), -rows[i][5], i))
     head = (f"{_where(cfg0, proto0)}, {_size(proto0)}: per scenario the DDPM's band-reward ratio to the oracle / its "
             f"NRMSE ratio to the oracle's / its paired ratio to PID on the same plants and episodes (* where the "
@@ -287,7 +280,7 @@ def render_target_sweep(docs: dict) -> str:
             f"ratio (to 4 decimals), then the first row (the base) and the earlier row.")
     lines = [head, "", "| recipe (change from the first row) | " + " | ".join(scenarios)
              + " | scenarios met | mean band |", "|---" * (len(scenarios) + 3) + "|"]
-    for i, (what, band, nrmse, vs, met, mean) in enumerate(rows):
+    for i, (what, band, nrmse, vs, met, mean, _) in enumerate(rows):
         what = f"**{what} (chosen)**" if i == best else what
         lines.append(f"| {what} | " + " | ".join(f"{b:.4f} / {q:.3f} / {v:.4f}{'' if m else ' *'}"
                                                   for b, q, v, m in zip(band, nrmse, vs, met))
@@ -296,8 +289,13 @@ def render_target_sweep(docs: dict) -> str:
     lines += ["", ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
               + f" It meets all three targets in {sum(rows[best][4])} of {len(scenarios)} scenarios"
               + (f"; not in {', '.join(missed)}." if missed else ".")]
-    if margins[best]:
-        m, s, k, v, t = min(margins[best])
+    _, band, nrmse, _, met, _, hi = rows[best]
+    margins = [(m, s, k, v, t) for s, b, q, h, ok in zip(scenarios, band, nrmse, hi, met) if ok
+               for k, v, t, m in (("band ratio", b, floor, b - floor),
+                                  ("NRMSE ratio", q, NRMSE_TARGET, NRMSE_TARGET - round(q, 3)),
+                                  ("upper end of DDPM / PID", h, 1.0, h - 1.0))]
+    if margins:
+        m, s, k, v, t = min(margins)
         lines[-1] += f" Its narrowest pass: {s}, {k} {v:.6f} against {t:g} (a margin of {m:.1e})."
     return "\n".join(lines) + "\n"
 
