@@ -34,6 +34,7 @@ __all__ = [
     "Split",
     "VALIDATION",
     "VALIDATION2",
+    "VALIDATION3",
     "is_validation",
     "TEST",
     "SPLITS",
@@ -55,7 +56,7 @@ class Split:
     """Which held-out plants and episodes a split uses."""
 
     name: str
-    """``"validation"``, ``"validation2"`` or ``"test"``."""
+    """``"validation"``, ``"validation2"``, ``"validation3"`` or ``"test"``."""
     plant_seed: int
     """``seed`` of ``eval.closedloop.heldout_plants``."""
     episode_seed: int
@@ -66,9 +67,11 @@ VALIDATION = Split("validation", plant_seed=1, episode_seed=1)
 """Where recipes and hyperparameters are chosen."""
 VALIDATION2 = Split("validation2", plant_seed=3, episode_seed=3)
 """A second, fresh validation split, for choices made after many rounds on ``VALIDATION``'s episodes."""
+VALIDATION3 = Split("validation3", plant_seed=4, episode_seed=4)
+"""A third, for rounds after ``VALIDATION2`` had scored many candidates."""
 TEST = Split("test", plant_seed=2, episode_seed=2)
 """What is reported; no choice looks at it."""
-SPLITS: dict[str, Split] = {s.name: s for s in (VALIDATION, VALIDATION2, TEST)}
+SPLITS: dict[str, Split] = {s.name: s for s in (VALIDATION, VALIDATION2, VALIDATION3, TEST)}
 TUNING_SEED = 0
 """Plant and episode seed used for tuning before the protocol; neither a validation nor a test split."""
 
@@ -88,7 +91,8 @@ class Protocol:
     """A declared evaluation protocol: split, sizes, training seeds, bootstrap. Stored in results JSON."""
 
     split: str = "test"
-    """``"validation"`` or ``"validation2"`` (choose recipes), or ``"test"`` (report)."""
+    """A validation split (``"validation"``, ``"validation2"``, ``"validation3"``: choose recipes), or ``"test"``
+    (report)."""
     n_plants: int = MIN_PLANTS
     """Held-out plants per cell (protocol: >= 8)."""
     episodes: int = MIN_EPISODES
@@ -171,6 +175,7 @@ class Protocol:
         d["episode_seed"] = self.seeds.episode_seed
         d["validation"] = asdict(VALIDATION)
         d["validation2"] = asdict(VALIDATION2)
+        d["validation3"] = asdict(VALIDATION3)
         d["test"] = asdict(TEST)
         d["shortfalls"] = self.shortfalls
         d["publishable"] = self.publishable

@@ -207,6 +207,7 @@ def test_split_sentence_names_the_protocol_split():
     assert "test split" in split_sentence({"provenance": {"seed": 2, "config": '{"plants": 8, "episodes": 16}'}})
     assert "validation split" in split_sentence({"provenance": {"seed": 1}})
     assert "validation2 split" in split_sentence({"provenance": {"seed": 3}})
-    assert "none of the protocol's splits (validation 1, validation2 3, test 2)" in split_sentence(
+    assert "validation3 split" in split_sentence({"provenance": {"seed": 4}})
+    assert "none of the protocol's splits (validation 1, validation2 3, validation3 4, test 2)" in split_sentence(
         {"provenance": {"seed": 0}})
     assert split_sentence({}) == ""
