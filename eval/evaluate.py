@@ -61,6 +61,12 @@ class ReportConfig:
     setpoint_lead: float = 0.0
     """``eval.baselines.SetpointLead`` around the DDPM controllers: they are asked for ``sp + lead (sp - previous
     sp)`` (0: off; in [0, 2]); the baselines are not wrapped."""
+    still_approach: float = 1.0
+    """Where a cell's setpoint is still (and at an episode's first call) the DDPM controllers are asked for
+    ``s + still_approach (sp - s)`` (``SetpointLead(approach=...)``; in (0, 1]; 1: the setpoint itself)."""
+    first_approach: float | None = None
+    """At an episode's first call the DDPM controllers are asked for ``s + first_approach (sp - s)`` (in (0, 2];
+    ``SetpointLead(first_approach=...)``); None: ``still_approach`` applies there too."""
     offline_windows: int = 256
     """Held-out windows for the offline methods (0: skip offline evaluation)."""
     generalisation: bool = False
@@ -80,7 +86,9 @@ class ReportConfig:
         return cls(models=models, data=args.data, out=args.out, episodes=args.episodes, T=args.T, plants=args.plants,
                    scenarios=tuple(args.scenarios.split(",")), sampler=args.sampler, steps=args.steps,
                    samples=args.samples, governor=args.governor,
-                   setpoint_lead=getattr(args, "setpoint_lead", 0.0), offline_windows=args.offline_windows,
+                   setpoint_lead=getattr(args, "setpoint_lead", 0.0),
+                   still_approach=getattr(args, "still_approach", 1.0),
+                   first_approach=getattr(args, "first_approach", None), offline_windows=args.offline_windows,
                    generalisation=args.generalisation, seed=args.seed,
                    allow_train_data=getattr(args, "allow_train_data", False),
                    progress=not getattr(args, "no_progress", False))
@@ -102,6 +110,12 @@ def add_report_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--governor", action="store_true", help="reference governor: request at most a step_p95 step toward the setpoint")
     p.add_argument("--setpoint-lead", type=float, default=0.0,
                    help="ask the DDPM controllers for sp + LEAD (sp - previous sp), LEAD in [0, 2] (0: off)")
+    p.add_argument("--still-approach", type=float, default=d["still_approach"],
+                   help="where a cell's setpoint is still (and at the first call) ask the DDPM controllers for "
+                        "s + K (sp - s), K in (0, 1] (default 1: the setpoint)")
+    p.add_argument("--first-approach", type=float, default=d["first_approach"],
+                   help="at an episode's first call ask the DDPM controllers for s + K (sp - s), K in (0, 2] "
+                        "(default: --still-approach applies there too)")
     p.add_argument("--offline-windows", type=int, default=d["offline_windows"],
                    help="held-out windows for the offline methods (0: skip)")
     p.add_argument("--generalisation", action="store_true", help="also run closed loop on every topology")
@@ -233,7 +247,9 @@ def _controllers(cfg: ReportConfig, runs: dict, names: dict[str, str]) -> dict:
     ctls = {names[m]: DiffusionController(run, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
                                           seed=cfg.seed, governor=cfg.governor)
             for m, run in runs.items()}
-    return {k: SetpointLead(c, cfg.setpoint_lead) for k, c in ctls.items()} if cfg.setpoint_lead else ctls
+    if not (cfg.setpoint_lead or cfg.still_approach != 1.0 or cfg.first_approach not in (None, 1.0)):
+        return ctls
+    return {k: SetpointLead(c, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach) for k, c in ctls.items()}
 
 
 def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
@@ -249,9 +265,12 @@ def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
     if not cfg.models:
         raise InputError("give at least one --model")
     ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed)  # checks, before minutes of work
-    from .baselines import check_lead
+    from .baselines import check_approach, check_lead
 
     check_lead(cfg.setpoint_lead)
+    check_approach(cfg.still_approach)
+    if cfg.first_approach is not None:
+        check_approach(cfg.first_approach, "first_approach", 2.0)
     if cfg.plants < 1:
         raise InputError(f"plants must be >= 1, got {cfg.plants}")
     info = _data_info(cfg.data)
@@ -275,7 +294,9 @@ def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
                     f"N = {info['N']}; closed loop: {cfg.plants} fresh plants × {cfg.episodes} episodes × "
                     f"{cfg.T} steps per scenario; {cfg.sampler} {cfg.steps} steps, {cfg.samples} sample(s)"
                     f"{', governor' if cfg.governor else ''}"
-                    f"{f', setpoint lead {cfg.setpoint_lead:g}' if cfg.setpoint_lead else ''}."),
+                    f"{f', setpoint lead {cfg.setpoint_lead:g}' if cfg.setpoint_lead else ''}"
+                    f"{f', still approach {cfg.still_approach:g}' if cfg.still_approach != 1.0 else ''}"
+                    f"{f', first approach {cfg.first_approach:g}' if cfg.first_approach is not None else ''}."),
         "provenance": provenance(cfg.seed, asdict(cfg)),
         "data": info,
         "held_out_check": held_out,

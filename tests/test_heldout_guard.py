@@ -98,6 +98,31 @@ def test_eval_report_setpoint_lead_wraps_only_the_ddpm_and_leaves_constant_setpo
     assert not (tmp / "bad").exists()
 
 
+def test_eval_report_takes_the_approach_factors_of_a_study_recipe(trained):
+    """``eval report --still-approach`` / ``--first-approach`` (the recipes chosen through ``eval study``): a still
+    setpoint gives other DDPM scores than without them, the baselines' are unchanged, the summary names both, and
+    a factor out of range exits 2 with one line before any work."""
+    from eval.evaluate import ReportConfig, evaluate
+
+    tmp, cfg = trained
+    base = dict(models=(str(tmp / "run"),), data=cfg.out, episodes=2, plants=1, T=6, offline_windows=0,
+                scenarios=("zero",), baselines=("pid",), allow_train_data=True, progress=False)
+    plain = evaluate(ReportConfig(out=str(tmp / "plain"), **base), progress=lambda s: None)[0]
+    both = evaluate(ReportConfig(out=str(tmp / "both"), still_approach=0.5, first_approach=1.5, **base),
+                    progress=lambda s: None)[0]
+    cl = {k: m["closed_loop"]["independent/gain"]["zero"] for k, m in (("plain", plain), ("both", both))}
+    ddpm = [k for k in cl["plain"] if k.startswith("ddpm")][0]
+    assert cl["both"][ddpm]["median_nrmse"] != cl["plain"][ddpm]["median_nrmse"]
+    assert cl["both"]["pid"]["median_nrmse"] == cl["plain"]["pid"]["median_nrmse"]
+    assert "still approach 0.5, first approach 1.5" in both["summary"] and "approach" not in plain["summary"]
+    for flag, value, name in (("--still-approach", "1.5", "still_approach"), ("--first-approach", "0", "first_approach")):
+        argv = [sys.executable, "-m", "eval", "report", "--model", str(tmp / "run"), "--data", cfg.out, "--out",
+                str(tmp / "bad"), flag, value, "--allow-train-data"]
+        res = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 2 and res.stderr.strip().count("\n") == 0 and name in res.stderr
+        assert not (tmp / "bad").exists()
+
+
 def _nudged(plant, ulps: int):
     """The same plant with every cell value moved ``ulps`` float64 steps up (another machine's BLAS last bits)."""
     p = copy.deepcopy(plant)
