@@ -73,8 +73,8 @@ def _add_study_arguments(s) -> None:
     D = StudyConfig.__dataclass_fields__
     d = lambda k: D[k].default  # noqa: E731
     s.add_argument("--split", required=True, choices=tuple(SPLITS),
-                   help="validation (plant and episode seed 1), validation2 (seed 3) or validation3 (seed 4; fresh "
-                        "ones for later rounds): choose "
+                   help="validation (plant and episode seed 1), validation2 (seed 3), validation3 (seed 4) or "
+                        "validation4 (seed 5; fresh ones for later rounds): choose "
                         "recipes (out file must say 'validation'); test (seed 2): report")
     s.add_argument("--out", required=True, help="results JSON")
     s.add_argument("--work", default=d("work"), help="cache of training files and runs")

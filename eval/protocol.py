@@ -35,6 +35,7 @@ __all__ = [
     "VALIDATION",
     "VALIDATION2",
     "VALIDATION3",
+    "VALIDATION4",
     "is_validation",
     "TEST",
     "SPLITS",
@@ -56,7 +57,7 @@ class Split:
     """Which held-out plants and episodes a split uses."""
 
     name: str
-    """``"validation"``, ``"validation2"``, ``"validation3"`` or ``"test"``."""
+    """``"validation"``, ``"validation2"``, ``"validation3"``, ``"validation4"`` or ``"test"``."""
     plant_seed: int
     """``seed`` of ``eval.closedloop.heldout_plants``."""
     episode_seed: int
@@ -69,9 +70,11 @@ VALIDATION2 = Split("validation2", plant_seed=3, episode_seed=3)
 """A second, fresh validation split, for choices made after many rounds on ``VALIDATION``'s episodes."""
 VALIDATION3 = Split("validation3", plant_seed=4, episode_seed=4)
 """A third, for rounds after ``VALIDATION2`` had scored many candidates."""
+VALIDATION4 = Split("validation4", plant_seed=5, episode_seed=5)
+"""A fourth, for a round whose candidates follow from ``VALIDATION3``'s rounds."""
 TEST = Split("test", plant_seed=2, episode_seed=2)
 """What is reported; no choice looks at it."""
-SPLITS: dict[str, Split] = {s.name: s for s in (VALIDATION, VALIDATION2, VALIDATION3, TEST)}
+SPLITS: dict[str, Split] = {s.name: s for s in (VALIDATION, VALIDATION2, VALIDATION3, VALIDATION4, TEST)}
 TUNING_SEED = 0
 """Plant and episode seed used for tuning before the protocol; neither a validation nor a test split."""
 
@@ -91,7 +94,7 @@ class Protocol:
     """A declared evaluation protocol: split, sizes, training seeds, bootstrap. Stored in results JSON."""
 
     split: str = "test"
-    """A validation split (``"validation"``, ``"validation2"``, ``"validation3"``: choose recipes), or ``"test"``
+    """A validation split (``"validation"``, ``"validation2"`` to ``"validation4"``: choose recipes), or ``"test"``
     (report)."""
     n_plants: int = MIN_PLANTS
     """Held-out plants per cell (protocol: >= 8)."""
@@ -176,6 +179,7 @@ class Protocol:
         d["validation"] = asdict(VALIDATION)
         d["validation2"] = asdict(VALIDATION2)
         d["validation3"] = asdict(VALIDATION3)
+        d["validation4"] = asdict(VALIDATION4)
         d["test"] = asdict(TEST)
         d["shortfalls"] = self.shortfalls
         d["publishable"] = self.publishable

@@ -10,7 +10,7 @@ from datagen.setpoints import ALL_SCENARIOS, make_setpoints, reachable_range
 from eval.baselines import OracleController, ZeroController
 from eval.closedloop import ClosedLoopConfig, heldout_plants, run_closed_loop
 from eval.compare import compare
-from eval.protocol import (TEST, TUNING_SEED, VALIDATION, VALIDATION2, VALIDATION3, Protocol, bootstrap_interval, paired_ratio,
+from eval.protocol import (TEST, TUNING_SEED, VALIDATION, VALIDATION2, VALIDATION3, VALIDATION4, Protocol, bootstrap_interval, paired_ratio,
                            stack_results, summarise_cell)
 
 
@@ -43,21 +43,24 @@ def test_the_second_validation_split_draws_plants_and_episodes_of_its_own():
         assert all(np.abs(m - t).max() > 1e-3 for m in mine for t in theirs)
 
 
-def test_the_third_validation_split_is_fresh_too():
-    """``validation3`` (seed 4), for rounds after ``validation2`` had scored many candidates: its seed is no other
-    split's, its plants are none of theirs, and every study records all four splits."""
+@pytest.mark.parametrize("split", [VALIDATION3, VALIDATION4])
+def test_the_third_and_fourth_validation_splits_are_fresh_too(split):
+    """``validation3`` (seed 4) and ``validation4`` (seed 5), for later rounds: each seed is no other split's,
+    each split's plants are none of the others', and every study records all five splits."""
     from eval.protocol import SPLITS, is_validation
 
-    assert (VALIDATION3.plant_seed, VALIDATION3.episode_seed) == (4, 4)
-    assert VALIDATION3.plant_seed not in {VALIDATION.plant_seed, VALIDATION2.plant_seed, TEST.plant_seed, TUNING_SEED}
-    assert is_validation("validation3") and not is_validation("test") and SPLITS["validation3"] is VALIDATION3
-    p = Protocol(split="validation3", n_plants=2)
+    assert (split.plant_seed, split.episode_seed) == ({"validation3": 4, "validation4": 5}[split.name],) * 2
+    others = [s for s in SPLITS.values() if s is not split]
+    assert split.plant_seed not in {s.plant_seed for s in others} | {TUNING_SEED}
+    assert is_validation(split.name) and not is_validation("test") and SPLITS[split.name] is split
+    p = Protocol(split=split.name, n_plants=2)
     d = p.to_dict()
-    assert p.closed_loop_config().seed == 4 and not p.publishable and d["plant_seed"] == 4
-    assert d["validation3"] == {"name": "validation3", "plant_seed": 4, "episode_seed": 4} and d["validation2"]
+    assert p.closed_loop_config().seed == split.plant_seed and not p.publishable and d["plant_seed"] == split.plant_seed
+    assert all(d[s.name] == {"name": s.name, "plant_seed": s.plant_seed, "episode_seed": s.episode_seed}
+               for s in SPLITS.values())
     mine = [q.Bbar.toarray() for q in p.plants("independent", 4, "gain")]
-    for other in ("validation", "validation2", "test"):
-        theirs = [q.Bbar.toarray() for q in Protocol(split=other, n_plants=2).plants("independent", 4, "gain")]
+    for other in others:
+        theirs = [q.Bbar.toarray() for q in Protocol(split=other.name, n_plants=2).plants("independent", 4, "gain")]
         assert all(np.abs(m - t).max() > 1e-3 for m in mine for t in theirs)
 
 
