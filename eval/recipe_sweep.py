@@ -66,6 +66,11 @@ def _diff(base: dict, cfg: dict, known: bool = True) -> str:
     return ", ".join(out) if out else "base"
 
 
+def _code(label: str) -> str:
+    """A row label as inline code, unless it already holds code spans (a given model's column name)."""
+    return label if "`" in label else f"`{label}`"
+
+
 def _train_cpu_s(doc: dict) -> float | None:
     vals = [m.get("train_cpu_seconds") for m in doc.get("models", [])]
     vals = [v for v in vals if isinstance(v, (int, float))]
@@ -209,7 +214,7 @@ def render_nrmse_sweep(docs: dict) -> str:
     names = lambda xs: "; ".join(f"`{x}`" for x in xs) or "none"  # noqa: E731  (a row's name may hold commas)
     lines.append("Rows below the first in largest NRMSE ratio: " + names(lower)
                  + ". Rows at or above its mean band ratio: " + names(kept) + ". "
-                 + ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`."))
+                 + ("So the first row stays." if best == 0 else f"Chosen: {_code(rows[best][0])}."))
     met = [s for s, q in zip(scenarios, rows[best][2]) if q <= NRMSE_TARGET]
     missed = [f"{s} {q:.3f}" for s, q in zip(scenarios, rows[best][2]) if q > NRMSE_TARGET]
     lines.append("")
@@ -250,7 +255,7 @@ def render_pid_sweep(docs: dict) -> str:
         lines.append("No row meets the ratio and NRMSE targets in every scenario, so none is chosen.")
     else:
         below = [s for s, v in zip(scenarios, rows[best][2]) if v < 1]
-        lines.append(("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
+        lines.append(("So the first row stays." if best == 0 else f"Chosen: {_code(rows[best][0])}.")
                      + f" Its paired DDPM / PID point estimate is at least 1 in {rows[best][4]} of {len(scenarios)} "
                      + "scenarios" + (f"; below it in {', '.join(below)}." if below else "."))
     return "\n".join(lines) + "\n"
@@ -286,7 +291,7 @@ def render_target_sweep(docs: dict) -> str:
                                                   for b, q, v, m in zip(band, nrmse, vs, met))
                      + f" | {sum(met)} of {len(scenarios)} | {mean:.4f} |")
     missed = [s for s, m in zip(scenarios, rows[best][4]) if not m]
-    lines += ["", ("So the first row stays." if best == 0 else f"Chosen: `{rows[best][0]}`.")
+    lines += ["", ("So the first row stays." if best == 0 else f"Chosen: {_code(rows[best][0])}.")
               + f" It meets all three targets in {sum(rows[best][4])} of {len(scenarios)} scenarios"
               + (f"; not in {', '.join(missed)}." if missed else ".")]
     _, band, nrmse, _, met, _, hi = rows[best]

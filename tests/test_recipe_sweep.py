@@ -204,6 +204,25 @@ def test_the_target_sweep_counts_its_boundaries_as_met_rounds_the_mean_and_names
     docs["base"]["cells"]["zero"]["b"]["ratio_to_oracle"] = 1.10004  # means 1.02002 and 0.99500: 1 of 2 each
     docs["edge"]["cells"]["zero"]["e"]["ratio_to_oracle"] = 1.10006  # means 1.02003 against 1.02002
     assert chosen(docs) == ["| **base (chosen)**"]  # equal to 4 decimals: the earlier row
-    docs["edge"]["protocol"]["split"] = docs["base"]["protocol"]["split"] = "validation3"
+    docs["edge"]["protocol"]["split"] = docs["base"]["protocol"]["split"] = "validation4"
+    assert chosen(docs) == ["| **base (chosen)**"]  # validation4 is a split too
+    docs["edge"]["protocol"]["split"] = docs["base"]["protocol"]["split"] = "validation9"
     with pytest.raises(InputError, match="VALIDATION studies only"):
         render_target_sweep(docs)
+
+
+def test_a_chosen_given_model_is_named_once_in_code():
+    """A row of given models (``--model``) is labelled by its column name in code; the closing sentence names it
+    as the table does, without doubling the backticks."""
+    from eval.recipe_sweep import render_target_sweep
+
+    docs = {}
+    for key, name, models, ratio, cfg in (("base", "b", ["runs/m0"], 1.0, {}),
+                                          ("nbr", "ddpm-nbr", ["runs/m1"], 1.01, {"still_approach": 0.85})):
+        doc = _study(name, (ratio, ratio), models=models, **cfg)
+        for s in doc["cells"]:
+            doc["cells"][s][name].update(vs_pid={"ratio": 1.0, "ratio_ci": [0.99, 1.0]}, nrmse_ratio=1.0)
+        docs[key] = doc
+    text = render_target_sweep(docs)
+    assert "| **`ddpm-nbr`, still_approach 0.85 (chosen)** |" in text
+    assert "Chosen: `ddpm-nbr`, still_approach 0.85. It meets" in text and "``" not in text
