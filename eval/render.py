@@ -83,11 +83,16 @@ CELL_RESULTS = {
     "diffusion-gain32-lead0.625-init0-16": "study_diffusion_gain32_cell_lead0.625-init0_16",
     # the diffusion N = 32 gain row with --first-approach 1.5, chosen on validation2
     "diffusion-gain32-lead0.625-init0-first1.5-16": "study_diffusion_gain32_cell_lead0.625-init0-first1.5_16",
+    # the same row trained on files of per-cell setpoints (--data-scenario per-cell), chosen on validation3
+    "diffusion-gain32-data-per-cell-16": "study_diffusion_gain32_cell_data-per-cell_lead0.625-init0-first1.5_16",
+    # then the neighbour-mean denoiser on those files with --still-approach 0.85, chosen on validation4
+    "diffusion-gain32-nbr-data-per-cell-still-16":
+        "study_diffusion_gain32_cellnbr_data-per-cell_lead0.625-init0-first1.5-still0.85_16",
 }
 """README section ``results-cell-<key>`` -> the test study ``data/results/<value>.json`` it renders."""
 
 GRID_ROWS = ("gain8-lead", "fo8-k5-open", "N32-lead0.75-init0-16", "fo32-open16", "so8", "so32-16", "diffusion-gain8-lead",
-             "diffusion-gain32-lead0.625-init0-first1.5-16",
+             "diffusion-gain32-nbr-data-per-cell-still-16",
              "diffusion-fo8-nbr-lead-open-init0-noisewide-still",
              "diffusion-fo32-nbr-lead-open-init0-noisewide-still-16", "random-gain8-lead", "random-gain32-lead16", "random-fo8-6000",
              "random-fo32-6000-16")
@@ -211,6 +216,21 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
         f"data/results/recipe_validation2/gain32_{p}v-cell-2000-lead{lead}-init0{v}_validation2.json"
         for v in ("", "-first1.25", "-first1.5", "-first2.0")), "eval.recipe_sweep:render_target_sweep")
        for t, p, lead in (("independent", "", "0.75"), ("diffusion", "diffusion-", "0.625"))},
+    "recipe_validation3_gain32_diffusion_nbr": (tuple(
+        f"data/results/recipe_validation3/gain32_diffusion-v-{v}-init0-first1.5_validation3.json"
+        for v in ("cell-2000-lead0.625", *(f"cell-nbr-2000-lead{x}" for x in ("0.5", "0.625", "0.75", "1.0")))),
+        "eval.recipe_sweep:render_target_sweep"),
+    "recipe_validation3_gain32_diffusion_data": (tuple(
+        f"data/results/recipe_validation3/gain32_diffusion-v-cell-2000-{v}-init0-first1.5_validation3.json"
+        for v in ("lead0.625", *(f"data-{d}-lead{x}" for d in ("fast", "per-cell") for x in ("0.5", "0.625")))),
+        "eval.recipe_sweep:render_target_sweep"),
+    "recipe_validation4_gain32_diffusion": (tuple(
+        f"data/results/recipe_validation4/gain32_diffusion-v-{v}-init0-first1.5{k}_validation4.json"
+        for v, k in (("cell-data-per-cell-2000-lead0.625", ""), ("cell-2000-lead0.625", ""),
+                     ("cell-data-per-cell-2000-lead0.625", "-still0.85"), ("cell-nbr-data-per-cell-2000-lead0.625", ""),
+                     ("cell-nbr-data-per-cell-2000-lead0.625", "-still0.85"),
+                     ("cell-nbr-data-per-cell-2000-lead0.5", "-still0.85"))),
+        "eval.recipe_sweep:render_target_sweep"),
     "recipe_validation_diffusion": (tuple(f"data/results/recipe_validation/gain8_{v}_validation.json" for v in (
         "diffusion-v-gov", "diffusion-v-2000", "diffusion-v-cell-2000", "diffusion-v-h2-cell-2000")),
         "eval.recipe_sweep:render_recipe_sweep"),
