@@ -211,7 +211,7 @@ def render_nrmse_sweep(docs: dict) -> str:
     lower = [rows[i][0] for i in range(1, len(rows)) if max(rows[i][2]) < max(rows[0][2])]
     kept = [rows[i][0] for i in range(1, len(rows)) if i in eligible]
     lines.append("")
-    names = lambda xs: "; ".join(f"`{x}`" for x in xs) or "none"  # noqa: E731  (a row's name may hold commas)
+    names = lambda xs: "; ".join(_code(x) for x in xs) or "none"  # noqa: E731  (a row's name may hold commas)
     lines.append("Rows below the first in largest NRMSE ratio: " + names(lower)
                  + ". Rows at or above its mean band ratio: " + names(kept) + ". "
                  + ("So the first row stays." if best == 0 else f"Chosen: {_code(rows[best][0])}."))

@@ -181,6 +181,7 @@ REGISTRY: dict[str, tuple[tuple[str, ...], str]] = {
     "results-mimo": (("data/results/study_mimo_gain8.json",), "eval.results_large:render_results_mimo"),
     "results-mimo-random": (("data/results/study_mimo_gain8_random.json",), "eval.results_large:render_results_mimo"),
     "mimo_fit": (("data/results/mimo_fit.json",), "eval.info_limit:render_mimo_fit"),
+    "coupling-gain32": (("data/results/coupling_gain32.json",), "eval.coupling:render_coupling"),
     **{f"opening-{k}": ((f"data/results/opening_{k}.json",), "eval.opening:render_opening")
        for k in ("diffusion_fo8", "fo8", "diffusion_fo8_open", "diffusion_fo8_open_init0",
                  "diffusion_fo8_open_init0_noisewide", "gain32", "diffusion_gain32")},

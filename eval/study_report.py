@@ -33,9 +33,13 @@ def study_markdown(doc: dict) -> str:
     lead = doc["config"].get("setpoint_lead", 0.0)
     if lead:
         head += f"; `{doc['config']['name']}` with setpoint lead {lead:g}"
-    for key, words in (("still_approach", "still approach"), ("first_approach", "first approach")):
-        if doc["config"].get(key) not in (None, 1.0):
-            head += f", {words} {doc['config'][key]:g}"
+    # a first approach of 1 differs from None (the still approach at the first call) where the still approach is not 1
+    still = doc["config"].get("still_approach")
+    if still not in (None, 1.0):
+        head += f", still approach {still:g}"
+    first = doc["config"].get("first_approach")
+    if first is not None and (first != 1.0 or still not in (None, 1.0)):
+        head += f", first approach {first:g}"
     lines = [head, "", "| scenario | " + " | ".join(ctls) + " |", "|---" * (len(ctls) + 1) + "|"]
     for sc in scen:
         row = []

@@ -52,6 +52,7 @@ def test_the_third_and_fourth_validation_splits_are_fresh_too(split):
     assert (split.plant_seed, split.episode_seed) == ({"validation3": 4, "validation4": 5}[split.name],) * 2
     others = [s for s in SPLITS.values() if s is not split]
     assert split.plant_seed not in {s.plant_seed for s in others} | {TUNING_SEED}
+    assert split.episode_seed not in {s.episode_seed for s in others} | {TUNING_SEED}
     assert is_validation(split.name) and not is_validation("test") and SPLITS[split.name] is split
     p = Protocol(split=split.name, n_plants=2)
     d = p.to_dict()

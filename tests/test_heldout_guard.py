@@ -115,6 +115,10 @@ def test_eval_report_takes_the_approach_factors_of_a_study_recipe(trained):
     assert cl["both"][ddpm]["median_nrmse"] != cl["plain"][ddpm]["median_nrmse"]
     assert cl["both"]["pid"]["median_nrmse"] == cl["plain"]["pid"]["median_nrmse"]
     assert "still approach 0.5, first approach 1.5" in both["summary"] and "approach" not in plain["summary"]
+    first = evaluate(ReportConfig(out=str(tmp / "first"), first_approach=1.5, **base), progress=lambda s: None)[0]
+    cl["first"] = first["closed_loop"]["independent/gain"]["zero"]
+    assert cl["first"][ddpm]["median_nrmse"] != cl["plain"][ddpm]["median_nrmse"]  # the first call alone
+    assert "first approach 1.5" in first["summary"] and "still approach" not in first["summary"]
     for flag, value, name in (("--still-approach", "1.5", "still_approach"), ("--first-approach", "0", "first_approach")):
         argv = [sys.executable, "-m", "eval", "report", "--model", str(tmp / "run"), "--data", cfg.out, "--out",
                 str(tmp / "bad"), flag, value, "--allow-train-data"]

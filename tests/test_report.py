@@ -208,6 +208,7 @@ def test_split_sentence_names_the_protocol_split():
     assert "validation split" in split_sentence({"provenance": {"seed": 1}})
     assert "validation2 split" in split_sentence({"provenance": {"seed": 3}})
     assert "validation3 split" in split_sentence({"provenance": {"seed": 4}})
+    assert "validation4 split" in split_sentence({"provenance": {"seed": 5}})
     assert "none of the protocol's splits (validation 1, validation2 3, validation3 4, validation4 5, test 2)" in split_sentence(
         {"provenance": {"seed": 0}})
     assert split_sentence({}) == ""
