@@ -418,3 +418,19 @@ def test_opening_reaches_the_trainer_and_keys_a_model_folder_of_its_own(tmp_path
     cos = dataclasses.replace(on, lr_schedule="cosine")
     out2 = _make_model(cos, 0, log=lambda s: None)
     assert calls[1].lr_schedule == "cosine" and out2.name not in (out.name, _hash(dict(_train_recipe(cfg, 0), data=data.name)))
+
+
+def test_the_study_header_names_a_first_approach_of_one_only_where_it_differs_from_none():
+    """``first_approach`` 1 asks for the plain setpoint at the first call: the same as None unless the still
+    approach is not 1, and only then does the header name it."""
+    from eval.study_report import study_markdown
+
+    cell = {"median_band_reward": 0.9, "ratio_to_oracle": 1.0, "ratio_ci": [0.99, 1.01]}
+    doc = lambda **cfg: {"protocol": {"split": "test", "training_seeds": [0], "n_plants": 8, "episodes": 16, "T": 50},  # noqa: E731
+                         "config": dict(topology="independent", family="gain", N=8, name="d", **cfg),
+                         "cells": {"zero": {"d": cell, "oracle": cell}}}
+    head = lambda **cfg: study_markdown(doc(**cfg)).splitlines()[0]  # noqa: E731
+    assert "approach" not in head(still_approach=1.0, first_approach=1.0)
+    assert head(still_approach=0.85, first_approach=1.0).endswith(", still approach 0.85, first approach 1")
+    assert head(still_approach=0.85).endswith(", still approach 0.85")
+    assert head(first_approach=1.5).endswith(", first approach 1.5")
