@@ -42,6 +42,7 @@ __all__ = [
     "SetpointLead",
     "check_approach",
     "check_lead",
+    "check_setpoint_factors",
     "BASELINES",
 ]
 
@@ -365,6 +366,14 @@ def check_approach(approach: float, what: str = "still_approach", top: float = 1
     return float(approach)
 
 
+def check_setpoint_factors(lead: float, approach: float = 1.0, first_approach: float | None = None) -> None:
+    """``InputError`` unless ``SetpointLead(controller, lead, approach, first_approach)`` accepts all three."""
+    check_lead(lead)
+    check_approach(approach)
+    if first_approach is not None:
+        check_approach(first_approach, "first_approach", 2.0)
+
+
 class SetpointLead:
     """Setpoint extrapolation around any controller: the inner one is asked for ``sp_{t+1} + lead (sp_{t+1} - sp_t)``.
 
@@ -401,6 +410,15 @@ class SetpointLead:
                                else check_approach(first_approach, "first_approach", 2.0))
         self.name = getattr(controller, "name", type(controller).__name__)
         self._sp = None
+
+    @classmethod
+    def around(cls, controller, lead: float = 0.0, approach: float = 1.0, first_approach: float | None = None):
+        """``controller`` asked for these targets: itself where they change nothing (no lead, the plain target
+        where the setpoint is still and at the first call), else wrapped in ``SetpointLead``."""
+        check_setpoint_factors(lead, approach, first_approach)
+        if not lead and approach == 1.0 and first_approach in (None, 1.0):
+            return controller
+        return cls(controller, lead, approach, first_approach)
 
     def __getattr__(self, key):
         # only reached for attributes this wrapper lacks: the inner controller's needs_state, observe, ...

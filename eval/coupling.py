@@ -90,14 +90,22 @@ def diagnose(models: Mapping[str, str], *, family: str = "gain", N: int = 32, sp
 
     sp = SPLITS[split]
     out: dict[str, Any] = {}
+    plants_of: dict[str, list] = {}
+    baseline_of: dict[str, dict] = {}  # the oracle, PID and lead rows depend on the topology only
     for key, model in models.items():
         topology = key.split("/")[0]
-        hp = heldout_plants(topology, N, family, n=plants, seed=sp.plant_seed)
+        if topology not in plants_of:
+            plants_of[topology] = heldout_plants(topology, N, family, n=plants, seed=sp.plant_seed)
+        hp = plants_of[topology]
         band = lambda c: run_closed_loop(c, hp, scenario, episodes, T, sp.episode_seed).median_band_reward  # noqa: E731
-        oracle = band(OracleController())
-        ctls, _ = baseline_controllers(family, topology, N, seed=0)
-        row = {"oracle_band": oracle, "pid": band(ctls["pid"]) / oracle,
-               "oracle_lead": {f"{x:g}": band(SetpointLead(OracleController(), x)) / oracle for x in leads}}
+        if topology not in baseline_of:
+            oracle = band(OracleController())
+            ctls, _ = baseline_controllers(family, topology, N, seed=0)
+            baseline_of[topology] = {
+                "oracle_band": oracle, "pid": band(ctls["pid"]) / oracle,
+                "oracle_lead": {f"{x:g}": band(SetpointLead(OracleController(), x)) / oracle for x in leads}}
+        row = dict(baseline_of[topology], oracle_lead=dict(baseline_of[topology]["oracle_lead"]))
+        oracle = row["oracle_band"]
         learned = load_controller(model, sampler="ddim", steps=10, samples=1, seed=0, governor=False,
                                   init_noise=init_noise, combine="median", **other_grid(model, N, False))
         gap = ActionGap(learned, OracleController())

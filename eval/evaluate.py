@@ -247,9 +247,8 @@ def _controllers(cfg: ReportConfig, runs: dict, names: dict[str, str]) -> dict:
     ctls = {names[m]: DiffusionController(run, sampler=cfg.sampler, steps=cfg.steps, samples=cfg.samples,
                                           seed=cfg.seed, governor=cfg.governor)
             for m, run in runs.items()}
-    if not (cfg.setpoint_lead or cfg.still_approach != 1.0 or cfg.first_approach not in (None, 1.0)):
-        return ctls
-    return {k: SetpointLead(c, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach) for k, c in ctls.items()}
+    return {k: SetpointLead.around(c, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach)
+            for k, c in ctls.items()}
 
 
 def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
@@ -265,12 +264,9 @@ def evaluate(cfg: ReportConfig, progress=None) -> tuple[dict, dict]:
     if not cfg.models:
         raise InputError("give at least one --model")
     ClosedLoopConfig(scenarios=cfg.scenarios, episodes=cfg.episodes, T=cfg.T, seed=cfg.seed)  # checks, before minutes of work
-    from .baselines import check_approach, check_lead
+    from .baselines import check_setpoint_factors
 
-    check_lead(cfg.setpoint_lead)
-    check_approach(cfg.still_approach)
-    if cfg.first_approach is not None:
-        check_approach(cfg.first_approach, "first_approach", 2.0)
+    check_setpoint_factors(cfg.setpoint_lead, cfg.still_approach, cfg.first_approach)
     if cfg.plants < 1:
         raise InputError(f"plants must be >= 1, got {cfg.plants}")
     info = _data_info(cfg.data)

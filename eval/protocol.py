@@ -176,11 +176,7 @@ class Protocol:
         d["scenarios"] = list(self.scenarios)
         d["plant_seed"] = self.seeds.plant_seed
         d["episode_seed"] = self.seeds.episode_seed
-        d["validation"] = asdict(VALIDATION)
-        d["validation2"] = asdict(VALIDATION2)
-        d["validation3"] = asdict(VALIDATION3)
-        d["validation4"] = asdict(VALIDATION4)
-        d["test"] = asdict(TEST)
+        d.update({name: asdict(split) for name, split in SPLITS.items()})
         d["shortfalls"] = self.shortfalls
         d["publishable"] = self.publishable
         return d

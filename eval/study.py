@@ -141,12 +141,9 @@ class StudyConfig:
         from diffusion.data import check_first_weight
         from diffusion.train_config import check_lr_schedule
 
-        from .baselines import check_approach, check_lead
+        from .baselines import check_setpoint_factors
 
-        check_lead(self.setpoint_lead)
-        check_approach(self.still_approach)
-        if self.first_approach is not None:
-            check_approach(self.first_approach, "first_approach", 2.0)
+        check_setpoint_factors(self.setpoint_lead, self.still_approach, self.first_approach)
         check_combine(self.combine)
         check_lr_schedule(self.lr_schedule)
         check_first_weight(self.first_weight)
@@ -441,10 +438,9 @@ def _eval_job(cfg: StudyConfig, seed: int, run_dir, scenario: str):
     ctl = load_controller(str(run_dir), sampler=cfg.sampler, steps=cfg.sampler_steps, samples=cfg.samples, seed=seed,
                           governor=cfg.governor, init_noise=cfg.init_noise, combine=cfg.combine,
                           **other_grid(run_dir, cfg.N, cfg.tiling))
-    if cfg.setpoint_lead or cfg.still_approach != 1.0 or cfg.first_approach not in (None, 1.0):
-        from .baselines import SetpointLead
+    from .baselines import SetpointLead
 
-        ctl = SetpointLead(ctl, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach)
+    ctl = SetpointLead.around(ctl, cfg.setpoint_lead, cfg.still_approach, cfg.first_approach)
     ccfg = proto.closed_loop_config()
     r = run_closed_loop(ctl, plants, scenario, ccfg.episodes, ccfg.T, ccfg.seed, name=cfg.name)
     return r, time.process_time() - cpu0
